@@ -1,0 +1,97 @@
+"""Trainer commands: ``prefstudy train``, ``render``, ``plot``. Options are generated from each command's config
+dataclass: one ``--flag`` per field, its type from the annotation, its help from the field's docstring."""
+
+from __future__ import annotations
+
+import argparse
+import ast
+import dataclasses
+import inspect
+import sys
+import textwrap
+import types
+import typing
+from functools import cache
+from typing import Any
+
+
+@cache
+def field_docs(cls: type) -> dict[str, str]:
+    """The string literal under each field of a dataclass (attribute docstrings are not kept at run time)."""
+    tree = ast.parse(textwrap.dedent(inspect.getsource(cls)))
+    body = tree.body[0].body  # type: ignore[attr-defined]
+    docs: dict[str, str] = {}
+    for node, nxt in zip(body, body[1:], strict=False):
+        if (isinstance(node, ast.AnnAssign) and isinstance(node.target, ast.Name) and isinstance(nxt, ast.Expr)
+                and isinstance(nxt.value, ast.Constant) and isinstance(nxt.value.value, str)):
+            docs[node.target.id] = " ".join(nxt.value.value.split())
+    return docs
+
+
+def _base_type(annotation: Any) -> type:
+    origin = typing.get_origin(annotation)
+    if origin in (typing.Union, types.UnionType):
+        args = [a for a in typing.get_args(annotation) if a is not type(None)]
+        return _base_type(args[0])
+    return annotation if isinstance(annotation, type) else str
+
+
+def parser_for(cls: type, prog: str) -> argparse.ArgumentParser:
+    """An argparse parser with one option per dataclass field of ``cls``."""
+    p = argparse.ArgumentParser(prog=prog, description=(cls.__doc__ or "").strip(),
+                                formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    docs = field_docs(cls)
+    hints = typing.get_type_hints(cls)
+    for f in dataclasses.fields(cls):
+        flag = "--" + f.name.replace("_", "-")
+        kind = _base_type(hints[f.name])
+        default = f.default if f.default is not dataclasses.MISSING else None
+        help_ = docs.get(f.name, "")
+        if kind is bool:
+            p.add_argument(flag, action=argparse.BooleanOptionalAction, default=default, help=help_)
+        else:
+            p.add_argument(flag, type=kind, default=default, help=help_, metavar=kind.__name__.upper())
+    return p
+
+
+def config_from_args(cls: type, argv: list[str], prog: str) -> Any:
+    ns = parser_for(cls, prog).parse_args(argv)
+    return cls(**vars(ns))
+
+
+def train_main(argv: list[str]) -> int:
+    from trainer.pebble import TrainConfig, resolve, train
+
+    cfg = config_from_args(TrainConfig, argv, "prefstudy train")
+    try:
+        resolve(cfg)
+    except ValueError as e:
+        print(f"prefstudy train: error: {e}", file=sys.stderr)
+        return 2
+    run_dir = train(cfg)
+    print(f"run directory: {run_dir} (config.json, metrics.csv, feedback.csv, checkpoint.pt)")
+    return 0
+
+
+def render_main(argv: list[str]) -> int:
+    from trainer.render import RenderCommand, render_command
+
+    cmd = config_from_args(RenderCommand, argv, "prefstudy render")
+    try:
+        out = render_command(cmd)
+    except ValueError as e:
+        print(f"prefstudy render: error: {e}", file=sys.stderr)
+        return 2
+    print(f"wrote {out}")
+    return 0
+
+
+COMMANDS = {"train": train_main, "render": render_main}
+
+
+def main(argv: list[str] | None = None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    if not argv or argv[0] not in COMMANDS:
+        print(f"usage: prefstudy {{{','.join(COMMANDS)}}} ...", file=sys.stderr)
+        return 2
+    return COMMANDS[argv[0]](argv[1:])

@@ -1,0 +1,204 @@
+"""Ensemble reward model r_psi(s, a) in [-1, 1] and its training on preference labels plus auxiliary terms.
+
+Each member: obs+action -> 3 x (Linear 256, LeakyReLU) -> Linear 1 -> tanh (B-Pref; paper D.2). The members run as
+one fused :class:`~trainer.nets.EnsembleMLP`. The last hidden activation (the penultimate layer) is the embedding
+R_e(s, a) that ADLoss and the other auxiliary losses shape.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any, Protocol
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+
+from trainer.aux_losses import (
+    action_distance_dataset,
+    action_distance_loss,
+    bradley_terry_cross_entropy,
+    preference_accuracy,
+    reward_objective,
+)
+from trainer.buffer import Segments
+from trainer.nets import EnsembleMLP
+
+
+class PreferenceData:
+    """The labelled pairs D_h (preallocated to the feedback budget)."""
+
+    def __init__(self, capacity: int, length: int, obs_dim: int, act_dim: int) -> None:
+        self.capacity = capacity
+        self.x0 = np.zeros((capacity, length, obs_dim + act_dim), np.float32)
+        self.x1 = np.zeros((capacity, length, obs_dim + act_dim), np.float32)
+        self.y = np.zeros(capacity, np.float32)
+        self.size = 0
+
+    def add(self, seg0: Segments, seg1: Segments, y: np.ndarray) -> None:
+        n = len(y)
+        if self.size + n > self.capacity:
+            raise RuntimeError(f"more labels than the feedback budget ({self.capacity})")
+        s = slice(self.size, self.size + n)
+        self.x0[s] = np.concatenate([seg0.obs, seg0.act], -1)
+        self.x1[s] = np.concatenate([seg1.obs, seg1.act], -1)
+        self.y[s] = y
+        self.size += n
+
+    def state_dict(self) -> dict[str, Any]:
+        n = self.size
+        return {"x0": self.x0[:n].copy(), "x1": self.x1[:n].copy(), "y": self.y[:n].copy()}
+
+    def load_state_dict(self, sd: dict[str, Any]) -> None:
+        n = len(sd["y"])
+        self.x0[:n], self.x1[:n], self.y[:n] = sd["x0"], sd["x1"], sd["y"]
+        self.size = n
+
+
+class AuxTerm(Protocol):
+    """An auxiliary reward-learning term (ADLoss, ...): one value per member for one minibatch."""
+
+    name: str
+    weight: float
+
+    def loss(self, model: RewardModel, generator: torch.Generator) -> torch.Tensor: ...
+
+
+@dataclass
+class RewardStats:
+    epochs: int
+    accuracy: float
+    ce: float
+    aux: dict[str, float] = field(default_factory=dict)
+
+
+class RewardModel:
+    def __init__(
+        self,
+        obs_dim: int,
+        act_dim: int,
+        ensemble: int = 3,
+        hidden: int = 256,
+        depth: int = 3,
+        lr: float = 3e-4,
+        batch_size: int = 128,
+    ) -> None:
+        self.obs_dim, self.act_dim, self.ensemble = obs_dim, act_dim, ensemble
+        self.net = EnsembleMLP(
+            ensemble, obs_dim + act_dim, 1, hidden, depth, activation=lambda h: F.leaky_relu(h, 0.01)
+        )
+        self.opt = torch.optim.Adam(self.net.parameters(), lr=lr)
+        self.batch_size = batch_size
+
+    # ---- forward passes
+    def member_forward(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """x: [E, N, in] -> (rewards [E, N] in [-1, 1], embeddings [E, N, hidden])."""
+        out, emb = self.net(x)
+        return torch.tanh(out.squeeze(-1)), emb
+
+    def segment_returns(self, x: torch.Tensor) -> torch.Tensor:
+        """x: [E, B, H, in] (or [B, H, in] for every member) -> summed predicted rewards [E, B]."""
+        if x.dim() == 3:
+            x = x.unsqueeze(0).expand(self.ensemble, -1, -1, -1)
+        e, b, h, d = x.shape
+        r, _ = self.member_forward(x.reshape(e, b * h, d))
+        return r.reshape(e, b, h).sum(-1)
+
+    @torch.no_grad()
+    def predict(self, obs: torch.Tensor, act: torch.Tensor) -> torch.Tensor:
+        """Ensemble-mean reward of each (s, a): what the replay buffer is relabelled with. [N]."""
+        r, _ = self.member_forward(torch.cat([obs, act], -1))
+        return r.mean(0)
+
+    @torch.no_grad()
+    def preference_probs(self, seg0: Segments, seg1: Segments) -> torch.Tensor:
+        """P[sigma1 > sigma0] per member, [E, N] (for disagreement / entropy query selection)."""
+        x0 = torch.from_numpy(np.concatenate([seg0.obs, seg0.act], -1))
+        x1 = torch.from_numpy(np.concatenate([seg1.obs, seg1.act], -1))
+        return torch.sigmoid(self.segment_returns(x1) - self.segment_returns(x0))
+
+    # ---- training
+    def train(
+        self,
+        data: PreferenceData,
+        aux_terms: list[AuxTerm],
+        generator: torch.Generator,
+        max_epochs: int = 10,
+        stop_accuracy: float = 0.97,
+    ) -> RewardStats:
+        """Epochs over D_h (each member its own permutation, minibatch 128), Eq. 8 per step; stop early once the
+        mean ensemble accuracy of an epoch exceeds ``stop_accuracy``."""
+        n, e, bs = data.size, self.ensemble, self.batch_size
+        if n == 0:
+            raise RuntimeError("no labelled pairs to train on")
+        x0, x1, y = torch.from_numpy(data.x0), torch.from_numpy(data.x1), torch.from_numpy(data.y)
+        acc, ce_mean, aux_mean, epoch = 0.0, 0.0, {t.name: 0.0 for t in aux_terms}, 0
+        for epoch in range(1, max_epochs + 1):
+            perms = torch.stack([torch.randperm(n, generator=generator) for _ in range(e)])  # [E, n]
+            correct = torch.zeros(e)
+            strict = torch.zeros(e)
+            ce_sum, aux_sum, steps = 0.0, dict.fromkeys(aux_mean, 0.0), 0
+            for lo in range(0, n, bs):
+                idx = perms[:, lo : lo + bs]  # [E, b]
+                yb = y[idx]
+                r0, r1 = self.segment_returns(x0[idx]), self.segment_returns(x1[idx])
+                ce = bradley_terry_cross_entropy(r0, r1, yb)  # [E]
+                loss = reward_objective(ce.sum())
+                for term in aux_terms:
+                    a = term.loss(self, generator)
+                    loss = loss + term.weight * a.sum()
+                    aux_sum[term.name] += float(a.mean().detach())
+                self.opt.zero_grad(set_to_none=True)
+                loss.backward()
+                self.opt.step()
+                with torch.no_grad():
+                    nonequal = (yb != 0.5).float().sum(-1)
+                    correct += preference_accuracy(r0, r1, yb) * nonequal
+                    strict += nonequal
+                ce_sum += float(ce.mean().detach())
+                steps += 1
+            acc = float((correct / strict.clamp_min(1.0)).mean())
+            ce_mean = ce_sum / steps
+            aux_mean = {k: v / steps for k, v in aux_sum.items()}
+            if acc > stop_accuracy:
+                break
+        return RewardStats(epochs=epoch, accuracy=acc, ce=ce_mean, aux=aux_mean)
+
+    def state_dict(self) -> dict[str, Any]:
+        return {"net": self.net.state_dict(), "opt": self.opt.state_dict()}
+
+    def load_state_dict(self, sd: dict[str, Any]) -> None:
+        self.net.load_state_dict(sd["net"])
+        self.opt.load_state_dict(sd["opt"])
+
+
+class ActionDistanceTerm:
+    """ADLoss's auxiliary term: Eq. 7 over Algorithm 2's dataset from the ``k`` most recent trajectories.
+
+    ``target='raw'`` regresses onto d_y = |j - i| steps as the paper writes it; ``'normalized'`` divides d_y by the
+    episode length - 1 so targets lie in (0, 1], on the scale of the cross-entropy.
+    """
+
+    name = "ad"
+
+    def __init__(
+        self, trajectories: np.ndarray, weight: float = 20.0, batch_size: int = 256, target: str = "raw"
+    ) -> None:
+        if target not in ("raw", "normalized"):
+            raise ValueError(f"ad target must be 'raw' or 'normalized', got {target!r}")
+        k, length, _ = trajectories.shape
+        self.x = torch.from_numpy(np.ascontiguousarray(trajectories, dtype=np.float32))
+        pairs = action_distance_dataset(k, length)
+        self.traj = torch.from_numpy(pairs.traj)
+        self.i, self.j = torch.from_numpy(pairs.i), torch.from_numpy(pairs.j)
+        scale = 1.0 if target == "raw" else 1.0 / (length - 1)
+        self.target = torch.from_numpy(pairs.target) * scale
+        self.weight, self.batch_size = weight, batch_size
+
+    def loss(self, model: RewardModel, generator: torch.Generator) -> torch.Tensor:
+        p = torch.randint(0, self.traj.shape[0], (model.ensemble, self.batch_size), generator=generator)
+        tr = self.traj[p]
+        xi, xj = self.x[tr, self.i[p]], self.x[tr, self.j[p]]  # [E, B, in]
+        _, ei = model.member_forward(xi)
+        _, ej = model.member_forward(xj)
+        return action_distance_loss(ei, ej, self.target[p])
