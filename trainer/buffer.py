@@ -187,7 +187,11 @@ class EpisodeWindow:
         t = starts[:, None] + np.arange(length)[None, :]
         s = slots[:, None]
         return Segments(
-            self.obs[s, t], self.act[s, t], self.true_reward[s, t], self.episode_id[slots].copy(), starts.copy()
+            self.obs[s, t],
+            self.act[s, t],
+            self.true_reward[s, t],
+            self.episode_id[slots].copy(),
+            starts.copy(),
         )
 
     def states(self, episode: int, start: int, length: int) -> tuple[np.ndarray, np.ndarray]:

@@ -20,9 +20,9 @@ from typing import Any
 
 os.environ.setdefault("MUJOCO_GL", "egl")
 
-import gymnasium as gym  # noqa: E402
-import mujoco  # noqa: E402
-import numpy as np  # noqa: E402
+import gymnasium as gym
+import mujoco
+import numpy as np
 
 METAWORLD_TASKS = (
     "hammer",
@@ -79,6 +79,9 @@ class PrefEnv(gym.Env):
     def state_dim(self) -> int:
         return int(self.physics_state().shape[0])
 
+    def step(self, action: np.ndarray) -> tuple[np.ndarray, float, bool, bool, dict[str, Any]]:
+        raise NotImplementedError
+
     def physics_state(self) -> np.ndarray:
         raise NotImplementedError
 
@@ -122,6 +125,7 @@ class MetaWorldEnv(PrefEnv):
         self.model = self._env.model
         self.data = self._env.data
         obs_space = self._env.observation_space
+        assert isinstance(obs_space, gym.spaces.Box)
         self.observation_space = gym.spaces.Box(
             low=obs_space.low.astype(np.float32), high=obs_space.high.astype(np.float32), dtype=np.float32
         )
@@ -138,14 +142,16 @@ class MetaWorldEnv(PrefEnv):
         self._t = 0
         return obs.astype(np.float32), info
 
-    def step(self, action: np.ndarray):
+    def step(self, action: np.ndarray) -> tuple[np.ndarray, float, bool, bool, dict[str, Any]]:
         obs, reward, terminated, truncated, info = self._env.step(np.asarray(action, dtype=np.float64))
         self._t += 1
         info["success"] = float(info.get("success", 0.0))
         return obs.astype(np.float32), float(reward), bool(terminated), bool(truncated), info
 
     def physics_state(self) -> np.ndarray:
-        return np.concatenate([self.data.qpos, self.data.qvel]).astype(np.float64)
+        """qpos, qvel, then the hand's mocap position and quaternion (invisible, but part of the scene)."""
+        d = self.data
+        return np.concatenate([d.qpos, d.qvel, d.mocap_pos.ravel(), d.mocap_quat.ravel()]).astype(np.float64)
 
     def episode_context(self) -> np.ndarray:
         rv = self._env._last_rand_vec
@@ -156,8 +162,10 @@ class MetaWorldEnv(PrefEnv):
         self._env._last_rand_vec = np.asarray(context, dtype=np.float64).copy()
         self._env._freeze_rand_vec = True
         self._env.reset()
-        nq = self.model.nq
-        self._env.set_env_state((state[:nq].copy(), state[nq:].copy()))
+        nq, nv, nm = self.model.nq, self.model.nv, self.model.nmocap
+        self._env.set_env_state((state[:nq].copy(), state[nq : nq + nv].copy()))
+        self.data.mocap_pos[:] = state[nq + nv : nq + nv + 3 * nm].reshape(nm, 3)
+        self.data.mocap_quat[:] = state[nq + nv + 3 * nm :].reshape(nm, 4)
         for site in self._env._target_site_config:
             self._env._set_pos_site(*site)
         mujoco.mj_forward(self.model, self.data)
@@ -267,7 +275,7 @@ class DMCQuadrupedLiftEnv(PrefEnv):
         self._t = 0
         return self._flat(ts.observation), self._info()
 
-    def step(self, action: np.ndarray):
+    def step(self, action: np.ndarray) -> tuple[np.ndarray, float, bool, bool, dict[str, Any]]:
         a = np.clip(np.asarray(action, dtype=np.float64), -1.0, 1.0)
         ts = self._env.step(self._act_lo + (a + 1.0) * 0.5 * (self._act_hi - self._act_lo))
         self._t += 1

@@ -6,6 +6,7 @@ instead of one per member.
 
 from __future__ import annotations
 
+import itertools
 import math
 from collections.abc import Callable
 
@@ -50,7 +51,7 @@ class EnsembleMLP(nn.Module):
     ) -> None:
         super().__init__()
         dims = [in_dim] + [hidden] * depth
-        self.hidden = nn.ModuleList(EnsembleLinear(ensemble, a, b) for a, b in zip(dims[:-1], dims[1:], strict=True))
+        self.hidden = nn.ModuleList(EnsembleLinear(ensemble, a, b) for a, b in itertools.pairwise(dims))
         self.head = EnsembleLinear(ensemble, hidden, out_dim)
         self.activation = activation
         self.ensemble = ensemble

@@ -26,7 +26,7 @@ from trainer.envs import PrefEnv, make_env, parse_env_id
 from trainer.perf import tune_process
 from trainer.queries import SAMPLINGS, select_queries, take
 from trainer.reward_model import ActionDistanceTerm, AuxTerm, PreferenceData, RewardModel, RewardStats
-from trainer.sac import SAC, Batch, SACConfig, UpdateStats
+from trainer.sac import SAC, Batch, SACConfig
 from trainer.teachers import PRESETS, Teacher, make_teacher
 
 ALGOS = ("sac", "pebble", "adloss")
@@ -109,10 +109,21 @@ class TrainConfig:
 
 FAMILY_DEFAULTS: dict[str, dict[str, Any]] = {
     "metaworld": dict(
-        feedback_budget=2000, queries_per_session=25, feedback_every=5000, hidden=256, depth=3, batch_size=512, lr=3e-4
+        feedback_budget=2000,
+        queries_per_session=25,
+        feedback_every=5000,
+        hidden=256,
+        depth=3,
+        batch_size=512,
+        lr=3e-4,
     ),
     "dmc": dict(
-        feedback_budget=1000, queries_per_session=100, feedback_every=30000, hidden=1024, depth=2, batch_size=1024,
+        feedback_budget=1000,
+        queries_per_session=100,
+        feedback_every=30000,
+        hidden=1024,
+        depth=2,
+        batch_size=1024,
         lr=1e-4,
     ),
 }
@@ -137,9 +148,25 @@ def resolve(cfg: TrainConfig) -> TrainConfig:
         problems.append(f"--sampling must be one of {', '.join(SAMPLINGS)}, got {c.sampling!r}")
     if c.ad_target not in ("raw", "normalized"):
         problems.append(f"--ad-target must be raw or normalized, got {c.ad_target!r}")
-    for name in ("steps", "queries_per_session", "feedback_every", "eval_every", "eval_episodes",
-                 "segment_length", "reward_epochs", "reward_batch", "ensemble", "ad_window", "ad_batch",
-                 "query_window", "checkpoint_every", "hidden", "depth", "batch_size", "knn_k"):
+    for name in (
+        "steps",
+        "queries_per_session",
+        "feedback_every",
+        "eval_every",
+        "eval_episodes",
+        "segment_length",
+        "reward_epochs",
+        "reward_batch",
+        "ensemble",
+        "ad_window",
+        "ad_batch",
+        "query_window",
+        "checkpoint_every",
+        "hidden",
+        "depth",
+        "batch_size",
+        "knn_k",
+    ):
         if getattr(c, name) <= 0:
             problems.append(f"--{name.replace('_', '-')} must be positive, got {getattr(c, name)}")
     for name in ("feedback_budget", "seed_steps", "pretrain_steps", "reset_updates", "threads"):
@@ -174,12 +201,33 @@ class LoopState:
 
 
 METRIC_COLUMNS = [
-    "step", "episode", "feedback_used", "labels", "success_rate", "true_return", "pred_return", "reward_accuracy",
-    "ce_loss", "ad_loss", "critic_loss", "actor_loss", "alpha", "entropy",
+    "step",
+    "episode",
+    "feedback_used",
+    "labels",
+    "success_rate",
+    "true_return",
+    "pred_return",
+    "reward_accuracy",
+    "ce_loss",
+    "ad_loss",
+    "critic_loss",
+    "actor_loss",
+    "alpha",
+    "entropy",
 ]
 FEEDBACK_COLUMNS = [
-    "step", "round", "sampling", "queries", "answered", "feedback_used", "labels", "epochs", "reward_accuracy",
-    "ce_loss", "ad_loss",
+    "step",
+    "round",
+    "sampling",
+    "queries",
+    "answered",
+    "feedback_used",
+    "labels",
+    "epochs",
+    "reward_accuracy",
+    "ce_loss",
+    "ad_loss",
 ]
 
 
@@ -202,15 +250,17 @@ def train(cfg: TrainConfig, teacher: Teacher | None = None, on_progress: Callabl
     env, eval_env = make_env(cfg.env, seed=cfg.seed), make_env(cfg.env, seed=cfg.seed + 10_000)
     T = env.max_episode_steps
     if preference and learn_start < T:
-        raise ValueError(f"--seed-steps + --pretrain-steps ({learn_start}) must cover at least one episode ({T} "
-                         "steps): the first feedback session needs complete episodes to draw segments from")
-    sac_cfg = SACConfig(hidden=cfg.hidden or 256, depth=cfg.depth or 3, batch_size=cfg.batch_size or 512,
-                        lr=cfg.lr or 3e-4)
+        raise ValueError(
+            f"--seed-steps + --pretrain-steps ({learn_start}) must cover at least one episode ({T} "
+            "steps): the first feedback session needs complete episodes to draw segments from"
+        )
+    sac_cfg = SACConfig(
+        hidden=cfg.hidden or 256, depth=cfg.depth or 3, batch_size=cfg.batch_size or 512, lr=cfg.lr or 3e-4
+    )
     agent = SAC(env.obs_dim, env.act_dim, sac_cfg)
     model = RewardModel(env.obs_dim, env.act_dim, cfg.ensemble, lr=cfg.reward_lr, batch_size=cfg.reward_batch)
     buffer = ReplayBuffer(cfg.steps, env.obs_dim, env.act_dim)
-    window = EpisodeWindow(cfg.query_window, T, env.obs_dim, env.act_dim, env.state_dim,
-                           env.episode_context().shape[0])
+    window = EpisodeWindow(cfg.query_window, T, env.obs_dim, env.act_dim, env.state_dim, env.episode_context().shape[0])
     data = PreferenceData(max(int(cfg.feedback_budget or 0), 1), cfg.segment_length, env.obs_dim, env.act_dim)
     if teacher is None:
         teacher = make_teacher(cfg.teacher, np.random.default_rng(cfg.seed + 3))
@@ -218,8 +268,21 @@ def train(cfg: TrainConfig, teacher: Teacher | None = None, on_progress: Callabl
     st = LoopState()
     run_dir.mkdir(parents=True, exist_ok=True)
     if cfg.resume and (run_dir / "checkpoint.pt").exists():
-        st = load_checkpoint(run_dir, agent, model, buffer, window, data, teacher, entropy_stats, env, eval_env,
-                             rng, sample_gen, reward_gen)
+        st = load_checkpoint(
+            run_dir,
+            agent,
+            model,
+            buffer,
+            window,
+            data,
+            teacher,
+            entropy_stats,
+            env,
+            eval_env,
+            rng,
+            sample_gen,
+            reward_gen,
+        )
         truncate_csv(run_dir / "metrics.csv", st.step)
         truncate_csv(run_dir / "feedback.csv", st.step)
         buffer.relabel(model.predict if preference and st.rounds > 0 else None)
@@ -307,8 +370,23 @@ def train(cfg: TrainConfig, teacher: Teacher | None = None, on_progress: Callabl
             st.episode += 1
             episode_return = 0.0
             if st.step - last_ckpt >= cfg.checkpoint_every or st.step >= cfg.steps:
-                save_checkpoint(run_dir, cfg, st, agent, model, buffer, window, data, teacher, entropy_stats,
-                                env, eval_env, rng, sample_gen, reward_gen)
+                save_checkpoint(
+                    run_dir,
+                    cfg,
+                    st,
+                    agent,
+                    model,
+                    buffer,
+                    window,
+                    data,
+                    teacher,
+                    entropy_stats,
+                    env,
+                    eval_env,
+                    rng,
+                    sample_gen,
+                    reward_gen,
+                )
                 last_ckpt = st.step
             obs, _ = env.reset()
             window.begin_episode(env.episode_context())
@@ -393,8 +471,9 @@ def evaluate(agent: SAC, model: RewardModel, env: PrefEnv, episodes: int) -> Eva
             done = terminated or truncated
         successes.append(float(success))
         true_returns.append(ret)
-        pred_returns.append(float(model.predict(torch.from_numpy(np.stack(obs_l)),
-                                                torch.from_numpy(np.stack(act_l))).sum()))
+        pred_returns.append(
+            float(model.predict(torch.from_numpy(np.stack(obs_l)), torch.from_numpy(np.stack(act_l))).sum())
+        )
     return EvalResult(100.0 * float(np.mean(successes)), float(np.mean(true_returns)), float(np.mean(pred_returns)))
 
 
@@ -403,26 +482,48 @@ def evaluate(agent: SAC, model: RewardModel, env: PrefEnv, episodes: int) -> Eva
 # =============================================================================================================
 
 
-def evaluate_and_log(cfg: TrainConfig, agent: SAC, model: RewardModel, env: PrefEnv, st: LoopState,
-                     log: CsvLog) -> None:
+def evaluate_and_log(
+    cfg: TrainConfig, agent: SAC, model: RewardModel, env: PrefEnv, st: LoopState, log: CsvLog
+) -> None:
     ev = evaluate(agent, model, env, cfg.eval_episodes)
     st.last_success = ev.success_rate
     r, u = st.last_reward, st.last_update
-    log.write({
-        "step": st.step, "episode": st.episode, "feedback_used": st.feedback_used, "labels": st.labels,
-        "success_rate": ev.success_rate, "true_return": ev.true_return, "pred_return": ev.pred_return,
-        "reward_accuracy": r.get("accuracy", ""), "ce_loss": r.get("ce", ""), "ad_loss": r.get("ad", ""),
-        "critic_loss": u.get("critic_loss", ""), "actor_loss": u.get("actor_loss", ""),
-        "alpha": u.get("alpha", ""), "entropy": u.get("entropy", ""),
-    })
+    log.write(
+        {
+            "step": st.step,
+            "episode": st.episode,
+            "feedback_used": st.feedback_used,
+            "labels": st.labels,
+            "success_rate": ev.success_rate,
+            "true_return": ev.true_return,
+            "pred_return": ev.pred_return,
+            "reward_accuracy": r.get("accuracy", ""),
+            "ce_loss": r.get("ce", ""),
+            "ad_loss": r.get("ad", ""),
+            "critic_loss": u.get("critic_loss", ""),
+            "actor_loss": u.get("actor_loss", ""),
+            "alpha": u.get("alpha", ""),
+            "entropy": u.get("entropy", ""),
+        }
+    )
 
 
 def log_feedback(log: CsvLog, st: LoopState, method: str, n: int, answered: int, stats: RewardStats) -> None:
-    log.write({
-        "step": st.step, "round": st.rounds, "sampling": method, "queries": n, "answered": answered,
-        "feedback_used": st.feedback_used, "labels": st.labels, "epochs": stats.epochs,
-        "reward_accuracy": stats.accuracy, "ce_loss": stats.ce, "ad_loss": stats.aux.get("ad", ""),
-    })
+    log.write(
+        {
+            "step": st.step,
+            "round": st.rounds,
+            "sampling": method,
+            "queries": n,
+            "answered": answered,
+            "feedback_used": st.feedback_used,
+            "labels": st.labels,
+            "epochs": stats.epochs,
+            "reward_accuracy": stats.accuracy,
+            "ce_loss": stats.ce,
+            "ad_loss": stats.aux.get("ad", ""),
+        }
+    )
 
 
 class CsvLog:
@@ -475,8 +576,9 @@ class ProgressBar:
     def __init__(self, total: int, initial: int, enabled: bool) -> None:
         from tqdm import tqdm
 
-        self._bar = tqdm(total=total, initial=initial, disable=not enabled, unit="step", dynamic_ncols=True,
-                         smoothing=0.05)
+        self._bar = tqdm(
+            total=total, initial=initial, disable=not enabled, unit="step", dynamic_ncols=True, smoothing=0.05
+        )
         self._last = time.monotonic()
 
     def update(self, st: LoopState, on_progress: Callable[[dict], None] | None) -> None:
@@ -493,34 +595,64 @@ class ProgressBar:
         self._bar.close()
 
 
-def save_checkpoint(run_dir: Path, cfg: TrainConfig, st: LoopState, agent: SAC, model: RewardModel,
-                    buffer: ReplayBuffer, window: EpisodeWindow, data: PreferenceData, teacher: Teacher,
-                    entropy_stats: RunningStd, env: PrefEnv, eval_env: PrefEnv, rng: np.random.Generator,
-                    sample_gen: torch.Generator, reward_gen: torch.Generator) -> None:
+def save_checkpoint(
+    run_dir: Path,
+    cfg: TrainConfig,
+    st: LoopState,
+    agent: SAC,
+    model: RewardModel,
+    buffer: ReplayBuffer,
+    window: EpisodeWindow,
+    data: PreferenceData,
+    teacher: Teacher,
+    entropy_stats: RunningStd,
+    env: PrefEnv,
+    eval_env: PrefEnv,
+    rng: np.random.Generator,
+    sample_gen: torch.Generator,
+    reward_gen: torch.Generator,
+) -> None:
     """Everything to continue exactly: written to a temporary file and renamed, so a kill never leaves half."""
     st.buffer_saved_upto, chunk = buffer.save_new_rows(run_dir, st.buffer_saved_upto)
     if chunk is not None:
         st.buffer_chunks.append(chunk)
     teacher_rng = getattr(teacher, "rng", None)
     ckpt = {
-        "state": asdict(st), "config": asdict(cfg),
-        "agent": agent.state_dict(), "reward_model": model.state_dict(), "window": window.state_dict(),
+        "state": asdict(st),
+        "config": asdict(cfg),
+        "agent": agent.state_dict(),
+        "reward_model": model.state_dict(),
+        "window": window.state_dict(),
         "data": data.state_dict(),
         "entropy_stats": (entropy_stats.mean, entropy_stats.var, entropy_stats.count),
-        "rng": rng.bit_generator.state, "torch_rng": torch.get_rng_state(),
-        "sample_gen": sample_gen.get_state(), "reward_gen": reward_gen.get_state(),
+        "rng": rng.bit_generator.state,
+        "torch_rng": torch.get_rng_state(),
+        "sample_gen": sample_gen.get_state(),
+        "reward_gen": reward_gen.get_state(),
         "teacher_rng": teacher_rng.bit_generator.state if teacher_rng is not None else None,
-        "env_rng": env.rng_state(), "eval_env_rng": eval_env.rng_state(),
+        "env_rng": env.rng_state(),
+        "eval_env_rng": eval_env.rng_state(),
     }
     tmp = run_dir / "checkpoint.pt.tmp"
     torch.save(ckpt, tmp)
     os.replace(tmp, run_dir / "checkpoint.pt")
 
 
-def load_checkpoint(run_dir: Path, agent: SAC, model: RewardModel, buffer: ReplayBuffer, window: EpisodeWindow,
-                    data: PreferenceData, teacher: Teacher, entropy_stats: RunningStd, env: PrefEnv,
-                    eval_env: PrefEnv, rng: np.random.Generator, sample_gen: torch.Generator,
-                    reward_gen: torch.Generator) -> LoopState:
+def load_checkpoint(
+    run_dir: Path,
+    agent: SAC,
+    model: RewardModel,
+    buffer: ReplayBuffer,
+    window: EpisodeWindow,
+    data: PreferenceData,
+    teacher: Teacher,
+    entropy_stats: RunningStd,
+    env: PrefEnv,
+    eval_env: PrefEnv,
+    rng: np.random.Generator,
+    sample_gen: torch.Generator,
+    reward_gen: torch.Generator,
+) -> LoopState:
     ckpt = torch.load(run_dir / "checkpoint.pt", weights_only=False)
     st = LoopState(**{f.name: ckpt["state"][f.name] for f in fields(LoopState)})
     agent.load_state_dict(ckpt["agent"])
@@ -543,4 +675,3 @@ def load_checkpoint(run_dir: Path, agent: SAC, model: RewardModel, buffer: Repla
         if chunk.name not in st.buffer_chunks:
             chunk.unlink()
     return st
-

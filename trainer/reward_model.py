@@ -133,7 +133,7 @@ class RewardModel:
             raise RuntimeError("no labelled pairs to train on")
         x0, x1, y = torch.from_numpy(data.x0), torch.from_numpy(data.x1), torch.from_numpy(data.y)
         acc, ce_mean, aux_mean, epoch = 0.0, 0.0, {t.name: 0.0 for t in aux_terms}, 0
-        for epoch in range(1, max_epochs + 1):
+        for epoch in range(1, max_epochs + 1):  # noqa: B007 (the count is returned)
             perms = torch.stack([torch.randperm(n, generator=generator) for _ in range(e)])  # [E, n]
             correct = torch.zeros(e)
             strict = torch.zeros(e)

@@ -111,8 +111,8 @@ class SAC:
         self.critic_target.load_state_dict(self.critic.state_dict())
         self.critic_target.requires_grad_(False)
         self.critic_opt = torch.optim.Adam(self.critic.parameters(), lr=c.lr, betas=(0.9, 0.999))
-        self._params = list(self.critic.parameters())
-        self._target_params = list(self.critic_target.parameters())
+        self._params: list[torch.Tensor] = list(self.critic.parameters())
+        self._target_params: list[torch.Tensor] = list(self.critic_target.parameters())
 
     @property
     def alpha(self) -> torch.Tensor:
@@ -161,9 +161,7 @@ class SAC:
         if self.updates % cfg.target_update_every == 0:
             with torch.no_grad():
                 torch._foreach_lerp_(self._target_params, self._params, cfg.tau)
-        return UpdateStats(
-            float(critic_loss.detach()), float(actor_loss.detach()), float(alpha), float(-logp_d.mean())
-        )
+        return UpdateStats(float(critic_loss.detach()), float(actor_loss.detach()), float(alpha), float(-logp_d.mean()))
 
     def state_dict(self) -> dict[str, Any]:
         return {
