@@ -1,0 +1,66 @@
+from __future__ import annotations
+
+from datetime import datetime
+
+from sqlalchemy import Float, ForeignKey, Integer, String, UniqueConstraint
+from sqlalchemy.orm import Mapped, mapped_column
+
+from server.core.db import Base
+from server.core.models_base import UTCDateTime, utcnow
+
+
+class Clip(Base):
+    """An mp4 stored once under its content hash."""
+
+    __tablename__ = "clips"
+
+    sha256: Mapped[str] = mapped_column(String(64), primary_key=True)
+    size: Mapped[int] = mapped_column(Integer)
+    created_at: Mapped[datetime] = mapped_column(UTCDateTime, default=utcnow)
+
+
+class FeedbackSession(Base):
+    __tablename__ = "feedback_sessions"
+    __table_args__ = (UniqueConstraint("run_id", "index"),)
+
+    id: Mapped[int] = mapped_column(Integer, primary_key=True)
+    run_id: Mapped[int] = mapped_column(ForeignKey("runs.id", ondelete="CASCADE"), index=True)
+    index: Mapped[int] = mapped_column(Integer)
+    step: Mapped[int] = mapped_column(Integer)
+    size: Mapped[int] = mapped_column(Integer)
+    # open: pairs being labelled; labelled: every pair answered; decided: the participant chose what comes next
+    status: Mapped[str] = mapped_column(String(16), default="open")
+    decision: Mapped[str | None] = mapped_column(String(16), nullable=True)
+    created_at: Mapped[datetime] = mapped_column(UTCDateTime, default=utcnow)
+    completed_at: Mapped[datetime | None] = mapped_column(UTCDateTime, nullable=True)
+
+
+class QueryPair(Base):
+    __tablename__ = "query_pairs"
+    __table_args__ = (UniqueConstraint("session_id", "position"),)
+
+    id: Mapped[int] = mapped_column(Integer, primary_key=True)
+    session_id: Mapped[int] = mapped_column(ForeignKey("feedback_sessions.id", ondelete="CASCADE"), index=True)
+    run_id: Mapped[int] = mapped_column(ForeignKey("runs.id", ondelete="CASCADE"), index=True)
+    position: Mapped[int] = mapped_column(Integer)
+    segment0: Mapped[str] = mapped_column(String(64))
+    segment1: Mapped[str] = mapped_column(String(64))
+    clip0: Mapped[str] = mapped_column(ForeignKey("clips.sha256"))
+    clip1: Mapped[str] = mapped_column(ForeignKey("clips.sha256"))
+    # true returns: only the admin-scoped oracle endpoint reveals them
+    true_return0: Mapped[float | None] = mapped_column(Float, nullable=True)
+    true_return1: Mapped[float | None] = mapped_column(Float, nullable=True)
+    created_at: Mapped[datetime] = mapped_column(UTCDateTime, default=utcnow)
+
+
+class BehaviourClip(Base):
+    """Clips of the agent's recent behaviour shown at the end of a session."""
+
+    __tablename__ = "behaviour_clips"
+    __table_args__ = (UniqueConstraint("session_id", "position"),)
+
+    id: Mapped[int] = mapped_column(Integer, primary_key=True)
+    session_id: Mapped[int] = mapped_column(ForeignKey("feedback_sessions.id", ondelete="CASCADE"), index=True)
+    position: Mapped[int] = mapped_column(Integer)
+    clip: Mapped[str] = mapped_column(ForeignKey("clips.sha256"))
+    success: Mapped[float | None] = mapped_column(Float, nullable=True)
