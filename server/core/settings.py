@@ -40,12 +40,20 @@ class Settings(BaseSettings):
     @model_validator(mode="after")
     def _refuse_default_secrets(self) -> Settings:
         if self.environment != "development":
-            bad = [n for n, v, d in (("secret_key", self.secret_key, DEV_SECRET),
-                                     ("admin_token", self.admin_token, DEV_ADMIN_TOKEN),
-                                     ("worker_token", self.worker_token, DEV_WORKER_TOKEN)) if v == d]
+            bad = [
+                n
+                for n, v, d in (
+                    ("secret_key", self.secret_key, DEV_SECRET),
+                    ("admin_token", self.admin_token, DEV_ADMIN_TOKEN),
+                    ("worker_token", self.worker_token, DEV_WORKER_TOKEN),
+                )
+                if v == d
+            ]
             if bad:
-                raise ValueError(f"default {', '.join(bad)} refused outside development: set PREFSTUDY_"
-                                 + ", PREFSTUDY_".join(b.upper() for b in bad))
+                raise ValueError(
+                    f"default {', '.join(bad)} refused outside development: set PREFSTUDY_"
+                    + ", PREFSTUDY_".join(b.upper() for b in bad)
+                )
         return self
 
     @property

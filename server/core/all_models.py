@@ -1,0 +1,21 @@
+"""Import every model so Base.metadata knows every table (Alembic and tests use this)."""
+
+from server.core.db import Base
+from server.labels.models import Label
+from server.participants.models import Participant
+from server.queries.models import BehaviourClip, Clip, FeedbackSession, QueryPair
+from server.runs.models import Run, RunMetric
+from server.studies.models import Study
+
+__all__ = [
+    "Base",
+    "BehaviourClip",
+    "Clip",
+    "FeedbackSession",
+    "Label",
+    "Participant",
+    "QueryPair",
+    "Run",
+    "RunMetric",
+    "Study",
+]

@@ -1,0 +1,26 @@
+from __future__ import annotations
+
+from datetime import datetime
+from typing import Literal
+
+from pydantic import BaseModel, ConfigDict, Field
+
+
+class LabelIn(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+    query_id: int
+    choice: Literal["left", "right", "equal", "cant_tell"]
+    response_ms: int = Field(ge=0, le=3_600_000)
+    """Milliseconds from the clips being shown to the key press."""
+    goal_answer: Literal["close", "far"] | None = None
+    """Last query of a session: the preferred clip 'is very close to my goal' or 'is better ... but still far'."""
+
+
+class LabelAck(BaseModel):
+    label_id: int
+    query_id: int
+    choice: str
+    duplicate: bool
+    """True when this query already had this label (a repeated key press or a retry): nothing new was stored."""
+    created_at: datetime

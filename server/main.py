@@ -1,0 +1,49 @@
+"""The study service: app factory with routers, lifespan and the database wiring."""
+
+from __future__ import annotations
+
+from contextlib import asynccontextmanager
+
+from fastapi import FastAPI
+from sqlalchemy.orm import sessionmaker
+
+from server.admin.router import router as admin_router
+from server.core.db import make_engine
+from server.core.settings import Settings, get_settings
+from server.labels.router import router as labels_router
+from server.participants.router import router as participants_router
+from server.queries.router import router as queries_router
+from server.runs.router import router as runs_router
+from server.studies.router import router as studies_router
+
+
+def create_app(settings: Settings | None = None) -> FastAPI:
+    settings = settings or get_settings()
+    engine = make_engine(settings.resolved_database_url)
+
+    @asynccontextmanager
+    async def lifespan(app: FastAPI):
+        settings.clip_dir.mkdir(parents=True, exist_ok=True)
+        yield
+        engine.dispose()
+
+    app = FastAPI(
+        title="prefstudy",
+        version="0.1.0",
+        lifespan=lifespan,
+        description="Preference studies with people in the loop: participants label pairs of clips; "
+        "trainer workers claim runs, upload queries and wait for labels.",
+    )
+    app.state.settings = settings
+    app.state.engine = engine
+    app.state.sessionmaker = sessionmaker(engine, expire_on_commit=False)
+    for r in (studies_router, participants_router, queries_router, labels_router, runs_router, admin_router):
+        app.include_router(r)
+
+    @app.get("/healthz", tags=["ops"])
+    def healthz() -> dict[str, str]:
+        with engine.connect() as c:
+            c.exec_driver_sql("SELECT 1")
+        return {"status": "ok"}
+
+    return app

@@ -1,0 +1,175 @@
+from __future__ import annotations
+
+import asyncio
+import re
+import time
+
+from fastapi import APIRouter, HTTPException, Request, Response, status
+from fastapi.concurrency import run_in_threadpool
+from fastapi.responses import FileResponse
+from pydantic import BaseModel, ConfigDict
+
+from server.core.db import SessionDep
+from server.core.security import CurrentParticipant, SettingsDep
+from server.participants.service import require_consent
+from server.queries import service
+from server.queries.schemas import BehaviourIn, NextView, PairIn, SessionIn, SessionLabels, SessionOut
+from server.runs.router import ERUN, RunDep
+from server.runs.service import authenticate_run
+from server.studies.models import Study
+
+router = APIRouter()
+SHA_RE = re.compile(r"^[0-9a-f]{64}$")
+
+
+# ---- trainer side
+
+
+@router.put(
+    "/api/trainer/runs/{run_id}/clips/{sha}",
+    status_code=status.HTTP_204_NO_CONTENT,
+    tags=["trainer"],
+    responses={
+        **ERUN,
+        413: {"description": "clip too large"},
+        415: {"description": "not an mp4"},
+        422: {"description": "bytes do not match the sha256"},
+    },
+)
+async def put_clip(sha: str, request: Request, run: RunDep, session: SessionDep, settings: SettingsDep) -> None:
+    """Upload one mp4 (raw body) under its sha256. Idempotent."""
+    if not SHA_RE.match(sha):
+        raise HTTPException(status.HTTP_422_UNPROCESSABLE_CONTENT, "clip name must be a lowercase hex sha256")
+    declared = int(request.headers.get("content-length") or 0)
+    if declared > settings.max_clip_bytes:
+        raise HTTPException(status.HTTP_413_CONTENT_TOO_LARGE, f"clip larger than {settings.max_clip_bytes} bytes")
+    body = b""
+    async for chunk in request.stream():
+        body += chunk
+        if len(body) > settings.max_clip_bytes:
+            raise HTTPException(status.HTTP_413_CONTENT_TOO_LARGE, f"clip larger than {settings.max_clip_bytes} bytes")
+    await run_in_threadpool(
+        service.store_clip,
+        session=session,
+        clip_dir=settings.clip_dir,
+        sha=sha,
+        body=body,
+        max_bytes=settings.max_clip_bytes,
+    )
+
+
+@router.post("/api/trainer/runs/{run_id}/sessions", response_model=SessionOut, tags=["trainer"], responses=ERUN)
+def create_session(data: SessionIn, run: RunDep, session: SessionDep, response: Response) -> SessionOut:
+    """Open feedback session ``index`` (idempotent: a resumed worker gets the existing one back)."""
+    out = service.create_session(session=session, run=run, data=data)
+    response.status_code = status.HTTP_201_CREATED if out.created else status.HTTP_200_OK
+    return out
+
+
+@router.post(
+    "/api/trainer/runs/{run_id}/sessions/{index}/pairs",
+    status_code=status.HTTP_204_NO_CONTENT,
+    tags=["trainer"],
+    responses={**ERUN, 422: {"description": "position outside the session, or a clip missing"}},
+)
+def add_pair(index: int, data: PairIn, run: RunDep, session: SessionDep) -> None:
+    """Add one pair (its two clips already uploaded); the participant can label it at once."""
+    service.add_pair(session=session, run=run, index=index, data=data)
+
+
+@router.post(
+    "/api/trainer/runs/{run_id}/sessions/{index}/behaviour",
+    status_code=status.HTTP_204_NO_CONTENT,
+    tags=["trainer"],
+    responses=ERUN,
+)
+def add_behaviour(index: int, data: BehaviourIn, run: RunDep, session: SessionDep) -> None:
+    """Clips of the agent's recent behaviour, shown at the end of the session."""
+    service.add_behaviour(session=session, run=run, index=index, data=data)
+
+
+@router.get(
+    "/api/trainer/runs/{run_id}/sessions/{index}/labels", response_model=SessionLabels, tags=["trainer"], responses=ERUN
+)
+async def session_labels(
+    run_id: int, index: int, request: Request, settings: SettingsDep, wait: float = 0.0
+) -> SessionLabels:
+    """The session's labels; with ``wait`` > 0 the request is held (long poll) until the session is complete or
+    ``wait`` seconds (at most the server's long-poll limit) have passed."""
+    factory = request.app.state.sessionmaker
+    creds = request.headers.get("authorization", "")
+    token = creds[7:] if creds.lower().startswith("bearer ") else None
+    deadline = time.monotonic() + min(max(wait, 0.0), settings.long_poll_seconds)
+
+    def check() -> SessionLabels:
+        with factory() as s:
+            run = authenticate_run(session=s, run_id=run_id, token=token)
+            return service.session_labels(session=s, run=run, index=index)
+
+    while True:
+        out = await run_in_threadpool(check)
+        if out.complete or time.monotonic() >= deadline:
+            return out
+        await asyncio.sleep(0.2)
+
+
+# ---- participant side
+
+
+@router.get(
+    "/api/me/next",
+    response_model=NextView,
+    tags=["participants"],
+    responses={401: {"description": "no participant session"}, 403: {"description": "no consent"}},
+)
+def next_view(participant: CurrentParticipant, session: SessionDep) -> NextView:
+    """The next pair to label, the end-of-session choice, the waiting state with the run's progress, or the end."""
+    require_consent(participant)
+    study = session.get(Study, participant.study_id)
+    assert study is not None
+    return service.next_for(session=session, participant=participant, study=study)
+
+
+class DecisionIn(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+    decision: str
+
+
+@router.post(
+    "/api/me/decision",
+    response_model=NextView,
+    tags=["participants"],
+    responses={
+        401: {"description": "no participant session"},
+        403: {"description": "no consent"},
+        409: {"description": "no finished session to decide on"},
+        422: {"description": "decision must be continue, complete or stop"},
+    },
+)
+def decide(data: DecisionIn, participant: CurrentParticipant, session: SessionDep) -> NextView:
+    """At the end of a session: continue training, or training is complete, or I need to stop."""
+    require_consent(participant)
+    if data.decision not in ("continue", "complete", "stop"):
+        raise HTTPException(status.HTTP_422_UNPROCESSABLE_CONTENT, "decision must be continue, complete or stop")
+    service.decide(session=session, participant=participant, decision=data.decision)
+    study = session.get(Study, participant.study_id)
+    assert study is not None
+    return service.next_for(session=session, participant=participant, study=study)
+
+
+@router.get(
+    "/api/clips/{sha}.mp4",
+    tags=["participants"],
+    response_class=FileResponse,
+    responses={401: {"description": "no participant session"}, 404: {"description": "no such clip for you"}},
+)
+def get_clip(sha: str, participant: CurrentParticipant, session: SessionDep, settings: SettingsDep) -> FileResponse:
+    """A clip of one of the participant's own queries (or their agent's behaviour clips); 404 for anything else."""
+    require_consent(participant)
+    if not SHA_RE.match(sha) or not service.clip_owned_by(session=session, participant=participant, sha=sha):
+        raise HTTPException(status.HTTP_404_NOT_FOUND, "no such clip")
+    return FileResponse(
+        service.clip_path(settings.clip_dir, sha),
+        media_type="video/mp4",
+        headers={"Cache-Control": "private, max-age=86400"},
+    )

@@ -1,0 +1,95 @@
+from __future__ import annotations
+
+from typing import Literal
+
+from pydantic import BaseModel, ConfigDict, Field
+
+SHA_PATTERN = r"^[0-9a-f]{64}$"
+
+
+class SessionIn(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+    index: int = Field(ge=0)
+    step: int = Field(ge=0)
+    size: int = Field(gt=0, le=1000)
+
+
+class PairIn(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+    position: int = Field(ge=0)
+    segment0: str = Field(max_length=64)
+    segment1: str = Field(max_length=64)
+    clip0: str = Field(pattern=SHA_PATTERN)
+    clip1: str = Field(pattern=SHA_PATTERN)
+    true_return0: float | None = None
+    true_return1: float | None = None
+
+
+class BehaviourIn(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+    clips: list[str] = Field(min_length=1, max_length=4)
+    success: list[float | None] = Field(default_factory=list)
+
+
+class SessionOut(BaseModel):
+    index: int
+    size: int
+    pairs: int
+    status: str
+    created: bool
+
+
+class LabelOut(BaseModel):
+    position: int
+    query_id: int
+    choice: str
+    y: float | None
+    response_ms: int
+
+
+class SessionLabels(BaseModel):
+    """What a worker waits for: the session's labels, complete or not yet."""
+
+    index: int
+    complete: bool
+    """Every pair of the session has an answer (or the participant ended the study)."""
+    participant_finished: bool
+    decision: str | None
+    labels: list[LabelOut]
+
+
+class QueryView(BaseModel):
+    """A pair as the participant sees it: no true returns, no teacher answers."""
+
+    query_id: int
+    session_index: int
+    position: int
+    session_size: int
+    left_clip: str
+    right_clip: str
+    ask_goal: bool
+    """The last query of a session also asks whether the preferred clip is close to the goal."""
+
+
+class RunProgressView(BaseModel):
+    phase: str
+    step: int
+    total_steps: int | None
+    feedback_used: int
+    eta_s: float | None
+    next_session_in_s: float | None
+    fraction: float | None
+
+
+class NextView(BaseModel):
+    state: Literal["query", "waiting", "session_end", "finished", "preparing"]
+    query: QueryView | None = None
+    next_query: QueryView | None = None
+    """The pair after this one (for prefetching its clips)."""
+    progress: RunProgressView | None = None
+    behaviour_clips: list[str] = Field(default_factory=list)
+    labels_given: int = 0
+    completion_url: str | None = None

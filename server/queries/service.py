@@ -1,0 +1,266 @@
+"""Sessions of query pairs: uploaded by workers clip by clip and pair by pair, served to their participant only."""
+
+from __future__ import annotations
+
+import hashlib
+import os
+import tempfile
+from pathlib import Path
+
+from fastapi import HTTPException, status
+from sqlalchemy import func, select
+from sqlalchemy.exc import IntegrityError
+from sqlalchemy.orm import Session
+
+from server.labels.models import Label
+from server.participants.models import Participant
+from server.queries.models import BehaviourClip, Clip, FeedbackSession, QueryPair
+from server.queries.schemas import (
+    BehaviourIn,
+    LabelOut,
+    NextView,
+    PairIn,
+    QueryView,
+    RunProgressView,
+    SessionIn,
+    SessionLabels,
+    SessionOut,
+)
+from server.runs.models import Run
+from server.studies.models import Study
+
+MP4_MAGIC = b"ftyp"
+
+
+def clip_path(clip_dir: Path, sha: str) -> Path:
+    return clip_dir / sha[:2] / f"{sha}.mp4"
+
+
+def store_clip(*, session: Session, clip_dir: Path, sha: str, body: bytes, max_bytes: int) -> bool:
+    """Write a clip under its content hash (atomically: temp file, fsync, rename), then record it. Idempotent."""
+    if len(body) == 0 or len(body) > max_bytes:
+        raise HTTPException(
+            status.HTTP_413_CONTENT_TOO_LARGE if body else status.HTTP_422_UNPROCESSABLE_CONTENT,
+            f"clip must be 1 to {max_bytes} bytes, got {len(body)}",
+        )
+    if hashlib.sha256(body).hexdigest() != sha:
+        raise HTTPException(status.HTTP_422_UNPROCESSABLE_CONTENT, "clip bytes do not match their sha256")
+    if body[4:8] != MP4_MAGIC:
+        raise HTTPException(status.HTTP_415_UNSUPPORTED_MEDIA_TYPE, "clip is not an mp4 file")
+    if session.get(Clip, sha) is not None:
+        return False
+    path = clip_path(clip_dir, sha)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    if not path.exists():
+        fd, tmp = tempfile.mkstemp(dir=path.parent, suffix=".part")
+        try:
+            with os.fdopen(fd, "wb") as f:
+                f.write(body)
+                f.flush()
+                os.fsync(f.fileno())
+            os.replace(tmp, path)
+        except BaseException:
+            Path(tmp).unlink(missing_ok=True)
+            raise
+    session.add(Clip(sha256=sha, size=len(body)))
+    try:
+        session.commit()
+    except IntegrityError:
+        session.rollback()
+    return True
+
+
+def create_session(*, session: Session, run: Run, data: SessionIn) -> SessionOut:
+    """Open feedback session ``index`` of a run; a repeat (a resumed worker) returns the existing one."""
+    existing = session.scalar(
+        select(FeedbackSession).where(FeedbackSession.run_id == run.id, FeedbackSession.index == data.index)
+    )
+    created = False
+    if existing is None:
+        last = session.scalar(select(func.max(FeedbackSession.index)).where(FeedbackSession.run_id == run.id))
+        expected = 0 if last is None else last + 1
+        if data.index != expected:
+            raise HTTPException(
+                status.HTTP_409_CONFLICT, f"next session of run {run.id} is {expected}, not {data.index}"
+            )
+        existing = FeedbackSession(run_id=run.id, index=data.index, step=data.step, size=data.size)
+        session.add(existing)
+        run.phase = "preparing queries"
+        try:
+            session.commit()
+            created = True
+        except IntegrityError:
+            session.rollback()
+            existing = session.scalar(
+                select(FeedbackSession).where(FeedbackSession.run_id == run.id, FeedbackSession.index == data.index)
+            )
+            assert existing is not None
+    elif existing.size != data.size:
+        raise HTTPException(status.HTTP_409_CONFLICT, f"session {data.index} exists with size {existing.size}")
+    n = session.scalar(select(func.count()).select_from(QueryPair).where(QueryPair.session_id == existing.id)) or 0
+    return SessionOut(index=existing.index, size=existing.size, pairs=n, status=existing.status, created=created)
+
+
+def get_session_row(*, session: Session, run: Run, index: int) -> FeedbackSession:
+    fs = session.scalar(select(FeedbackSession).where(FeedbackSession.run_id == run.id, FeedbackSession.index == index))
+    if fs is None:
+        raise HTTPException(status.HTTP_404_NOT_FOUND, f"run {run.id} has no session {index}")
+    return fs
+
+
+def add_pair(*, session: Session, run: Run, index: int, data: PairIn) -> bool:
+    """Add one pair to an open session (idempotent on position); its clips must have been uploaded."""
+    fs = get_session_row(session=session, run=run, index=index)
+    if data.position >= fs.size:
+        raise HTTPException(
+            status.HTTP_422_UNPROCESSABLE_CONTENT, f"position {data.position} outside session of {fs.size}"
+        )
+    for sha in (data.clip0, data.clip1):
+        if session.get(Clip, sha) is None:
+            raise HTTPException(status.HTTP_422_UNPROCESSABLE_CONTENT, f"clip {sha} was not uploaded")
+    if session.scalar(select(QueryPair.id).where(QueryPair.session_id == fs.id, QueryPair.position == data.position)):
+        return False
+    session.add(QueryPair(session_id=fs.id, run_id=run.id, **data.model_dump()))
+    run.phase = "waiting for labels"
+    try:
+        session.commit()
+    except IntegrityError:
+        session.rollback()
+        return False
+    return True
+
+
+def add_behaviour(*, session: Session, run: Run, index: int, data: BehaviourIn) -> None:
+    fs = get_session_row(session=session, run=run, index=index)
+    for sha in data.clips:
+        if session.get(Clip, sha) is None:
+            raise HTTPException(status.HTTP_422_UNPROCESSABLE_CONTENT, f"clip {sha} was not uploaded")
+    have = {b.position for b in session.scalars(select(BehaviourClip).where(BehaviourClip.session_id == fs.id))}
+    for pos, sha in enumerate(data.clips):
+        if pos not in have:
+            succ = data.success[pos] if pos < len(data.success) else None
+            session.add(BehaviourClip(session_id=fs.id, position=pos, clip=sha, success=succ))
+    session.commit()
+
+
+def session_labels(*, session: Session, run: Run, index: int) -> SessionLabels:
+    fs = get_session_row(session=session, run=run, index=index)
+    rows = session.execute(
+        select(QueryPair.position, Label)
+        .join(Label, Label.query_id == QueryPair.id)
+        .where(QueryPair.session_id == fs.id)
+        .order_by(QueryPair.position)
+    ).all()
+    labels = [
+        LabelOut(position=pos, query_id=lab.query_id, choice=lab.choice, y=lab.y, response_ms=lab.response_ms)
+        for pos, lab in rows
+    ]
+    participant = session.get(Participant, run.participant_id)
+    finished = participant is not None and participant.finished_at is not None
+    return SessionLabels(
+        index=index,
+        complete=len(labels) == fs.size or finished,
+        participant_finished=finished,
+        decision=fs.decision,
+        labels=labels,
+    )
+
+
+# ---- the participant's side
+
+
+def _view(pair: QueryPair, fs: FeedbackSession) -> QueryView:
+    return QueryView(
+        query_id=pair.id,
+        session_index=fs.index,
+        position=pair.position,
+        session_size=fs.size,
+        left_clip=pair.clip0,
+        right_clip=pair.clip1,
+        ask_goal=pair.position == fs.size - 1,
+    )
+
+
+def _progress(run: Run) -> RunProgressView:
+    p = run.progress or {}
+    total = p.get("total_steps")
+    return RunProgressView(
+        phase=run.phase,
+        step=run.step,
+        total_steps=total,
+        feedback_used=run.feedback_used,
+        eta_s=p.get("eta_s"),
+        next_session_in_s=p.get("next_session_in_s"),
+        fraction=(run.step / total) if total else None,
+    )
+
+
+def next_for(*, session: Session, participant: Participant, study: Study) -> NextView:
+    """What the participant's page shows now: a pair, the end-of-session choice, the waiting page, or the end."""
+    labels_given = (
+        session.scalar(select(func.count()).select_from(Label).where(Label.participant_id == participant.id)) or 0
+    )
+    run = session.scalar(select(Run).where(Run.participant_id == participant.id))
+    if participant.finished_at is not None or run is None or run.status in ("finished", "failed"):
+        return NextView(state="finished", labels_given=labels_given, completion_url=study.completion_url)
+    fs = session.scalar(
+        select(FeedbackSession).where(FeedbackSession.run_id == run.id).order_by(FeedbackSession.index.desc()).limit(1)
+    )
+    if fs is None or fs.status == "decided":
+        return NextView(state="waiting", progress=_progress(run), labels_given=labels_given)
+    if fs.status == "labelled":
+        clips = list(
+            session.scalars(
+                select(BehaviourClip.clip).where(BehaviourClip.session_id == fs.id).order_by(BehaviourClip.position)
+            )
+        )
+        return NextView(state="session_end", behaviour_clips=clips, labels_given=labels_given, progress=_progress(run))
+    pending = session.scalars(
+        select(QueryPair)
+        .outerjoin(Label, Label.query_id == QueryPair.id)
+        .where(QueryPair.session_id == fs.id, Label.id.is_(None))
+        .order_by(QueryPair.position)
+        .limit(2)
+    ).all()
+    if not pending:  # the next pair is still rendering
+        return NextView(state="preparing", progress=_progress(run), labels_given=labels_given)
+    return NextView(
+        state="query",
+        query=_view(pending[0], fs),
+        labels_given=labels_given,
+        next_query=_view(pending[1], fs) if len(pending) > 1 else None,
+    )
+
+
+def decide(*, session: Session, participant: Participant, decision: str) -> None:
+    """The participant's choice at the end of a session: continue, or end the study."""
+    from server.participants.service import finish
+
+    run = session.scalar(select(Run).where(Run.participant_id == participant.id))
+    if run is None:
+        raise HTTPException(status.HTTP_409_CONFLICT, "no run: consent first")
+    fs = session.scalar(
+        select(FeedbackSession).where(FeedbackSession.run_id == run.id).order_by(FeedbackSession.index.desc()).limit(1)
+    )
+    if fs is None or fs.status != "labelled":
+        raise HTTPException(status.HTTP_409_CONFLICT, "there is no finished session to decide on")
+    fs.status, fs.decision = "decided", decision
+    session.commit()
+    if decision != "continue":
+        finish(session=session, participant=participant, reason="complete" if decision == "complete" else "stop")
+
+
+def clip_owned_by(*, session: Session, participant: Participant, sha: str) -> bool:
+    """A clip is served only to the participant whose run's queries or behaviour clips use it."""
+    run_id = session.scalar(select(Run.id).where(Run.participant_id == participant.id))
+    if run_id is None:
+        return False
+    q = select(QueryPair.id).where(QueryPair.run_id == run_id, (QueryPair.clip0 == sha) | (QueryPair.clip1 == sha))
+    if session.scalar(q.limit(1)) is not None:
+        return True
+    b = (
+        select(BehaviourClip.id)
+        .join(FeedbackSession, FeedbackSession.id == BehaviourClip.session_id)
+        .where(FeedbackSession.run_id == run_id, BehaviourClip.clip == sha)
+    )
+    return session.scalar(b.limit(1)) is not None

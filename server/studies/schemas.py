@@ -1,0 +1,79 @@
+from __future__ import annotations
+
+import re
+from typing import Any
+
+from pydantic import BaseModel, ConfigDict, Field, field_validator
+
+ANSWERS = ("left", "right", "equal", "cant_tell")
+SLUG_RE = re.compile(r"^[a-z0-9][a-z0-9-]{0,63}$")
+
+
+class StudyCreate(BaseModel):
+    """A study definition (the body of `prefstudy study create FILE`, TOML or YAML)."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    slug: str = Field(description="URL name: /study/<slug>")
+    title: str
+    env_id: str = "metaworld/window-open"
+    algo: str = "adloss"
+    feedback_budget: int = Field(200, gt=0)
+    queries_per_session: int = Field(10, gt=0)
+    feedback_every: int = Field(5000, gt=0)
+    segment_length: int = Field(50, gt=0, le=500)
+    steps: int = Field(200_000, gt=0)
+    allowed_answers: list[str] = Field(default_factory=lambda: ["left", "right"])
+    consent_text: str
+    consent_version: str = "1"
+    task_text: str
+    completion_url: str | None = None
+    trainer_options: dict[str, Any] = Field(default_factory=dict, description="extra `prefstudy train` options")
+
+    @field_validator("slug")
+    @classmethod
+    def _slug(cls, v: str) -> str:
+        if not SLUG_RE.match(v):
+            raise ValueError("slug must be lowercase letters, digits and dashes (at most 64)")
+        return v
+
+    @field_validator("allowed_answers")
+    @classmethod
+    def _answers(cls, v: list[str]) -> list[str]:
+        bad = [a for a in v if a not in ANSWERS]
+        if bad or not {"left", "right"} <= set(v):
+            raise ValueError(f"allowed_answers must include left and right and only use {', '.join(ANSWERS)}")
+        return v
+
+    @field_validator("algo")
+    @classmethod
+    def _algo(cls, v: str) -> str:
+        if v not in ("pebble", "adloss"):
+            raise ValueError("a human study trains pebble or adloss")
+        return v
+
+
+class StudyPublic(BaseModel):
+    """What a participant may see of a study."""
+
+    model_config = ConfigDict(from_attributes=True)
+
+    slug: str
+    title: str
+    env_id: str
+    task_text: str
+    consent_text: str
+    consent_version: str
+    allowed_answers: list[str]
+    queries_per_session: int
+
+
+class StudyAdmin(StudyPublic):
+    id: int
+    algo: str
+    feedback_budget: int
+    feedback_every: int
+    segment_length: int
+    steps: int
+    completion_url: str | None
+    trainer_options: dict[str, Any]

@@ -1,0 +1,38 @@
+from __future__ import annotations
+
+import re
+
+from fastapi import HTTPException, status
+from sqlalchemy import select
+from sqlalchemy.exc import IntegrityError
+from sqlalchemy.orm import Session
+
+from server.studies.models import Study
+from server.studies.schemas import StudyCreate
+
+# the server never imports the trainer: a worker refuses an env it does not know by failing the run
+ENV_ID_RE = re.compile(r"^(metaworld|dmc)/[a-z0-9-]+$")
+
+
+def create_study(*, session: Session, data: StudyCreate) -> Study:
+    if not ENV_ID_RE.match(data.env_id):
+        raise HTTPException(
+            status.HTTP_422_UNPROCESSABLE_CONTENT,
+            f"env_id {data.env_id!r} is not of the form metaworld/<task> or dmc/<task>",
+        )
+    study = Study(**data.model_dump())
+    session.add(study)
+    try:
+        session.commit()
+    except IntegrityError:
+        session.rollback()
+        raise HTTPException(status.HTTP_409_CONFLICT, f"a study with slug {data.slug!r} exists") from None
+    session.refresh(study)
+    return study
+
+
+def get_study(*, session: Session, slug: str) -> Study:
+    study = session.scalar(select(Study).where(Study.slug == slug))
+    if study is None:
+        raise HTTPException(status.HTTP_404_NOT_FOUND, f"no study {slug!r}")
+    return study
