@@ -24,21 +24,33 @@ import torch
 from trainer.buffer import EpisodeWindow, ReplayBuffer
 from trainer.envs import PrefEnv, make_env, parse_env_id
 from trainer.perf import tune_process
-from trainer.queries import SAMPLINGS, select_queries, take
-from trainer.reward_model import ActionDistanceTerm, AuxTerm, PreferenceData, RewardModel, RewardStats
+from trainer.queries import SAMPLINGS, QueryPairs, QuerySession, select_queries, take
+from trainer.reward_model import (
+    ActionDistanceTerm,
+    AuxTerm,
+    BisimulationTerm,
+    ForwardDynamicsTerm,
+    L2EmbeddingTerm,
+    PreferenceData,
+    RewardModel,
+    RewardStats,
+    SemiSupervisedTerm,
+    TripletTerm,
+)
 from trainer.sac import SAC, Batch, SACConfig
-from trainer.teachers import PRESETS, Teacher, make_teacher
+from trainer.teachers import PRESETS, AsyncTeacher, Teacher, make_teacher
 
-ALGOS = ("sac", "pebble", "adloss")
+ALGOS = ("sac", "pebble", "adloss", "surf", "rdynamics", "l2embedding", "bisim", "tloss", "adloss-tloss")
 
 
 @dataclass
 class TrainConfig:
-    """``prefstudy train``: one run of SAC, PEBBLE or ADLoss with a scripted teacher. Unset (None) fields take the
-    paper's value for the env's family (Table 3): see :func:`resolve`."""
+    """``prefstudy train``: one run of SAC, PEBBLE, ADLoss or a baseline with a scripted teacher. Unset (None) fields
+    take the paper's value for the env's family (Table 3): see :func:`resolve`."""
 
     algo: str = "adloss"
-    """Algorithm: sac (SAC on the true reward, the upper bound), pebble, or adloss (PEBBLE + action distances)."""
+    """Algorithm: sac (SAC on the true reward, the upper bound), pebble, adloss (PEBBLE + action distances), or a
+    baseline: surf, rdynamics, l2embedding, bisim, tloss, adloss-tloss (docs/baselines.md)."""
     env: str = "metaworld/window-open"
     """Environment id, e.g. metaworld/door-open or dmc/quadruped-lift-front-right-leg."""
     teacher: str = "oracle"
@@ -105,6 +117,30 @@ class TrainConfig:
     """torch threads (0 = all cores)."""
     progress: bool = True
     """Show a progress bar."""
+    stop_at_budget: bool = False
+    """End the run once the feedback budget is spent and learned from (human studies)."""
+    lambda_aux: float = 20.0
+    """Weight in Eq. 8 of the auxiliary term of rdynamics, l2embedding and bisim (the paper gives none: 20 as
+    --lambda-ad). They draw from the --ad-window most recent episodes, --ad-batch samples per member and step."""
+    bisim_gamma: float = 0.99
+    """bisim: discount gamma of the predicted next-embedding distance in Eq. 11."""
+    surf_mu: int = 4
+    """surf: unlabelled pairs per labelled pair of a reward-model minibatch (mu, Table 4)."""
+    surf_tau: float = 0.95
+    """surf: confidence a pseudo-label needs to be kept (tau, Table 4)."""
+    surf_lambda: float = 1.0
+    """surf: weight of the pseudo-labelled cross-entropy (lambda, Table 4)."""
+    surf_crop: bool = False
+    """surf: temporal crop of the unlabelled pairs (stored 2 x 5 steps longer, cropped to segment length +-5);
+    off as in the paper."""
+    unlabelled_ratio: int = 10
+    """surf, tloss: unlabelled pairs (surf) or segments (tloss) drawn each session per query of the session."""
+    tloss_margin: float = 1.0
+    """tloss: margin m of the triplet loss (Eq. 13)."""
+    tloss_batch: int = 16
+    """tloss: labelled pairs forming the good/bad sets, and unlabelled anchors, per member and step: 8, 16 or 32."""
+    tloss_lambda: float = 1.0
+    """tloss, adloss-tloss: weight of the triplet loss in Eq. 8."""
 
 
 FAMILY_DEFAULTS: dict[str, dict[str, Any]] = {
@@ -177,6 +213,21 @@ def resolve(cfg: TrainConfig) -> TrainConfig:
             f"--seed-steps + --pretrain-steps ({c.seed_steps + c.pretrain_steps}) leave no steps for preference "
             f"learning within --steps {c.steps}"
         )
+    for name in ("surf_mu", "unlabelled_ratio"):
+        if getattr(c, name) <= 0:
+            problems.append(f"--{name.replace('_', '-')} must be positive, got {getattr(c, name)}")
+    for name in ("lambda_aux", "surf_lambda", "tloss_lambda", "tloss_margin"):
+        if not getattr(c, name) >= 0:
+            problems.append(f"--{name.replace('_', '-')} must be >= 0, got {getattr(c, name)}")
+    for name in ("surf_tau", "bisim_gamma"):
+        if not 0 <= getattr(c, name) <= 1:
+            problems.append(f"--{name.replace('_', '-')} must be in [0, 1], got {getattr(c, name)}")
+    if c.tloss_batch not in (8, 16, 32):
+        problems.append(f"--tloss-batch must be 8, 16 or 32 (Appendix G), got {c.tloss_batch}")
+    if c.surf_crop and c.algo != "surf":
+        problems.append(f"--surf-crop applies only to --algo surf, got --algo {c.algo}")
+    if c.surf_crop and c.segment_length <= SemiSupervisedTerm.CROP:
+        problems.append(f"--surf-crop needs --segment-length > {SemiSupervisedTerm.CROP}, got {c.segment_length}")
     if problems:
         raise ValueError("; ".join(problems))
     return c
@@ -198,6 +249,28 @@ class LoopState:
     last_reward: dict[str, float] = field(default_factory=dict)
     last_update: dict[str, float] = field(default_factory=dict)
     recent_returns: list[float] = field(default_factory=list)
+    last_eval_step: int = 0
+    metrics_rows: int = 0
+    feedback_rows: int = 0
+    query_rows: int = 0
+
+
+@dataclass
+class Parts:
+    """Everything a run is made of, and everything a checkpoint saves besides the counters."""
+
+    agent: SAC
+    model: RewardModel
+    buffer: ReplayBuffer
+    window: EpisodeWindow
+    data: PreferenceData
+    teacher: Teacher | AsyncTeacher
+    entropy_stats: RunningStd
+    env: PrefEnv
+    eval_env: PrefEnv
+    rng: np.random.Generator
+    sample_gen: torch.Generator
+    reward_gen: torch.Generator
 
 
 METRIC_COLUMNS = [
@@ -216,6 +289,7 @@ METRIC_COLUMNS = [
     "alpha",
     "entropy",
 ]
+QUERY_COLUMNS = ["round", "position", "segment0", "segment1", "true_return0", "true_return1", "label"]
 FEEDBACK_COLUMNS = [
     "step",
     "round",
@@ -231,8 +305,18 @@ FEEDBACK_COLUMNS = [
 ]
 
 
-def train(cfg: TrainConfig, teacher: Teacher | None = None, on_progress: Callable[[dict], None] | None = None) -> Path:
-    """Run ``cfg`` to completion (or resume it) and return its run directory."""
+def train(
+    cfg: TrainConfig,
+    teacher: Teacher | AsyncTeacher | None = None,
+    on_progress: Callable[[dict], None] | None = None,
+    stop: Callable[[], bool] | None = None,
+) -> Path:
+    """Run ``cfg`` to completion (or resume it) and return its run directory.
+
+    ``teacher``: a scripted teacher (default: ``cfg.teacher``) or an :class:`AsyncTeacher` (people through the study
+    server). ``on_progress`` gets a progress dict about once a second; ``stop`` is polled every step and ends the run
+    early when it returns True.
+    """
     cfg = resolve(cfg)
     tune_process(cfg.threads)
     run_dir = Path(cfg.out or ".")
@@ -244,9 +328,6 @@ def train(cfg: TrainConfig, teacher: Teacher | None = None, on_progress: Callabl
     # Set-up (plumbing)
     # =========================================================================================================
     torch.manual_seed(cfg.seed)
-    rng = np.random.default_rng(cfg.seed)
-    sample_gen = torch.Generator().manual_seed(cfg.seed + 1)
-    reward_gen = torch.Generator().manual_seed(cfg.seed + 2)
     env, eval_env = make_env(cfg.env, seed=cfg.seed), make_env(cfg.env, seed=cfg.seed + 10_000)
     T = env.max_episode_steps
     if preference and learn_start < T:
@@ -254,61 +335,84 @@ def train(cfg: TrainConfig, teacher: Teacher | None = None, on_progress: Callabl
             f"--seed-steps + --pretrain-steps ({learn_start}) must cover at least one episode ({T} "
             "steps): the first feedback session needs complete episodes to draw segments from"
         )
+    asking_people = isinstance(teacher, AsyncTeacher)
+    if asking_people and (learn_start % T or (cfg.feedback_every or 0) % T):
+        raise ValueError(
+            f"with people in the loop, --seed-steps + --pretrain-steps ({learn_start}) and --feedback-every "
+            f"({cfg.feedback_every}) must be multiples of the episode length ({T}): sessions start at episode ends"
+        )
     sac_cfg = SACConfig(
         hidden=cfg.hidden or 256, depth=cfg.depth or 3, batch_size=cfg.batch_size or 512, lr=cfg.lr or 3e-4
     )
-    agent = SAC(env.obs_dim, env.act_dim, sac_cfg)
-    model = RewardModel(env.obs_dim, env.act_dim, cfg.ensemble, lr=cfg.reward_lr, batch_size=cfg.reward_batch)
-    buffer = ReplayBuffer(cfg.steps, env.obs_dim, env.act_dim)
-    window = EpisodeWindow(cfg.query_window, T, env.obs_dim, env.act_dim, env.state_dim, env.episode_context().shape[0])
-    data = PreferenceData(max(int(cfg.feedback_budget or 0), 1), cfg.segment_length, env.obs_dim, env.act_dim)
-    if teacher is None:
-        teacher = make_teacher(cfg.teacher, np.random.default_rng(cfg.seed + 3))
-    entropy_stats = RunningStd()
-    st = LoopState()
+    parts = Parts(
+        agent=SAC(env.obs_dim, env.act_dim, sac_cfg),
+        model=RewardModel(env.obs_dim, env.act_dim, cfg.ensemble, lr=cfg.reward_lr, batch_size=cfg.reward_batch),
+        buffer=ReplayBuffer(cfg.steps, env.obs_dim, env.act_dim),
+        window=EpisodeWindow(
+            cfg.query_window, T, env.obs_dim, env.act_dim, env.state_dim, env.episode_context().shape[0]
+        ),
+        data=PreferenceData(max(int(cfg.feedback_budget or 0), 1), cfg.segment_length, env.obs_dim, env.act_dim),
+        teacher=teacher if teacher is not None else make_teacher(cfg.teacher, np.random.default_rng(cfg.seed + 3)),
+        entropy_stats=RunningStd(),
+        env=env,
+        eval_env=eval_env,
+        rng=np.random.default_rng(cfg.seed),
+        sample_gen=torch.Generator().manual_seed(cfg.seed + 1),
+        reward_gen=torch.Generator().manual_seed(cfg.seed + 2),
+    )
+    agent, model, buffer, window, data = parts.agent, parts.model, parts.buffer, parts.window, parts.data
+    rng, sample_gen, reward_gen = parts.rng, parts.sample_gen, parts.reward_gen
+    st, pending = LoopState(), None
     run_dir.mkdir(parents=True, exist_ok=True)
     if cfg.resume and (run_dir / "checkpoint.pt").exists():
-        st = load_checkpoint(
-            run_dir,
-            agent,
-            model,
-            buffer,
-            window,
-            data,
-            teacher,
-            entropy_stats,
-            env,
-            eval_env,
-            rng,
-            sample_gen,
-            reward_gen,
-        )
-        truncate_csv(run_dir / "metrics.csv", st.step)
-        truncate_csv(run_dir / "feedback.csv", st.step)
+        st, pending = load_checkpoint(run_dir, parts)
+        truncate_rows(run_dir / "metrics.csv", st.metrics_rows)
+        truncate_rows(run_dir / "feedback.csv", st.feedback_rows)
+        truncate_rows(run_dir / "queries.csv", st.query_rows)
         buffer.relabel(model.predict if preference and st.rounds > 0 else None)
     else:
-        for stale in ("metrics.csv", "feedback.csv", "checkpoint.pt"):
+        for stale in ("metrics.csv", "feedback.csv", "queries.csv", "checkpoint.pt"):
             (run_dir / stale).unlink(missing_ok=True)
         for chunk in run_dir.glob("buffer_*.npz"):
             chunk.unlink()
     (run_dir / "config.json").write_text(json.dumps(asdict(cfg), indent=2) + "\n")
     metrics = CsvLog(run_dir / "metrics.csv", METRIC_COLUMNS)
     feedback_log = CsvLog(run_dir / "feedback.csv", FEEDBACK_COLUMNS)
-    bar = ProgressBar(cfg.steps, st.step, enabled=cfg.progress)
+    query_log = CsvLog(run_dir / "queries.csv", QUERY_COLUMNS)
+    bar = ProgressBar(cfg, st.step, learn_start, enabled=cfg.progress)
+    env_rng_at_reset = env.rng_state()  # the env's generator just before the current episode's reset
 
     def reward_fn():
         return model.predict if preference and st.rounds > 0 else None
 
     def feedback_session(first: bool) -> None:
         """One session: M queries (the last cut to the budget), labels, reward update, full relabel."""
-        n = min(int(cfg.queries_per_session or 0), int(cfg.feedback_budget or 0) - st.feedback_used)
+        nonlocal pending
         method = "uniform" if first else cfg.sampling
-        pairs = select_queries(method, window, n, cfg.segment_length, rng, model)
-        returns = st.recent_returns[-10:] or [0.0]
-        teacher.set_margin(float(np.mean(returns)), cfg.segment_length, T)
-        answer = teacher.label(pairs.seg0.true_reward, pairs.seg1.true_reward)
+        if pending is None:
+            n = min(int(cfg.queries_per_session or 0), int(cfg.feedback_budget or 0) - st.feedback_used)
+            pairs = select_queries(method, window, n, cfg.segment_length, rng, model)
+            returns = st.recent_returns[-10:] or [0.0]
+            parts.teacher.set_margin(float(np.mean(returns)), cfg.segment_length, T)
+            if isinstance(parts.teacher, AsyncTeacher):
+                # ask people, then checkpoint: a run killed while they answer resumes waiting for the same pairs
+                pending = QuerySession.of(st.rounds, st.step, method, pairs, window)
+                bar.set_phase("asking", on_progress)
+                parts.teacher.submit(pending)
+                st.metrics_rows, st.feedback_rows, st.query_rows = metrics.rows, feedback_log.rows, query_log.rows
+                save_checkpoint(run_dir, cfg, st, parts, pending, env_rng_at_reset)
+        if pending is not None:
+            assert isinstance(parts.teacher, AsyncTeacher)
+            pairs, n = pending.pairs, len(pending.pairs.seg0.start)
+            answer = parts.teacher.collect(pending)
+            pending = None
+            bar.set_phase("training", on_progress)
+        else:
+            assert not isinstance(parts.teacher, AsyncTeacher)
+            answer = parts.teacher.label(pairs.seg0.true_reward, pairs.seg1.true_reward)
         keep = np.flatnonzero(answer.answered)
         data.add(take(pairs.seg0, keep), take(pairs.seg1, keep), answer.labels[keep])
+        log_queries(query_log, st.rounds, pairs, answer.labels)
         st.feedback_used += n  # a session counts in full against the budget, skipped queries included
         st.labels += len(keep)
         st.rounds += 1
@@ -327,9 +431,11 @@ def train(cfg: TrainConfig, teacher: Teacher | None = None, on_progress: Callabl
     episode_return = 0.0
     last_ckpt = st.step
     while st.step < cfg.steps:
+        if stop is not None and stop():
+            break
         # ---- evaluation
-        if st.step > 0 and st.step % cfg.eval_every == 0:
-            evaluate_and_log(cfg, agent, model, eval_env, st, metrics)
+        if st.step > 0 and st.step % cfg.eval_every == 0 and st.last_eval_step < st.step:
+            evaluate_and_log(cfg, parts, st, metrics)
 
         # ---- reward learning: the first session ends pre-training, then one every K steps within the budget
         if preference and st.feedback_used < (cfg.feedback_budget or 0):
@@ -340,6 +446,8 @@ def train(cfg: TrainConfig, teacher: Teacher | None = None, on_progress: Callabl
                     agent.update(buffer.sample(agent.cfg.batch_size, sample_gen))
             elif st.step > learn_start and st.step - st.last_feedback_step >= (cfg.feedback_every or 0):
                 feedback_session(first=False)
+        if cfg.stop_at_budget and preference and st.feedback_used >= (cfg.feedback_budget or 0):
+            break
 
         # ---- act
         if st.step < cfg.seed_steps:
@@ -357,7 +465,7 @@ def train(cfg: TrainConfig, teacher: Teacher | None = None, on_progress: Callabl
         if st.step >= cfg.seed_steps and buffer.n_labelled > 0:
             batch = buffer.sample(agent.cfg.batch_size, sample_gen)
             if st.step < learn_start:
-                batch = batch._replace(reward=state_entropy_reward(batch, buffer, cfg.knn_k, entropy_stats))
+                batch = batch._replace(reward=state_entropy_reward(batch, buffer, cfg.knn_k, parts.entropy_stats))
             st.last_update = agent.update(batch)._asdict()
         st.step += 1
         bar.update(st, on_progress)
@@ -369,30 +477,16 @@ def train(cfg: TrainConfig, teacher: Teacher | None = None, on_progress: Callabl
             st.recent_returns = ([*st.recent_returns, episode_return])[-10:]
             st.episode += 1
             episode_return = 0.0
+            env_rng_at_reset = env.rng_state()
             if st.step - last_ckpt >= cfg.checkpoint_every or st.step >= cfg.steps:
-                save_checkpoint(
-                    run_dir,
-                    cfg,
-                    st,
-                    agent,
-                    model,
-                    buffer,
-                    window,
-                    data,
-                    teacher,
-                    entropy_stats,
-                    env,
-                    eval_env,
-                    rng,
-                    sample_gen,
-                    reward_gen,
-                )
+                st.metrics_rows, st.feedback_rows, st.query_rows = metrics.rows, feedback_log.rows, query_log.rows
+                save_checkpoint(run_dir, cfg, st, parts, None, env_rng_at_reset)
                 last_ckpt = st.step
             obs, _ = env.reset()
             window.begin_episode(env.episode_context())
 
-    if not metrics.has_step(st.step):
-        evaluate_and_log(cfg, agent, model, eval_env, st, metrics)
+    if st.last_eval_step < st.step:
+        evaluate_and_log(cfg, parts, st, metrics)
     bar.close()
     env.close()
     eval_env.close()
@@ -405,12 +499,50 @@ def train(cfg: TrainConfig, teacher: Teacher | None = None, on_progress: Callabl
 
 
 def aux_terms(cfg: TrainConfig, window: EpisodeWindow) -> list[AuxTerm]:
-    """The one place that decides which auxiliary terms an algorithm adds to the cross-entropy (Eq. 8)."""
-    if cfg.algo == "adloss":
-        slots = window.recent_slots(cfg.ad_window)
-        traj = np.concatenate([window.obs[slots], window.act[slots]], -1)
-        return [ActionDistanceTerm(traj, weight=cfg.lambda_ad, batch_size=cfg.ad_batch, target=cfg.ad_target)]
-    return []
+    """The one place that decides which auxiliary terms an algorithm adds to the cross-entropy (Eq. 8); called at
+    every feedback session with the episode window as it is then (docs/baselines.md)."""
+    slots = window.recent_slots(cfg.ad_window)
+    obs_dim = window.obs.shape[-1]
+
+    def recent() -> np.ndarray:  # the k most recent trajectories, obs+act [k, T, in]
+        return np.concatenate([window.obs[slots], window.act[slots]], -1)
+
+    def unlabelled() -> int:
+        return cfg.unlabelled_ratio * int(cfg.queries_per_session or 1)
+
+    terms: list[AuxTerm] = []
+    if cfg.algo in ("adloss", "adloss-tloss"):
+        terms.append(ActionDistanceTerm(recent(), weight=cfg.lambda_ad, batch_size=cfg.ad_batch, target=cfg.ad_target))
+    if cfg.algo == "l2embedding":
+        terms.append(L2EmbeddingTerm(recent(), obs_dim, weight=cfg.lambda_aux, batch_size=cfg.ad_batch))
+    if cfg.algo == "rdynamics":
+        terms.append(ForwardDynamicsTerm(recent(), obs_dim, weight=cfg.lambda_aux, batch_size=cfg.ad_batch))
+    if cfg.algo == "bisim":
+        terms.append(BisimulationTerm(recent(), weight=cfg.lambda_aux, batch_size=cfg.ad_batch, gamma=cfg.bisim_gamma))
+    if cfg.algo == "surf":
+        terms.append(
+            SemiSupervisedTerm(
+                window,
+                cfg.segment_length,
+                unlabelled(),
+                weight=cfg.surf_lambda,
+                mu=cfg.surf_mu,
+                tau=cfg.surf_tau,
+                crop=cfg.surf_crop,
+            )
+        )
+    if cfg.algo in ("tloss", "adloss-tloss"):
+        terms.append(
+            TripletTerm(
+                window,
+                cfg.segment_length,
+                unlabelled(),
+                weight=cfg.tloss_lambda,
+                batch_size=cfg.tloss_batch,
+                margin=cfg.tloss_margin,
+            )
+        )
+    return terms
 
 
 def state_entropy_reward(batch: Batch, buffer: ReplayBuffer, k: int, stats: RunningStd) -> torch.Tensor:
@@ -482,11 +614,10 @@ def evaluate(agent: SAC, model: RewardModel, env: PrefEnv, episodes: int) -> Eva
 # =============================================================================================================
 
 
-def evaluate_and_log(
-    cfg: TrainConfig, agent: SAC, model: RewardModel, env: PrefEnv, st: LoopState, log: CsvLog
-) -> None:
-    ev = evaluate(agent, model, env, cfg.eval_episodes)
+def evaluate_and_log(cfg: TrainConfig, parts: Parts, st: LoopState, log: CsvLog) -> None:
+    ev = evaluate(parts.agent, parts.model, parts.eval_env, cfg.eval_episodes)
     st.last_success = ev.success_rate
+    st.last_eval_step = st.step
     r, u = st.last_reward, st.last_update
     log.write(
         {
@@ -506,6 +637,24 @@ def evaluate_and_log(
             "entropy": u.get("entropy", ""),
         }
     )
+
+
+def log_queries(log: CsvLog, round_: int, pairs: QueryPairs, labels: np.ndarray) -> None:
+    """One row per queried pair: its segments, their true returns and the label it got (empty if skipped)."""
+    s0, s1 = pairs.seg0, pairs.seg1
+    for i in range(len(labels)):
+        y = float(labels[i])
+        log.write(
+            {
+                "round": round_,
+                "position": i,
+                "segment0": QuerySession.segment_id(int(s0.episode[i]), int(s0.start[i])),
+                "segment1": QuerySession.segment_id(int(s1.episode[i]), int(s1.start[i])),
+                "true_return0": float(s0.true_reward[i].sum()),
+                "true_return1": float(s1.true_reward[i].sum()),
+                "label": "" if np.isnan(y) else y,
+            }
+        )
 
 
 def log_feedback(log: CsvLog, st: LoopState, method: str, n: int, answered: int, stats: RewardStats) -> None:
@@ -531,21 +680,18 @@ class CsvLog:
 
     def __init__(self, path: Path, columns: list[str]) -> None:
         self.path, self.columns = path, columns
+        self.rows = len(read_csv(path))
         new = not path.exists() or path.stat().st_size == 0
         self._f = path.open("a", newline="")
         self._w = csv.DictWriter(self._f, fieldnames=columns)
         if new:
             self._w.writeheader()
-        self._steps = {int(r["step"]) for r in read_csv(path)} if not new else set()
 
     def write(self, row: dict[str, Any]) -> None:
         self._w.writerow({k: (f"{v:.6g}" if isinstance(v, float) else v) for k, v in row.items()})
         self._f.flush()
         os.fsync(self._f.fileno())
-        self._steps.add(int(row["step"]))
-
-    def has_step(self, step: int) -> bool:
-        return step in self._steps
+        self.rows += 1
 
 
 def read_csv(path: Path) -> list[dict[str, str]]:
@@ -555,13 +701,13 @@ def read_csv(path: Path) -> list[dict[str, str]]:
         return list(csv.DictReader(f))
 
 
-def truncate_csv(path: Path, step: int) -> None:
-    """Drop rows logged at or after ``step``: the killed process wrote them after its last checkpoint."""
+def truncate_rows(path: Path, n: int) -> None:
+    """Keep the first ``n`` rows: the killed process wrote the rest after its last checkpoint."""
     if not path.exists():
         return
     with path.open(newline="") as f:
         reader = csv.DictReader(f)
-        header, rows = reader.fieldnames or [], [r for r in reader if int(r["step"]) < step]
+        header, rows = reader.fieldnames or [], list(reader)[:n]
     tmp = path.with_suffix(".tmp")
     with tmp.open("w", newline="") as f:
         w = csv.DictWriter(f, fieldnames=header)
@@ -571,25 +717,52 @@ def truncate_csv(path: Path, step: int) -> None:
 
 
 class ProgressBar:
-    """tqdm bar with steps/s (tqdm's rate), feedback used, last success rate and ETA."""
+    """tqdm bar with steps/s (tqdm's rate), feedback used, last success rate and ETA; the same numbers go to
+    ``on_progress`` (the worker's heartbeat) about once a second."""
 
-    def __init__(self, total: int, initial: int, enabled: bool) -> None:
+    def __init__(self, cfg: TrainConfig, initial: int, learn_start: int, enabled: bool) -> None:
         from tqdm import tqdm
 
+        self.cfg, self.learn_start, self.phase = cfg, learn_start, "starting"
         self._bar = tqdm(
-            total=total, initial=initial, disable=not enabled, unit="step", dynamic_ncols=True, smoothing=0.05
+            total=cfg.steps, initial=initial, disable=not enabled, unit="step", dynamic_ncols=True, smoothing=0.05
         )
         self._last = time.monotonic()
+        self._t0, self._s0 = time.monotonic(), initial
+
+    def _info(self, st: LoopState) -> dict[str, Any]:
+        elapsed = time.monotonic() - self._t0
+        rate = (st.step - self._s0) / elapsed if elapsed > 0 and st.step > self._s0 else None
+        k = self.cfg.feedback_every or 0
+        nxt = self.learn_start if st.step < self.learn_start else max(st.last_feedback_step, 0) + k
+        phase = self.phase
+        if phase == "training":
+            phase = "exploring" if st.step < self.cfg.seed_steps else (
+                "pretraining" if st.step < self.learn_start else "training")
+        return {
+            "phase": phase, "step": st.step, "total_steps": self.cfg.steps, "feedback_used": st.feedback_used,
+            "last_success": None if math.isnan(st.last_success) else st.last_success,
+            "steps_per_s": rate, "eta_s": (self.cfg.steps - st.step) / rate if rate else None,
+            "next_session_in_s": max(nxt - st.step, 0) / rate if rate else None,
+        }
 
     def update(self, st: LoopState, on_progress: Callable[[dict], None] | None) -> None:
         self._bar.update(1)
         now = time.monotonic()
         if now - self._last > 1.0:
             self._last = now
-            info = {"step": st.step, "feedback": st.feedback_used, "success": st.last_success}
+            if self.phase == "starting":
+                self.phase = "training"
             self._bar.set_postfix(fb=st.feedback_used, succ=f"{st.last_success:.0f}%", refresh=False)
             if on_progress is not None:
-                on_progress(info)
+                on_progress(self._info(st))
+            self._st = st
+
+    def set_phase(self, phase: str, on_progress: Callable[[dict], None] | None) -> None:
+        self.phase = phase
+        st = getattr(self, "_st", None)
+        if on_progress is not None and st is not None:
+            on_progress(self._info(st))
 
     def close(self) -> None:
         self._bar.close()
@@ -599,79 +772,64 @@ def save_checkpoint(
     run_dir: Path,
     cfg: TrainConfig,
     st: LoopState,
-    agent: SAC,
-    model: RewardModel,
-    buffer: ReplayBuffer,
-    window: EpisodeWindow,
-    data: PreferenceData,
-    teacher: Teacher,
-    entropy_stats: RunningStd,
-    env: PrefEnv,
-    eval_env: PrefEnv,
-    rng: np.random.Generator,
-    sample_gen: torch.Generator,
-    reward_gen: torch.Generator,
+    parts: Parts,
+    pending: QuerySession | None,
+    env_rng: dict[str, Any],
 ) -> None:
-    """Everything to continue exactly: written to a temporary file and renamed, so a kill never leaves half."""
-    st.buffer_saved_upto, chunk = buffer.save_new_rows(run_dir, st.buffer_saved_upto)
+    """Everything to continue exactly: written to a temporary file and renamed, so a kill never leaves half.
+
+    Checkpoints are taken at episode ends, before the env's reset; ``env_rng`` is the env's generator state then,
+    so a resumed run resets into the same next episode. ``pending`` is a session asked of people, not yet answered.
+    """
+    st.buffer_saved_upto, chunk = parts.buffer.save_new_rows(run_dir, st.buffer_saved_upto)
     if chunk is not None:
         st.buffer_chunks.append(chunk)
-    teacher_rng = getattr(teacher, "rng", None)
+    teacher_rng = getattr(parts.teacher, "rng", None)
+    es = parts.entropy_stats
     ckpt = {
         "state": asdict(st),
         "config": asdict(cfg),
-        "agent": agent.state_dict(),
-        "reward_model": model.state_dict(),
-        "window": window.state_dict(),
-        "data": data.state_dict(),
-        "entropy_stats": (entropy_stats.mean, entropy_stats.var, entropy_stats.count),
-        "rng": rng.bit_generator.state,
+        "agent": parts.agent.state_dict(),
+        "reward_model": parts.model.state_dict(),
+        "window": parts.window.state_dict(),
+        "data": parts.data.state_dict(),
+        "pending": pending.state_dict() if pending is not None else None,
+        "entropy_stats": (es.mean, es.var, es.count),
+        "rng": parts.rng.bit_generator.state,
         "torch_rng": torch.get_rng_state(),
-        "sample_gen": sample_gen.get_state(),
-        "reward_gen": reward_gen.get_state(),
+        "sample_gen": parts.sample_gen.get_state(),
+        "reward_gen": parts.reward_gen.get_state(),
         "teacher_rng": teacher_rng.bit_generator.state if teacher_rng is not None else None,
-        "env_rng": env.rng_state(),
-        "eval_env_rng": eval_env.rng_state(),
+        "env_rng": env_rng,
+        "eval_env_rng": parts.eval_env.rng_state(),
     }
     tmp = run_dir / "checkpoint.pt.tmp"
     torch.save(ckpt, tmp)
     os.replace(tmp, run_dir / "checkpoint.pt")
 
 
-def load_checkpoint(
-    run_dir: Path,
-    agent: SAC,
-    model: RewardModel,
-    buffer: ReplayBuffer,
-    window: EpisodeWindow,
-    data: PreferenceData,
-    teacher: Teacher,
-    entropy_stats: RunningStd,
-    env: PrefEnv,
-    eval_env: PrefEnv,
-    rng: np.random.Generator,
-    sample_gen: torch.Generator,
-    reward_gen: torch.Generator,
-) -> LoopState:
+def load_checkpoint(run_dir: Path, parts: Parts) -> tuple[LoopState, QuerySession | None]:
     ckpt = torch.load(run_dir / "checkpoint.pt", weights_only=False)
-    st = LoopState(**{f.name: ckpt["state"][f.name] for f in fields(LoopState)})
-    agent.load_state_dict(ckpt["agent"])
-    model.load_state_dict(ckpt["reward_model"])
-    window.load_state_dict(ckpt["window"])
-    data.load_state_dict(ckpt["data"])
-    buffer.load_chunks(run_dir, st.buffer_chunks)
-    entropy_stats.mean, entropy_stats.var, entropy_stats.count = ckpt["entropy_stats"]
-    rng.bit_generator.state = ckpt["rng"]
+    st = LoopState(**{f.name: ckpt["state"][f.name] for f in fields(LoopState) if f.name in ckpt["state"]})
+    parts.agent.load_state_dict(ckpt["agent"])
+    parts.model.load_state_dict(ckpt["reward_model"])
+    parts.window.load_state_dict(ckpt["window"])
+    parts.data.load_state_dict(ckpt["data"])
+    parts.buffer.load_chunks(run_dir, st.buffer_chunks)
+    es = parts.entropy_stats
+    es.mean, es.var, es.count = ckpt["entropy_stats"]
+    parts.rng.bit_generator.state = ckpt["rng"]
     torch.set_rng_state(ckpt["torch_rng"])
-    sample_gen.set_state(ckpt["sample_gen"])
-    reward_gen.set_state(ckpt["reward_gen"])
-    teacher_rng = getattr(teacher, "rng", None)
+    parts.sample_gen.set_state(ckpt["sample_gen"])
+    parts.reward_gen.set_state(ckpt["reward_gen"])
+    teacher_rng = getattr(parts.teacher, "rng", None)
     if teacher_rng is not None and ckpt["teacher_rng"] is not None:
         teacher_rng.bit_generator.state = ckpt["teacher_rng"]
-    env.set_rng_state(ckpt["env_rng"])
-    eval_env.set_rng_state(ckpt["eval_env_rng"])
+    parts.env.set_rng_state(ckpt["env_rng"])
+    parts.eval_env.set_rng_state(ckpt["eval_env_rng"])
     # chunk files written after this checkpoint by the killed process are not referenced; remove them
     for chunk in run_dir.glob("buffer_*.npz"):
         if chunk.name not in st.buffer_chunks:
             chunk.unlink()
-    return st
+    pending = QuerySession.from_state_dict(ckpt["pending"]) if ckpt.get("pending") else None
+    return st, pending

@@ -6,6 +6,7 @@ independent uniform start each. Disagreement and entropy draw ``candidates`` x t
 
 from __future__ import annotations
 
+from dataclasses import dataclass
 from typing import NamedTuple, Protocol
 
 import numpy as np
@@ -65,3 +66,56 @@ def select_queries(
     probs = model.preference_probs(seg0, seg1)
     scores = disagreement_scores(probs) if method == "disagreement" else entropy_scores(probs)
     return select_top(seg0, seg1, scores, n)
+
+
+@dataclass
+class QuerySession:
+    """A feedback session asked of people: the pairs, with what it takes to render them, under stable ids."""
+
+    index: int
+    step: int
+    sampling: str
+    pairs: QueryPairs
+    contexts: np.ndarray  # [M, 2, context_dim]
+    states: np.ndarray  # [M, 2, H, state_dim]
+    behaviour_contexts: np.ndarray  # [B, context_dim] recent episodes shown at the end of the session
+    behaviour_states: np.ndarray  # [B, H, state_dim]: the last H steps of each
+    behaviour_success: np.ndarray  # [B] 1.0 where that episode reached success at any step
+
+    @staticmethod
+    def segment_id(episode: int, start: int) -> str:
+        return f"e{episode}:t{start}"
+
+    def segment_ids(self) -> list[tuple[str, str]]:
+        s0, s1 = self.pairs.seg0, self.pairs.seg1
+        return [(self.segment_id(int(a), int(b)), self.segment_id(int(c), int(d)))
+                for a, b, c, d in zip(s0.episode, s0.start, s1.episode, s1.start, strict=True)]
+
+    @classmethod
+    def of(cls, index: int, step: int, sampling: str, pairs: QueryPairs, window: EpisodeWindow,
+           behaviour: int = 2) -> QuerySession:
+        length = pairs.seg0.obs.shape[1]
+        ctx, states = [], []
+        for seg in (pairs.seg0, pairs.seg1):
+            got = [window.states(int(e), int(s), length) for e, s in zip(seg.episode, seg.start, strict=True)]
+            ctx.append(np.stack([g[0] for g in got]))
+            states.append(np.stack([g[1] for g in got]))
+        slots = window.recent_slots(behaviour)
+        b_ctx = window.context[slots].copy()
+        b_states = window.state[slots, window.T - length :].copy()
+        b_success = (window.success[slots].max(axis=1) > 0).astype(np.float32)
+        return cls(index, step, sampling, pairs, np.stack(ctx, 1), np.stack(states, 1), b_ctx, b_states, b_success)
+
+    def state_dict(self) -> dict:
+        return {
+            "index": self.index, "step": self.step, "sampling": self.sampling,
+            "seg0": self.pairs.seg0._asdict(), "seg1": self.pairs.seg1._asdict(),
+            "contexts": self.contexts, "states": self.states, "behaviour_contexts": self.behaviour_contexts,
+            "behaviour_states": self.behaviour_states, "behaviour_success": self.behaviour_success,
+        }
+
+    @classmethod
+    def from_state_dict(cls, d: dict) -> QuerySession:
+        pairs = QueryPairs(Segments(**d["seg0"]), Segments(**d["seg1"]))
+        return cls(d["index"], d["step"], d["sampling"], pairs, d["contexts"], d["states"], d["behaviour_contexts"],
+                   d["behaviour_states"], d["behaviour_success"])

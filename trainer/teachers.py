@@ -21,7 +21,7 @@ from __future__ import annotations
 import dataclasses
 import math
 from dataclasses import dataclass
-from typing import Protocol, runtime_checkable
+from typing import Any, Protocol, runtime_checkable
 
 import numpy as np
 import numpy.typing as npt
@@ -276,3 +276,18 @@ class ScriptedTeacher:
         if not np.all(np.isfinite(r)):
             raise ValueError(f"{name} contains non-finite rewards")
         return r
+
+
+@runtime_checkable
+class AsyncTeacher(Protocol):
+    """A teacher that answers later: people, through the study server (trainer/worker.py's RemoteTeacher).
+
+    The loop calls ``submit`` with a session's pairs (and what it takes to render them), checkpoints, then calls
+    ``collect``, which blocks until the answers are in. The session type is trainer.queries.QuerySession.
+    """
+
+    def set_margin(self, mean_episode_return: float, segment_length: int, episode_length: int) -> None: ...
+
+    def submit(self, session: Any) -> None: ...
+
+    def collect(self, session: Any) -> TeacherAnswer: ...
