@@ -1,29 +1,38 @@
-"""``prefstudy``: a thin dispatcher over trainer/cli.py and (when present) server/cli.py."""
+"""``prefstudy``: a thin dispatcher over trainer/cli.py and server/cli.py."""
 
 from __future__ import annotations
 
 import sys
 
-TRAINER_COMMANDS = ("train", "render")
+TRAINER_COMMANDS = ("train", "render", "worker", "oracle-labeller")
+SERVER_COMMANDS = ("serve", "up", "study")
+HELP = """usage: prefstudy COMMAND ...
+
+  train            run SAC, PEBBLE or ADLoss with a scripted teacher
+  render           render a quick clip of an env
+  worker           claim runs from a study server and train them with people's labels
+  oracle-labeller  simulated participants labelling through the participant API
+  serve            run the study server
+  up               server + worker + demo study on SQLite (the embedded default)
+  study create     create a study from a TOML or YAML file
+
+prefstudy COMMAND --help shows a command's options."""
 
 
 def main(argv: list[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     if not argv or argv[0] in ("-h", "--help"):
-        print(
-            "usage: prefstudy {" + ",".join(TRAINER_COMMANDS) + "} ...\n\n"
-            "  train   run SAC, PEBBLE or ADLoss with a scripted teacher (prefstudy train --help)\n"
-            "  render  render a quick clip of an env (prefstudy render --help)"
-        )
+        print(HELP)
         return 0 if argv else 2
     if argv[0] in TRAINER_COMMANDS:
         from trainer.cli import main as trainer_main
 
         return trainer_main(argv)
-    print(
-        f"prefstudy: unknown command {argv[0]!r}; choose one of {', '.join(TRAINER_COMMANDS)}",
-        file=sys.stderr,
-    )
+    if argv[0] in SERVER_COMMANDS:
+        from server.cli import main as server_main
+
+        return server_main(argv)
+    print(f"prefstudy: unknown command {argv[0]!r}\n\n{HELP}", file=sys.stderr)
     return 2
 
 

@@ -44,10 +44,113 @@ def action_distance_loss(emb_i: torch.Tensor, emb_j: torch.Tensor, target: torch
     return (dist2 - target).pow(2).mean(-1)
 
 
+def surf_pseudo_labels(ret0: torch.Tensor, ret1: torch.Tensor, tau: float) -> tuple[torch.Tensor, torch.Tensor]:
+    """SURF's pseudo-labels (Park et al. 2022; Table 4: tau = 0.95) for unlabelled pairs, from each member's own
+    prediction P = softmax(ret0, ret1) (Eq. 2): the label is its argmax (1 = the second segment; a tie goes to the
+    first), kept (mask 1) when that probability is >= ``tau``. No gradient flows through either output.
+
+    ret0, ret1: [..., B] summed predicted rewards -> (y [..., B] in {0, 1}, mask [..., B] in {0, 1}).
+    """
+    with torch.no_grad():
+        confidence, label = F.softmax(preference_logits(ret0, ret1), dim=-1).max(-1)
+        return label.to(ret0.dtype), (confidence >= tau).to(ret0.dtype)
+
+
+def masked_cross_entropy(ret0: torch.Tensor, ret1: torch.Tensor, y: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+    """SURF's semi-supervised term: Eq. 1 per pair against the pseudo-labels ``y``, times ``mask``, averaged over
+    ALL B pairs (a masked pair counts as zero in the mean, it is not dropped from the denominator).
+
+    ret0, ret1, y, mask: [..., B] -> [...].
+    """
+    logp = F.log_softmax(preference_logits(ret0, ret1), dim=-1)
+    ce = -((1.0 - y) * logp[..., 0] + y * logp[..., 1])
+    return (ce * mask).mean(-1)
+
+
+def forward_dynamics_loss(pred: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
+    """Eq. 10: MSE(y, s_{t+1}), the squared error averaged over the B samples and the D target dimensions.
+
+    pred, target: [..., B, D] -> [...]. Rdynamics' head predicts the next state; BISIM's head the next embedding.
+    """
+    return (pred - target).pow(2).mean((-2, -1))
+
+
+def state_distance_targets(s_i: torch.Tensor, s_j: torch.Tensor) -> torch.Tensor:
+    """F.2 (L2EmbeddingLoss): the targets d_y = ||s_j - s_i||^2 that replace |j - i| in Eq. 7. [..., D] -> [...]."""
+    return (s_j - s_i).pow(2).sum(-1)
+
+
+def bisimulation_loss(
+    z_i: torch.Tensor,
+    z_j: torch.Tensor,
+    r_i: torch.Tensor,
+    r_j: torch.Tensor,
+    next_i: torch.Tensor,
+    next_j: torch.Tensor,
+    gamma: float = 0.99,
+) -> torch.Tensor:
+    """Eq. 11: E[(||z_i - z_j||_1 - |r_i - r_j| - gamma ||z'_i - z'_j||_2)^2] over the B pairs.
+
+    z_i, z_j: [..., B, D] embeddings; r_i, r_j: [..., B] predicted rewards; next_i, next_j: [..., B, D] predicted
+    next embeddings. The bisimulation target |r_i - r_j| + gamma ||z'_i - z'_j|| is held fixed (no gradient), as in
+    Kemertas & Aumentado-Armstrong's (and DBC's) update: only the embedding distance moves towards it. -> [...].
+    """
+    target = ((r_i - r_j).abs() + gamma * (next_i - next_j).norm(dim=-1)).detach()
+    return ((z_i - z_j).abs().sum(-1) - target).pow(2).mean(-1)
+
+
+def preference_centroids(
+    r0: torch.Tensor, r1: torch.Tensor, y: torch.Tensor
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Assumption G.1 over a labelled minibatch: the preferred segment of each pair joins set g, the other set b;
+    returns the centroids E_g[R(tau_g)], E_b[R(tau_b)] of the per-step reward vectors R(tau) and whether the
+    minibatch had any strict label. Equal labels (y = 0.5) prefer neither segment and are left out of both sets.
+
+    r0, r1: [..., K, H] per-step predicted rewards; y: [..., K] -> (mu_g [..., H], mu_b [..., H], valid [...]).
+    """
+    second = (y > 0.5).unsqueeze(-1)
+    w = (y != 0.5).to(r0.dtype).unsqueeze(-1)  # [..., K, 1]
+    count = w.sum(-2)  # [..., 1]
+    good = torch.where(second, r1, r0)
+    bad = torch.where(second, r0, r1)
+    mu_g = (w * good).sum(-2) / count.clamp_min(1.0)
+    mu_b = (w * bad).sum(-2) / count.clamp_min(1.0)
+    return mu_g, mu_b, (count.squeeze(-1) > 0).to(r0.dtype)
+
+
+def triplet_pseudo_labels(anchor: torch.Tensor, mu_g: torch.Tensor, mu_b: torch.Tensor) -> torch.Tensor:
+    """Eq. 12: an unlabelled segment is labelled g when its reward vector R(tau) is strictly closer (L2) to the g
+    centroid than to the b centroid, b otherwise (ties go to b).
+
+    anchor: [..., A, H]; mu_g, mu_b: [..., H] -> bool [..., A] (True = g). No gradient.
+    """
+    with torch.no_grad():
+        d_g = (anchor - mu_g.unsqueeze(-2)).norm(dim=-1)
+        d_b = (anchor - mu_b.unsqueeze(-2)).norm(dim=-1)
+        return d_g < d_b
+
+
+def triplet_loss(anchor: torch.Tensor, mu_g: torch.Tensor, mu_b: torch.Tensor, margin: float) -> torch.Tensor:
+    """Eq. 13 with Eq. 12's pseudo-labels: mean over the A anchors of
+    max(0, ||R(tau) - E_y[R(tau_y)]||^2 - ||R(tau) - E_{1-y}[R(tau_{1-y})]||^2 + m), where y is the anchor's own
+    set (positive) and 1 - y the other (negative).
+
+    anchor: [..., A, H]; mu_g, mu_b: [..., H] -> [...].
+    """
+    is_g = triplet_pseudo_labels(anchor, mu_g, mu_b).unsqueeze(-1)
+    mu_g, mu_b = mu_g.unsqueeze(-2), mu_b.unsqueeze(-2)
+    positive = torch.where(is_g, mu_g, mu_b)
+    negative = torch.where(is_g, mu_b, mu_g)
+    d_pos = (anchor - positive).pow(2).sum(-1)
+    d_neg = (anchor - negative).pow(2).sum(-1)
+    return F.relu(d_pos - d_neg + margin).mean(-1)
+
+
 def reward_objective(
     ce: torch.Tensor, aux: torch.Tensor | None = None, lambda_ce: float = 1.0, lambda_aux: float = 20.0
 ) -> torch.Tensor:
-    """Eq. 8: L_reward = lambda_CE L_CE(D_h) + lambda_ad L_ad(D_ad) (lambda_ad = 20, Table 5)."""
+    """Eq. 8: L_reward = lambda_CE L_CE(D_h) + lambda_ad L_ad(D_ad) (lambda_ad = 20, Table 5). Every baseline combines
+    its auxiliary term with the cross-entropy the same way (RewardModel.train adds each term's weight x loss)."""
     return lambda_ce * ce if aux is None else lambda_ce * ce + lambda_aux * aux
 
 

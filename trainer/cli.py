@@ -95,7 +95,34 @@ def render_main(argv: list[str]) -> int:
     return 0
 
 
-COMMANDS = {"train": train_main, "render": render_main}
+def worker_main(argv: list[str]) -> int:
+    import logging
+
+    from trainer.worker import WorkerConfig, run_worker
+
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(message)s")
+    cfg = config_from_args(WorkerConfig, argv, "prefstudy worker")
+    try:
+        return run_worker(cfg)
+    except KeyboardInterrupt:
+        return 0
+
+
+def labeller_main(argv: list[str]) -> int:
+    from trainer.labeller import LabellerConfig, run_labeller
+
+    cfg = config_from_args(LabellerConfig, argv, "prefstudy oracle-labeller")
+    try:
+        results = run_labeller(cfg)
+    except ValueError as e:
+        print(f"prefstudy oracle-labeller: error: {e}", file=sys.stderr)
+        return 2
+    for r in results:
+        print(f"{r.pid}: {r.labels} labels over {r.sessions} sessions ({r.finish})")
+    return 0 if all(r.finish == "finished" for r in results) else 1
+
+
+COMMANDS = {"train": train_main, "render": render_main, "worker": worker_main, "oracle-labeller": labeller_main}
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -487,6 +487,8 @@ def train(
 
     if st.last_eval_step < st.step:
         evaluate_and_log(cfg, parts, st, metrics)
+    summary = {k: getattr(st, k) for k in ("step", "episode", "feedback_used", "labels", "rounds", "last_success")}
+    (run_dir / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
     bar.close()
     env.close()
     eval_env.close()

@@ -97,9 +97,9 @@ class SAC:
         self.obs_dim, self.act_dim = obs_dim, act_dim
         self.target_entropy = -float(act_dim)
         self.actor = Actor(obs_dim, act_dim, self.cfg)
-        self.actor_opt = torch.optim.Adam(self.actor.parameters(), lr=self.cfg.lr, betas=(0.9, 0.999))
+        self.actor_opt = torch.optim.Adam(self.actor.parameters(), lr=self.cfg.lr, betas=(0.9, 0.999), fused=True)
         self.log_alpha = torch.tensor(math.log(self.cfg.init_temperature), requires_grad=True)
-        self.alpha_opt = torch.optim.Adam([self.log_alpha], lr=self.cfg.alpha_lr, betas=(0.9, 0.999))
+        self.alpha_opt = torch.optim.Adam([self.log_alpha], lr=self.cfg.alpha_lr, betas=(0.9, 0.999), fused=True)
         self.reset_critic()
         self.updates = 0
 
@@ -110,7 +110,7 @@ class SAC:
         self.critic_target = EnsembleMLP(2, self.obs_dim + self.act_dim, 1, c.hidden, c.depth)
         self.critic_target.load_state_dict(self.critic.state_dict())
         self.critic_target.requires_grad_(False)
-        self.critic_opt = torch.optim.Adam(self.critic.parameters(), lr=c.lr, betas=(0.9, 0.999))
+        self.critic_opt = torch.optim.Adam(self.critic.parameters(), lr=c.lr, betas=(0.9, 0.999), fused=True)
         self._params: list[torch.Tensor] = list(self.critic.parameters())
         self._target_params: list[torch.Tensor] = list(self.critic_target.parameters())
 

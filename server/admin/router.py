@@ -81,3 +81,30 @@ def labels(session: SessionDep, _: AdminDep, run_id: int | None = None) -> list[
         )
         for lab, qp, fs, p in session.execute(q)
     ]
+
+
+class BehaviourTruth(BaseModel):
+    session_index: int | None
+    success: list[float | None]
+
+
+@router.get("/api/admin/studies/{slug}/participants/{pid}/behaviour", response_model=BehaviourTruth,
+            responses={**EADMIN, 404: {"description": "no such participant"}})
+def behaviour_truth(slug: str, pid: str, session: SessionDep, _: AdminDep) -> BehaviourTruth:
+    """Whether the recent-behaviour clips of the participant's latest session reached the goal (for simulated
+    participants' stopping rules; never shown to participants)."""
+    from server.queries.models import BehaviourClip
+    from server.runs.models import Run
+    from server.studies.models import Study
+
+    p = session.scalar(select(Participant).join(Study, Study.id == Participant.study_id)
+                       .where(Study.slug == slug, Participant.external_id == pid))
+    if p is None:
+        raise HTTPException(status.HTTP_404_NOT_FOUND, f"no participant {pid!r} in study {slug!r}")
+    fs = session.scalar(select(FeedbackSession).join(Run, Run.id == FeedbackSession.run_id)
+                        .where(Run.participant_id == p.id).order_by(FeedbackSession.index.desc()).limit(1))
+    if fs is None:
+        return BehaviourTruth(session_index=None, success=[])
+    clips = session.scalars(select(BehaviourClip).where(BehaviourClip.session_id == fs.id)
+                            .order_by(BehaviourClip.position))
+    return BehaviourTruth(session_index=fs.index, success=[c.success for c in clips])

@@ -1,0 +1,150 @@
+"""Server commands: ``prefstudy serve``, ``up``, ``study create``."""
+
+from __future__ import annotations
+
+import argparse
+import os
+import signal
+import subprocess
+import sys
+import time
+import tomllib
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def migrate(url: str) -> None:
+    """``alembic upgrade head`` on ``url``: the only way the schema is made or changed."""
+    from alembic import command
+    from alembic.config import Config
+
+    cfg = Config(str(ROOT / "alembic.ini"))
+    cfg.set_main_option("sqlalchemy.url", url)
+    command.upgrade(cfg, "head")
+
+
+def load_study_file(path: Path) -> dict:
+    text = path.read_text()
+    if path.suffix.lower() in (".yaml", ".yml"):
+        import yaml
+
+        data = yaml.safe_load(text)
+    else:
+        data = tomllib.loads(text)
+    if not isinstance(data, dict):
+        raise ValueError(f"{path}: a study definition is a table of settings")
+    return data
+
+
+def create_study_from_file(path: Path, exist_ok: bool = False) -> str:
+    from pydantic import ValidationError
+    from sqlalchemy.orm import sessionmaker
+
+    from server.core.db import make_engine
+    from server.core.settings import get_settings
+    from server.studies.schemas import StudyCreate
+    from server.studies.service import create_study
+
+    settings = get_settings()
+    try:
+        data = StudyCreate(**load_study_file(path))
+    except ValidationError as e:
+        raise ValueError(f"{path}: {e}") from None
+    migrate(settings.resolved_database_url)
+    engine = make_engine(settings.resolved_database_url)
+    from fastapi import HTTPException
+    try:
+        with sessionmaker(engine)() as s:
+            create_study(session=s, data=data)
+    except HTTPException as e:
+        if not (exist_ok and e.status_code == 409):
+            raise ValueError(str(e.detail)) from None
+    finally:
+        engine.dispose()
+    return data.slug
+
+
+def serve(host: str, port: int) -> int:
+    import uvicorn
+
+    from server.core.settings import get_settings
+    from server.main import create_app
+
+    settings = get_settings()
+    migrate(settings.resolved_database_url)
+    uvicorn.run(create_app(settings), host=host, port=port, log_level="warning", timeout_graceful_shutdown=5)
+    return 0
+
+
+def up(port: int, data_dir: Path, study_file: Path) -> int:
+    """Server + one worker + the demo study on SQLite, as separate processes; Ctrl-C stops both."""
+    import httpx
+
+    data_dir = data_dir.resolve()
+    env = {**os.environ, "PREFSTUDY_DATA_DIR": str(data_dir / "server")}
+    os.environ.update(env)
+    slug = create_study_from_file(study_file, exist_ok=True)
+    base = f"http://127.0.0.1:{port}"
+    server = subprocess.Popen([sys.executable, "-m", "prefstudy", "serve", "--port", str(port)], env=env)
+    try:
+        deadline = time.monotonic() + 60
+        while True:
+            try:
+                if httpx.get(f"{base}/healthz", timeout=2).status_code == 200:
+                    break
+            except httpx.TransportError:
+                pass
+            if server.poll() is not None or time.monotonic() > deadline:
+                print("prefstudy up: the server did not start", file=sys.stderr)
+                return 1
+            time.sleep(0.3)
+        worker = subprocess.Popen([sys.executable, "-m", "prefstudy", "worker", "--server", base, "--data-dir",
+                                   str(data_dir / "worker")], env=env)
+        print(f"\nprefstudy is up: server {base} (SQLite in {data_dir / 'server'}), one worker.\n"
+              f"A participant opens:  {base}/study/{slug}?pid=YOUR-NAME\n"
+              f"The first pair appears within about a minute of consenting (the agent explores first).\n"
+              f"Press Ctrl-C to stop both.\n", flush=True)
+        while server.poll() is None and worker.poll() is None:
+            time.sleep(0.5)
+        return 1
+    except KeyboardInterrupt:
+        return 0
+    finally:
+        for proc in (locals().get("worker"), server):
+            if proc is not None and proc.poll() is None:
+                proc.send_signal(signal.SIGINT)
+        for proc in (locals().get("worker"), server):
+            if proc is not None:
+                try:
+                    proc.wait(timeout=15)
+                except subprocess.TimeoutExpired:
+                    proc.kill()
+
+
+def main(argv: list[str]) -> int:
+    p = argparse.ArgumentParser(prog="prefstudy")
+    sub = p.add_subparsers(dest="cmd", required=True)
+    s = sub.add_parser("serve", help="run the study server (migrates the database first)")
+    s.add_argument("--host", default="127.0.0.1")
+    s.add_argument("--port", type=int, default=8000)
+    u = sub.add_parser("up", help="server + worker + demo study on SQLite")
+    u.add_argument("--port", type=int, default=8000)
+    u.add_argument("--data-dir", type=Path, default=Path("prefstudy-data"))
+    u.add_argument("--study", type=Path, default=ROOT / "examples" / "demo-study.toml")
+    st = sub.add_parser("study", help="manage studies")
+    st_sub = st.add_subparsers(dest="study_cmd", required=True)
+    c = st_sub.add_parser("create", help="create a study from a TOML or YAML file")
+    c.add_argument("file", type=Path)
+    args = p.parse_args(argv)
+    try:
+        if args.cmd == "serve":
+            return serve(args.host, args.port)
+        if args.cmd == "up":
+            return up(args.port, args.data_dir, args.study)
+        slug = create_study_from_file(args.file)
+        print(f"created study {slug!r}")
+        return 0
+    except (ValueError, OSError, tomllib.TOMLDecodeError) as e:
+        print(f"prefstudy {args.cmd}: error: {e}", file=sys.stderr)
+        return 2

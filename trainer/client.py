@@ -1,0 +1,108 @@
+"""HTTP client of the study server's trainer API (the trainer and the server share only this API).
+
+Every call retries connection failures and 5xx answers with backoff for up to ``retry_s`` seconds, so a worker
+rides out a server restart; 4xx answers raise :class:`ApiError` at once.
+"""
+
+from __future__ import annotations
+
+import time
+from pathlib import Path
+from typing import Any
+
+import httpx
+
+
+class ApiError(RuntimeError):
+    def __init__(self, status: int, detail: str) -> None:
+        super().__init__(f"{status}: {detail}")
+        self.status, self.detail = status, detail
+
+
+class RunLost(ApiError):
+    """The run's token no longer holds it (another worker claimed it after our lease expired)."""
+
+
+def _request(http: httpx.Client, method: str, url: str, retry_s: float, **kw: Any) -> httpx.Response:
+    deadline, delay = time.monotonic() + retry_s, 0.2
+    while True:
+        try:
+            r = http.request(method, url, **kw)
+        except (httpx.TransportError, httpx.TimeoutException):
+            if time.monotonic() > deadline:
+                raise
+        else:
+            if r.status_code < 500:
+                if r.status_code == 409 and "claimed by another worker" in r.text:
+                    raise RunLost(r.status_code, r.json().get("detail", r.text))
+                if r.status_code >= 400:
+                    try:
+                        detail = r.json().get("detail", r.text)
+                    except ValueError:
+                        detail = r.text
+                    raise ApiError(r.status_code, str(detail))
+                return r
+            if time.monotonic() > deadline:
+                raise ApiError(r.status_code, r.text)
+        time.sleep(delay)
+        delay = min(delay * 2, 2.0)
+
+
+class TrainerClient:
+    """Worker-level calls (authenticated by the worker token)."""
+
+    def __init__(self, server: str, worker_token: str, retry_s: float = 120.0, timeout_s: float = 60.0) -> None:
+        self.server, self.retry_s = server.rstrip("/"), retry_s
+        self.http = httpx.Client(base_url=self.server, timeout=timeout_s)
+        self._auth = {"Authorization": f"Bearer {worker_token}"}
+
+    def claim(self, worker_id: str) -> dict[str, Any] | None:
+        r = _request(self.http, "POST", "/api/trainer/claim", self.retry_s, json={"worker_id": worker_id},
+                     headers=self._auth)
+        return None if r.status_code == 204 else r.json()
+
+    def run(self, run_id: int, token: str) -> RunClient:
+        return RunClient(self, run_id, token)
+
+    def close(self) -> None:
+        self.http.close()
+
+
+class RunClient:
+    """Calls for one claimed run (authenticated by the run's token)."""
+
+    def __init__(self, parent: TrainerClient, run_id: int, token: str) -> None:
+        self.p, self.run_id = parent, run_id
+        self._auth = {"Authorization": f"Bearer {token}"}
+        self._base = f"/api/trainer/runs/{run_id}"
+
+    def _call(self, method: str, path: str, headers: dict[str, str] | None = None, **kw: Any) -> httpx.Response:
+        h = {**self._auth, **(headers or {})}
+        return _request(self.p.http, method, self._base + path, self.p.retry_s, headers=h, **kw)
+
+    def heartbeat(self, progress: dict[str, Any]) -> dict[str, Any]:
+        return self._call("POST", "/heartbeat", json=progress).json()
+
+    def put_clip(self, path: Path, sha256: str) -> None:
+        self._call("PUT", f"/clips/{sha256}", content=Path(path).read_bytes(), headers={"content-type": "video/mp4"})
+
+    def create_session(self, index: int, step: int, size: int) -> dict[str, Any]:
+        return self._call("POST", "/sessions", json={"index": index, "step": step, "size": size}).json()
+
+    def add_pair(self, index: int, pair: dict[str, Any]) -> None:
+        self._call("POST", f"/sessions/{index}/pairs", json=pair)
+
+    def add_behaviour(self, index: int, clips: list[str], success: list[float]) -> None:
+        self._call("POST", f"/sessions/{index}/behaviour", json={"clips": clips, "success": success})
+
+    def session_labels(self, index: int, wait_s: float) -> dict[str, Any]:
+        return self._call("GET", f"/sessions/{index}/labels", params={"wait": wait_s}).json()
+
+    def post_metric(self, step: int, feedback_used: int, success_rate: float, values: dict[str, Any]) -> None:
+        self._call("POST", "/metrics", json={"step": step, "feedback_used": feedback_used,
+                                             "success_rate": success_rate, "values": values})
+
+    def finish(self, reason: str, failed: bool = False, step: int | None = None,
+               feedback_used: int | None = None) -> None:
+        self._call("POST", "/finish", json={"reason": reason, "failed": failed, "step": step,
+                                             "feedback_used": feedback_used})

@@ -1,0 +1,135 @@
+"""``prefstudy oracle-labeller``: simulated participants that go through the public participant API.
+
+Each simulated participant enters with a pid, consents, and answers every pair its page shows, using the true
+returns that only the admin-scoped endpoint reveals (never a participant response), through a scripted teacher
+(oracle, mistake or noisy: rules that need only the two segments' returns). At the end of a session it continues,
+or ends training by ``--stop-rule``: ``budget`` (never; the run ends when the budget is spent) or ``both-succeed``
+(training is complete once both recent-behaviour clips of a session reached the goal).
+"""
+
+from __future__ import annotations
+
+import logging
+import random
+import threading
+import time
+from dataclasses import dataclass
+from typing import Any
+
+import httpx
+import numpy as np
+
+from trainer.teachers import make_teacher
+
+log = logging.getLogger("prefstudy.labeller")
+SUPPORTED = ("oracle", "mistake", "noisy")
+
+
+@dataclass
+class LabellerConfig:
+    """``prefstudy oracle-labeller``: simulated participants labelling through the participant API."""
+
+    server: str = "http://127.0.0.1:8000"
+    """Base URL of the study server."""
+    study: str = "demo"
+    """Study slug."""
+    participants: int = 1
+    """Simulated participants, labelling concurrently."""
+    teacher: str = "oracle"
+    """oracle, mistake (eps 0.1) or noisy (beta 1)."""
+    admin_token: str = ""
+    """Admin token for true returns (default: $PREFSTUDY_ADMIN_TOKEN, else the development token)."""
+    pid_prefix: str = "oracle"
+    """Participant ids are <prefix>-<n>."""
+    seed: int = 0
+    """Seed of the teachers and of the simulated response times."""
+    stop_rule: str = "budget"
+    """budget: continue until the run ends; both-succeed: end training when both behaviour clips reach the goal."""
+    timeout_s: float = 3600.0
+    """Give up after this long."""
+    poll_s: float = 0.3
+    """Seconds between polls while the agent trains."""
+
+
+@dataclass
+class ParticipantResult:
+    pid: str
+    labels: int
+    sessions: int
+    finish: str
+
+
+def play(cfg: LabellerConfig, n: int, admin: dict[str, str]) -> ParticipantResult:
+    pid = f"{cfg.pid_prefix}-{n}"
+    teacher = make_teacher(cfg.teacher, np.random.default_rng(cfg.seed * 1000 + n))
+    rnd = random.Random(cfg.seed * 1000 + n)
+    labels = sessions = 0
+    deadline = time.monotonic() + cfg.timeout_s
+    with httpx.Client(base_url=cfg.server, timeout=60) as http:
+        r = http.post(f"/api/studies/{cfg.study}/enter", json={"pid": pid})
+        r.raise_for_status()
+        study = http.get(f"/api/studies/{cfg.study}").json()
+        http.post("/api/me/consent", json={"agree": True, "consent_version": study["consent_version"]}).raise_for_status()
+        while time.monotonic() < deadline:
+            try:
+                nxt = http.get("/api/me/next").json()
+            except httpx.TransportError:
+                time.sleep(1.0)  # the server restarts: try again
+                continue
+            state = nxt["state"]
+            if state == "finished":
+                return ParticipantResult(pid, labels, sessions, "finished")
+            if state == "query":
+                q = nxt["query"]
+                truth = http.get(f"/api/admin/queries/{q['query_id']}/truth", headers=admin).json()
+                ans = teacher.label(np.array([[truth["true_return0"]]]), np.array([[truth["true_return1"]]]))
+                y = float(ans.labels[0])
+                choice = "equal" if y == 0.5 else ("right" if y == 1.0 else "left")
+                body: dict[str, Any] = {"query_id": q["query_id"], "choice": choice,
+                                        "response_ms": rnd.randint(400, 2500)}
+                if q["ask_goal"]:
+                    body["goal_answer"] = "far"
+                r = http.post("/api/me/labels", json=body)
+                if r.status_code not in (200, 201):
+                    raise RuntimeError(f"label refused: {r.status_code} {r.text}")
+                labels += r.status_code == 201
+            elif state == "session_end":
+                sessions += 1
+                decision = "continue"
+                if cfg.stop_rule == "both-succeed":
+                    ok = http.get(f"/api/admin/studies/{cfg.study}/participants/{pid}/behaviour", headers=admin)
+                    success = ok.json()["success"] if ok.status_code == 200 else []
+                    if len(success) >= 2 and all(s is not None and s > 0 for s in success):
+                        decision = "complete"
+                http.post("/api/me/decision", json={"decision": decision}).raise_for_status()
+            else:
+                time.sleep(cfg.poll_s)
+    return ParticipantResult(pid, labels, sessions, "timeout")
+
+
+def run_labeller(cfg: LabellerConfig) -> list[ParticipantResult]:
+    import os
+
+    if cfg.teacher not in SUPPORTED:
+        raise ValueError(f"--teacher must be one of {', '.join(SUPPORTED)} (rules that need only segment returns)")
+    if cfg.stop_rule not in ("budget", "both-succeed"):
+        raise ValueError("--stop-rule must be budget or both-succeed")
+    token = cfg.admin_token or os.environ.get("PREFSTUDY_ADMIN_TOKEN", "dev-admin-token")
+    admin = {"Authorization": f"Bearer {token}"}
+    results: list[ParticipantResult | None] = [None] * cfg.participants
+    errors: list[BaseException] = []
+
+    def go(i: int) -> None:
+        try:
+            results[i] = play(cfg, i + 1, admin)
+        except BaseException as e:
+            errors.append(e)
+
+    threads = [threading.Thread(target=go, args=(i,)) for i in range(cfg.participants)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    if errors:
+        raise errors[0]
+    return [r for r in results if r is not None]
