@@ -54,6 +54,7 @@ def create_study_from_file(path: Path, exist_ok: bool = False) -> str:
     migrate(settings.resolved_database_url)
     engine = make_engine(settings.resolved_database_url)
     from fastapi import HTTPException
+
     try:
         with sessionmaker(engine)() as s:
             create_study(session=s, data=data)
@@ -99,12 +100,17 @@ def up(port: int, data_dir: Path, study_file: Path) -> int:
                 print("prefstudy up: the server did not start", file=sys.stderr)
                 return 1
             time.sleep(0.3)
-        worker = subprocess.Popen([sys.executable, "-m", "prefstudy", "worker", "--server", base, "--data-dir",
-                                   str(data_dir / "worker")], env=env)
-        print(f"\nprefstudy is up: server {base} (SQLite in {data_dir / 'server'}), one worker.\n"
-              f"A participant opens:  {base}/study/{slug}?pid=YOUR-NAME\n"
-              f"The first pair appears within about a minute of consenting (the agent explores first).\n"
-              f"Press Ctrl-C to stop both.\n", flush=True)
+        worker = subprocess.Popen(
+            [sys.executable, "-m", "prefstudy", "worker", "--server", base, "--data-dir", str(data_dir / "worker")],
+            env=env,
+        )
+        print(
+            f"\nprefstudy is up: server {base} (SQLite in {data_dir / 'server'}), one worker.\n"
+            f"A participant opens:  {base}/study/{slug}?pid=YOUR-NAME\n"
+            f"The first pair appears within about a minute of consenting (the agent explores first).\n"
+            f"Press Ctrl-C to stop both.\n",
+            flush=True,
+        )
         while server.poll() is None and worker.poll() is None:
             time.sleep(0.5)
         return 1

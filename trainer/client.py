@@ -57,8 +57,9 @@ class TrainerClient:
         self._auth = {"Authorization": f"Bearer {worker_token}"}
 
     def claim(self, worker_id: str) -> dict[str, Any] | None:
-        r = _request(self.http, "POST", "/api/trainer/claim", self.retry_s, json={"worker_id": worker_id},
-                     headers=self._auth)
+        r = _request(
+            self.http, "POST", "/api/trainer/claim", self.retry_s, json={"worker_id": worker_id}, headers=self._auth
+        )
         return None if r.status_code == 204 else r.json()
 
     def run(self, run_id: int, token: str) -> RunClient:
@@ -99,10 +100,15 @@ class RunClient:
         return self._call("GET", f"/sessions/{index}/labels", params={"wait": wait_s}).json()
 
     def post_metric(self, step: int, feedback_used: int, success_rate: float, values: dict[str, Any]) -> None:
-        self._call("POST", "/metrics", json={"step": step, "feedback_used": feedback_used,
-                                             "success_rate": success_rate, "values": values})
+        self._call(
+            "POST",
+            "/metrics",
+            json={"step": step, "feedback_used": feedback_used, "success_rate": success_rate, "values": values},
+        )
 
-    def finish(self, reason: str, failed: bool = False, step: int | None = None,
-               feedback_used: int | None = None) -> None:
-        self._call("POST", "/finish", json={"reason": reason, "failed": failed, "step": step,
-                                             "feedback_used": feedback_used})
+    def finish(
+        self, reason: str, failed: bool = False, step: int | None = None, feedback_used: int | None = None
+    ) -> None:
+        self._call(
+            "POST", "/finish", json={"reason": reason, "failed": failed, "step": step, "feedback_used": feedback_used}
+        )

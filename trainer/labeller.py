@@ -69,7 +69,9 @@ def play(cfg: LabellerConfig, n: int, admin: dict[str, str]) -> ParticipantResul
         r = http.post(f"/api/studies/{cfg.study}/enter", json={"pid": pid})
         r.raise_for_status()
         study = http.get(f"/api/studies/{cfg.study}").json()
-        http.post("/api/me/consent", json={"agree": True, "consent_version": study["consent_version"]}).raise_for_status()
+        http.post(
+            "/api/me/consent", json={"agree": True, "consent_version": study["consent_version"]}
+        ).raise_for_status()
         while time.monotonic() < deadline:
             try:
                 nxt = http.get("/api/me/next").json()
@@ -85,8 +87,11 @@ def play(cfg: LabellerConfig, n: int, admin: dict[str, str]) -> ParticipantResul
                 ans = teacher.label(np.array([[truth["true_return0"]]]), np.array([[truth["true_return1"]]]))
                 y = float(ans.labels[0])
                 choice = "equal" if y == 0.5 else ("right" if y == 1.0 else "left")
-                body: dict[str, Any] = {"query_id": q["query_id"], "choice": choice,
-                                        "response_ms": rnd.randint(400, 2500)}
+                body: dict[str, Any] = {
+                    "query_id": q["query_id"],
+                    "choice": choice,
+                    "response_ms": rnd.randint(400, 2500),
+                }
                 if q["ask_goal"]:
                     body["goal_answer"] = "far"
                 r = http.post("/api/me/labels", json=body)

@@ -74,8 +74,17 @@ class RemoteTeacher:
     def _render(self, session: QuerySession, env_id: str) -> Any:
         from trainer.render import PairRequest
 
-        reqs = [PairRequest(env_id, session.contexts[i, 0], session.states[i, 0], session.contexts[i, 1],
-                            session.states[i, 1], f"s{session.index}-q{i}") for i in range(len(session.states))]
+        reqs = [
+            PairRequest(
+                env_id,
+                session.contexts[i, 0],
+                session.states[i, 0],
+                session.contexts[i, 1],
+                session.states[i, 1],
+                f"s{session.index}-q{i}",
+            )
+            for i in range(len(session.states))
+        ]
         return self.pool.iter_session(reqs, self.clip_dir)
 
     def submit(self, session: QuerySession) -> None:
@@ -89,20 +98,35 @@ class RemoteTeacher:
         for pos, rendered in enumerate(self._render(session, env_id)):
             self.run.put_clip(rendered.clip0, rendered.sha256_0)
             self.run.put_clip(rendered.clip1, rendered.sha256_1)
-            self.run.add_pair(session.index, {
-                "position": pos, "segment0": ids[pos][0], "segment1": ids[pos][1], "clip0": rendered.sha256_0,
-                "clip1": rendered.sha256_1, "true_return0": float(r0[pos]), "true_return1": float(r1[pos]),
-            })
+            self.run.add_pair(
+                session.index,
+                {
+                    "position": pos,
+                    "segment0": ids[pos][0],
+                    "segment1": ids[pos][1],
+                    "clip0": rendered.sha256_0,
+                    "clip1": rendered.sha256_1,
+                    "true_return0": float(r0[pos]),
+                    "true_return1": float(r1[pos]),
+                },
+            )
         # the agent's recent behaviour for the end-of-session page: the last steps of the latest episodes
         b = len(session.behaviour_states)
         if b >= 2:
-            req = PairRequest(env_id, session.behaviour_contexts[-2], session.behaviour_states[-2],
-                              session.behaviour_contexts[-1], session.behaviour_states[-1], f"s{session.index}-b")
+            req = PairRequest(
+                env_id,
+                session.behaviour_contexts[-2],
+                session.behaviour_states[-2],
+                session.behaviour_contexts[-1],
+                session.behaviour_states[-1],
+                f"s{session.index}-b",
+            )
             (done,) = list(self.pool.iter_session([req], self.clip_dir))
             self.run.put_clip(done.clip0, done.sha256_0)
             self.run.put_clip(done.clip1, done.sha256_1)
-            self.run.add_behaviour(session.index, [done.sha256_0, done.sha256_1],
-                                   [float(x) for x in session.behaviour_success[-2:]])
+            self.run.add_behaviour(
+                session.index, [done.sha256_0, done.sha256_1], [float(x) for x in session.behaviour_success[-2:]]
+            )
 
     def collect(self, session: QuerySession) -> TeacherAnswer:
         m = len(session.states)
@@ -140,7 +164,7 @@ class Heartbeat(threading.Thread):
         except (ApiError, OSError) as e:  # the server is away: keep training, the lease may lapse
             log.warning("heartbeat failed: %s", e)
 
-    def run(self) -> None:  # type: ignore[override]
+    def run(self) -> None:
         while not self._done.wait(self.period):
             self.beat()
 
@@ -160,8 +184,17 @@ def run_one(client: TrainerClient, claim: dict[str, Any], cfg: WorkerConfig, poo
     try:
         if unknown:
             raise ValueError(f"unknown trainer options {unknown}")
-        tcfg = resolve(TrainConfig(**{**opts, "out": str(run_dir), "resume": (run_dir / "checkpoint.pt").exists(),
-                                      "stop_at_budget": True, "progress": False}))
+        tcfg = resolve(
+            TrainConfig(
+                **{
+                    **opts,
+                    "out": str(run_dir),
+                    "resume": (run_dir / "checkpoint.pt").exists(),
+                    "stop_at_budget": True,
+                    "progress": False,
+                }
+            )
+        )
     except (TypeError, ValueError) as e:
         run.finish(f"bad config: {e}"[:32], failed=True)
         return "failed"
@@ -202,8 +235,12 @@ def post_new_metrics(run: RunClient, run_dir: Path, seen: int) -> int:
     rows = read_csv(run_dir / "metrics.csv")
     for row in rows[seen:]:
         sr = float(row["success_rate"])
-        run.post_metric(int(row["step"]), int(row["feedback_used"]), sr if math.isfinite(sr) else 0.0,
-                        {k: v for k, v in row.items() if k not in ("step", "feedback_used", "success_rate")})
+        run.post_metric(
+            int(row["step"]),
+            int(row["feedback_used"]),
+            sr if math.isfinite(sr) else 0.0,
+            {k: v for k, v in row.items() if k not in ("step", "feedback_used", "success_rate")},
+        )
     return len(rows)
 
 
@@ -216,8 +253,10 @@ def run_worker(cfg: WorkerConfig) -> int:
     token = cfg.worker_token or os.environ.get("PREFSTUDY_WORKER_TOKEN", "dev-worker-token")
     worker_id = cfg.worker_id or f"{socket.gethostname()}-{os.getpid()}"
     client = TrainerClient(cfg.server, token)
-    settings = RenderSettings(width=cfg.render_width, height=cfg.render_height,
-                              **({"fps": cfg.render_fps} if cfg.render_fps else {}))
+    settings = RenderSettings(width=cfg.render_width, height=cfg.render_height)
+    if cfg.render_fps:
+        settings = dataclasses.replace(settings, fps=cfg.render_fps)
+    )
     pool = RenderPool(settings, workers=cfg.render_workers or None)
     idle_since = time.monotonic()
     try:

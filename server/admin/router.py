@@ -7,13 +7,13 @@ from pydantic import BaseModel
 from sqlalchemy import select
 
 from server.core.db import SessionDep
+from server.core.responses import EADMIN
 from server.core.security import AdminDep
 from server.labels.models import Label
 from server.participants.models import Participant
 from server.queries.models import FeedbackSession, QueryPair
 
 router = APIRouter(tags=["admin"])
-EADMIN = {401: {"description": "no admin token"}, 403: {"description": "wrong admin token"}}
 
 
 class QueryTruth(BaseModel):
@@ -88,8 +88,11 @@ class BehaviourTruth(BaseModel):
     success: list[float | None]
 
 
-@router.get("/api/admin/studies/{slug}/participants/{pid}/behaviour", response_model=BehaviourTruth,
-            responses={**EADMIN, 404: {"description": "no such participant"}})
+@router.get(
+    "/api/admin/studies/{slug}/participants/{pid}/behaviour",
+    response_model=BehaviourTruth,
+    responses={**EADMIN, 404: {"description": "no such participant"}},
+)
 def behaviour_truth(slug: str, pid: str, session: SessionDep, _: AdminDep) -> BehaviourTruth:
     """Whether the recent-behaviour clips of the participant's latest session reached the goal (for simulated
     participants' stopping rules; never shown to participants)."""
@@ -97,14 +100,23 @@ def behaviour_truth(slug: str, pid: str, session: SessionDep, _: AdminDep) -> Be
     from server.runs.models import Run
     from server.studies.models import Study
 
-    p = session.scalar(select(Participant).join(Study, Study.id == Participant.study_id)
-                       .where(Study.slug == slug, Participant.external_id == pid))
+    p = session.scalar(
+        select(Participant)
+        .join(Study, Study.id == Participant.study_id)
+        .where(Study.slug == slug, Participant.external_id == pid)
+    )
     if p is None:
         raise HTTPException(status.HTTP_404_NOT_FOUND, f"no participant {pid!r} in study {slug!r}")
-    fs = session.scalar(select(FeedbackSession).join(Run, Run.id == FeedbackSession.run_id)
-                        .where(Run.participant_id == p.id).order_by(FeedbackSession.index.desc()).limit(1))
+    fs = session.scalar(
+        select(FeedbackSession)
+        .join(Run, Run.id == FeedbackSession.run_id)
+        .where(Run.participant_id == p.id)
+        .order_by(FeedbackSession.index.desc())
+        .limit(1)
+    )
     if fs is None:
         return BehaviourTruth(session_index=None, success=[])
-    clips = session.scalars(select(BehaviourClip).where(BehaviourClip.session_id == fs.id)
-                            .order_by(BehaviourClip.position))
+    clips = session.scalars(
+        select(BehaviourClip).where(BehaviourClip.session_id == fs.id).order_by(BehaviourClip.position)
+    )
     return BehaviourTruth(session_index=fs.index, success=[c.success for c in clips])

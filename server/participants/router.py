@@ -6,6 +6,7 @@ from fastapi import APIRouter, Response
 from pydantic import BaseModel, ConfigDict
 
 from server.core.db import SessionDep
+from server.core.responses import EPARTICIPANT
 from server.core.security import COOKIE_NAME, CurrentParticipant, SettingsDep, participant_cookie
 from server.participants import service
 from server.participants.schemas import ConsentRequest, EnterRequest, ParticipantState
@@ -13,7 +14,7 @@ from server.studies.models import Study
 from server.studies.service import get_study
 
 router = APIRouter(tags=["participants"])
-E401 = {401: {"description": "no or invalid participant session"}}
+E401 = EPARTICIPANT
 
 
 @router.post(

@@ -10,11 +10,12 @@ from fastapi.responses import FileResponse
 from pydantic import BaseModel, ConfigDict
 
 from server.core.db import SessionDep
+from server.core.responses import ERUN
 from server.core.security import CurrentParticipant, SettingsDep
 from server.participants.service import require_consent
 from server.queries import service
 from server.queries.schemas import BehaviourIn, NextView, PairIn, SessionIn, SessionLabels, SessionOut
-from server.runs.router import ERUN, RunDep
+from server.runs.router import RunDep
 from server.runs.service import authenticate_run
 from server.studies.models import Study
 

@@ -4,14 +4,14 @@ from fastapi import APIRouter, status
 from sqlalchemy import select
 
 from server.core.db import SessionDep
+from server.core.responses import E404_STUDY, EADMIN
 from server.core.security import AdminDep
 from server.studies import service
 from server.studies.models import Study
 from server.studies.schemas import StudyAdmin, StudyCreate, StudyPublic
 
 router = APIRouter(tags=["studies"])
-E404 = {404: {"description": "no such study"}}
-EADMIN = {401: {"description": "no admin token"}, 403: {"description": "wrong admin token"}}
+E404 = E404_STUDY
 
 
 @router.get("/api/studies/{slug}", response_model=StudyPublic, responses=E404)

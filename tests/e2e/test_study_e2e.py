@@ -20,8 +20,19 @@ from server.core.all_models import FeedbackSession, Label, Participant, QueryPai
 from tests.server.conftest import study_body
 
 ROOT = Path(__file__).resolve().parents[2]
-TINY = dict(seed_steps=500, pretrain_steps=500, eval_every=500, eval_episodes=1, hidden=32, depth=2, batch_size=32,
-            reward_epochs=2, ad_batch=32, reset_updates=5, checkpoint_every=500)
+TINY = dict(
+    seed_steps=500,
+    pretrain_steps=500,
+    eval_every=500,
+    eval_episodes=1,
+    hidden=32,
+    depth=2,
+    batch_size=32,
+    reward_epochs=2,
+    ad_batch=32,
+    reset_updates=5,
+    checkpoint_every=500,
+)
 
 
 def free_port() -> int:
@@ -31,15 +42,21 @@ def free_port() -> int:
 
 
 def start(args: list[str], env: dict[str, str], log: Path) -> subprocess.Popen:
-    return subprocess.Popen([sys.executable, "-m", "prefstudy", *args], env=env, cwd=ROOT,
-                            stdout=log.open("w"), stderr=subprocess.STDOUT)
+    return subprocess.Popen(
+        [sys.executable, "-m", "prefstudy", *args], env=env, cwd=ROOT, stdout=log.open("w"), stderr=subprocess.STDOUT
+    )
 
 
 @pytest.fixture
 def platform(db_url, tmp_path):
     port = free_port()
-    env = {**os.environ, "PREFSTUDY_DATABASE_URL": db_url, "PREFSTUDY_DATA_DIR": str(tmp_path / "server"),
-           "PREFSTUDY_LEASE_SECONDS": "10", "PYTHONPATH": str(ROOT)}
+    env = {
+        **os.environ,
+        "PREFSTUDY_DATABASE_URL": db_url,
+        "PREFSTUDY_DATA_DIR": str(tmp_path / "server"),
+        "PREFSTUDY_LEASE_SECONDS": "10",
+        "PYTHONPATH": str(ROOT),
+    }
     procs = [start(["serve", "--port", str(port)], env, tmp_path / "server.log")]
     base = f"http://127.0.0.1:{port}"
     deadline = time.monotonic() + 60
@@ -51,14 +68,45 @@ def platform(db_url, tmp_path):
             pass
         assert procs[0].poll() is None and time.monotonic() < deadline, (tmp_path / "server.log").read_text()
         time.sleep(0.2)
-    r = httpx.post(f"{base}/api/admin/studies", headers={"Authorization": "Bearer dev-admin-token"},
-                   json=study_body(feedback_budget=4, queries_per_session=2, feedback_every=500, segment_length=10,
-                                   steps=3000, trainer_options=TINY))
+    r = httpx.post(
+        f"{base}/api/admin/studies",
+        headers={"Authorization": "Bearer dev-admin-token"},
+        json=study_body(
+            feedback_budget=4,
+            queries_per_session=2,
+            feedback_every=500,
+            segment_length=10,
+            steps=3000,
+            trainer_options=TINY,
+        ),
+    )
     assert r.status_code == 201, r.text
     for w in range(2):
-        procs.append(start(["worker", "--server", base, "--data-dir", str(tmp_path / "worker"), "--worker-id",
-                            f"w{w}", "--render-width", "64", "--render-height", "64", "--render-workers", "1",
-                            "--poll-s", "0.5", "--max-idle-s", "120"], env, tmp_path / f"worker{w}.log"))
+        procs.append(
+            start(
+                [
+                    "worker",
+                    "--server",
+                    base,
+                    "--data-dir",
+                    str(tmp_path / "worker"),
+                    "--worker-id",
+                    f"w{w}",
+                    "--render-width",
+                    "64",
+                    "--render-height",
+                    "64",
+                    "--render-workers",
+                    "1",
+                    "--poll-s",
+                    "0.5",
+                    "--max-idle-s",
+                    "120",
+                ],
+                env,
+                tmp_path / f"worker{w}.log",
+            )
+        )
     yield base, env, tmp_path
     for p in procs:
         p.terminate()
@@ -71,9 +119,27 @@ def platform(db_url, tmp_path):
 
 def test_two_participants_label_through_the_platform(platform, db_url):
     base, env, tmp = platform
-    out = subprocess.run([sys.executable, "-m", "prefstudy", "oracle-labeller", "--server", base, "--study", "demo",
-                          "--participants", "2", "--timeout-s", "400"], env=env, cwd=ROOT, capture_output=True,
-                         text=True, timeout=480)
+    out = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "prefstudy",
+            "oracle-labeller",
+            "--server",
+            base,
+            "--study",
+            "demo",
+            "--participants",
+            "2",
+            "--timeout-s",
+            "400",
+        ],
+        env=env,
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        timeout=480,
+    )
     logs = "\n".join((tmp / f).read_text() for f in ("worker0.log", "worker1.log") if (tmp / f).exists())
     assert out.returncode == 0, out.stdout + out.stderr + logs
     assert "oracle-1: 4 labels over 2 sessions (finished)" in out.stdout
@@ -85,13 +151,21 @@ def test_two_participants_label_through_the_platform(platform, db_url):
             assert run.status == "finished" and run.phase == "budget" and run.feedback_used == 4
             p = s.get(Participant, run.participant_id)
             assert p.finish_reason == "budget" and p.consent_at is not None
-            db_labels = {(fs.index, qp.position, qp.segment0, qp.segment1): lab.y for lab, qp, fs in s.execute(
-                select(Label, QueryPair, FeedbackSession).join(QueryPair, QueryPair.id == Label.query_id)
-                .join(FeedbackSession, FeedbackSession.id == QueryPair.session_id).where(QueryPair.run_id == run.id))}
+            db_labels = {
+                (fs.index, qp.position, qp.segment0, qp.segment1): lab.y
+                for lab, qp, fs in s.execute(
+                    select(Label, QueryPair, FeedbackSession)
+                    .join(QueryPair, QueryPair.id == Label.query_id)
+                    .join(FeedbackSession, FeedbackSession.id == QueryPair.session_id)
+                    .where(QueryPair.run_id == run.id)
+                )
+            }
             assert len(db_labels) == 4
             # the labels the worker trained on, session by session, with the same segments
             with (tmp / "worker" / "runs" / f"run-{run.id}" / "queries.csv").open() as f:
-                trained = {(int(r["round"]), int(r["position"]), r["segment0"], r["segment1"]): float(r["label"])
-                           for r in csv.DictReader(f)}
+                trained = {
+                    (int(r["round"]), int(r["position"]), r["segment0"], r["segment1"]): float(r["label"])
+                    for r in csv.DictReader(f)
+                }
             assert trained == db_labels
     engine.dispose()

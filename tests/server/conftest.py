@@ -72,8 +72,15 @@ def db_url(request, tmp_path) -> Iterator[str]:
 
 @pytest.fixture
 def settings(db_url, tmp_path) -> Settings:
-    return Settings(database_url=db_url, data_dir=tmp_path / "data", admin_token="test-admin",
-                    worker_token="test-worker", secret_key="test-secret", lease_seconds=30.0, long_poll_seconds=2.0)
+    return Settings(
+        database_url=db_url,
+        data_dir=tmp_path / "data",
+        admin_token="test-admin",
+        worker_token="test-worker",
+        secret_key="test-secret",
+        lease_seconds=30.0,
+        long_poll_seconds=2.0,
+    )
 
 
 @pytest.fixture
@@ -88,10 +95,21 @@ def client(app) -> Iterator[TestClient]:
 
 
 def study_body(**kw) -> dict:
-    body = dict(slug="demo", title="Demo", env_id="metaworld/window-open", algo="adloss", feedback_budget=4,
-                queries_per_session=2, feedback_every=500, segment_length=10, steps=2000,
-                consent_text="You may stop at any time.", consent_version="1", task_text="Open the window.",
-                allowed_answers=["left", "right"])
+    body = dict(
+        slug="demo",
+        title="Demo",
+        env_id="metaworld/window-open",
+        algo="adloss",
+        feedback_budget=4,
+        queries_per_session=2,
+        feedback_every=500,
+        segment_length=10,
+        steps=2000,
+        consent_text="You may stop at any time.",
+        consent_version="1",
+        task_text="Open the window.",
+        allowed_answers=["left", "right"],
+    )
     body.update(kw)
     return body
 

@@ -14,8 +14,10 @@ from tests.server.conftest import ADMIN, WORKER, fake_mp4, study_body
 
 def counts(app) -> dict[str, int]:
     with app.state.sessionmaker() as s:
-        return {m.__tablename__: s.scalar(select(func.count()).select_from(m)) for m in
-                (Participant, Run, FeedbackSession, QueryPair, Label, Clip)}
+        return {
+            m.__tablename__: s.scalar(select(func.count()).select_from(m))
+            for m in (Participant, Run, FeedbackSession, QueryPair, Label, Clip)
+        }
 
 
 def enter(client: TestClient, pid: str, consent: bool = True) -> None:
@@ -45,9 +47,19 @@ def upload_session(client: TestClient, run: dict, index: int = 0, size: int = 2,
             assert client.put(f"/api/trainer/runs/{rid}/clips/{sha}", content=body, headers=h).status_code == 204
             pair.append(sha)
         shas += pair
-        r = client.post(f"/api/trainer/runs/{rid}/sessions/{index}/pairs", headers=h, json={
-            "position": pos, "segment0": f"e1:{pos}", "segment1": f"e2:{pos}", "clip0": pair[0], "clip1": pair[1],
-            "true_return0": 1.0 + pos, "true_return1": 5.0})
+        r = client.post(
+            f"/api/trainer/runs/{rid}/sessions/{index}/pairs",
+            headers=h,
+            json={
+                "position": pos,
+                "segment0": f"e1:{pos}",
+                "segment1": f"e2:{pos}",
+                "clip0": pair[0],
+                "clip1": pair[1],
+                "true_return0": 1.0 + pos,
+                "true_return1": 5.0,
+            },
+        )
         assert r.status_code == 204, r.text
     return shas
 
@@ -77,8 +89,10 @@ def test_participant_flow_and_labels_reach_the_worker(client, app):
     h = {"Authorization": f"Bearer {run['token']}"}
     part = client.get(f"/api/trainer/runs/{run['run_id']}/sessions/0/labels", headers=h).json()
     assert not part["complete"] and [lab["y"] for lab in part["labels"]] == [1.0]
-    r = client.post("/api/me/labels", json={"query_id": nxt["query"]["query_id"], "choice": "left",
-                                            "response_ms": 400, "goal_answer": "far"})
+    r = client.post(
+        "/api/me/labels",
+        json={"query_id": nxt["query"]["query_id"], "choice": "left", "response_ms": 400, "goal_answer": "far"},
+    )
     assert r.status_code == 201
     t0 = time.monotonic()
     done = client.get(f"/api/trainer/runs/{run['run_id']}/sessions/0/labels?wait=5", headers=h).json()
@@ -90,7 +104,7 @@ def test_participant_flow_and_labels_reach_the_worker(client, app):
 
 
 def test_every_participant_rule_is_a_clear_4xx_that_changes_nothing(client, app):
-    run, shas = setup_one(client)
+    _, shas = setup_one(client)
     q = client.get("/api/me/next").json()["query"]["query_id"]
     before = counts(app)
     bad = [
@@ -147,16 +161,19 @@ def test_consent_rules(client, app):
 def test_trainer_auth_lease_and_idempotent_uploads(client, app, settings):
     client.post("/api/admin/studies", json=study_body(), headers=ADMIN)
     assert client.post("/api/trainer/claim", json={"worker_id": "w"}).status_code == 401
-    assert client.post("/api/trainer/claim", json={"worker_id": "w"},
-                       headers={"Authorization": "Bearer nope"}).status_code == 403
+    assert (
+        client.post("/api/trainer/claim", json={"worker_id": "w"}, headers={"Authorization": "Bearer nope"}).status_code
+        == 403
+    )
     assert client.post("/api/trainer/claim", json={"worker_id": "w"}, headers=WORKER).status_code == 204
     enter(client, "erin")
     first = claim(client, "w1")
     assert first["config"]["env"] == "metaworld/window-open" and not first["resume"]
     assert client.post("/api/trainer/claim", json={"worker_id": "w2"}, headers=WORKER).status_code == 204
     h1 = {"Authorization": f"Bearer {first['token']}"}
-    hb = client.post(f"/api/trainer/runs/{first['run_id']}/heartbeat", json={"phase": "pretraining", "step": 5},
-                     headers=h1)
+    hb = client.post(
+        f"/api/trainer/runs/{first['run_id']}/heartbeat", json={"phase": "pretraining", "step": 5}, headers=h1
+    )
     assert hb.status_code == 200 and not hb.json()["stop"]
     # uploads: bad names, wrong bytes, not an mp4, too large -> 4xx, nothing stored
     sha, body = fake_mp4(1)
@@ -172,11 +189,18 @@ def test_trainer_auth_lease_and_idempotent_uploads(client, app, settings):
     assert counts(app)["clips"] == 0
     # a pair whose clip was never uploaded is refused: no half-made query
     client.post(f"/api/trainer/runs/{first['run_id']}/sessions", json={"index": 0, "step": 1, "size": 1}, headers=h1)
-    r = client.post(f"/api/trainer/runs/{first['run_id']}/sessions/0/pairs", headers=h1, json={
-        "position": 0, "segment0": "a", "segment1": "b", "clip0": sha, "clip1": sha})
+    r = client.post(
+        f"/api/trainer/runs/{first['run_id']}/sessions/0/pairs",
+        headers=h1,
+        json={"position": 0, "segment0": "a", "segment1": "b", "clip0": sha, "clip1": sha},
+    )
     assert r.status_code == 422 and counts(app)["query_pairs"] == 0
-    assert client.post(f"/api/trainer/runs/{first['run_id']}/sessions", json={"index": 5, "step": 1, "size": 1},
-                       headers=h1).status_code == 409  # sessions come in order
+    assert (
+        client.post(
+            f"/api/trainer/runs/{first['run_id']}/sessions", json={"index": 5, "step": 1, "size": 1}, headers=h1
+        ).status_code
+        == 409
+    )  # sessions come in order
     # the lease expires: another worker claims the run and resumes; the first worker's token is refused
     with app.state.sessionmaker() as s:
         run = s.get(Run, first["run_id"])
@@ -188,13 +212,20 @@ def test_trainer_auth_lease_and_idempotent_uploads(client, app, settings):
     assert second["run_id"] == first["run_id"] and second["resume"]
     assert client.post(f"/api/trainer/runs/{first['run_id']}/heartbeat", json={}, headers=h1).status_code == 409
     h2 = {"Authorization": f"Bearer {second['token']}"}
-    r = client.post(f"/api/trainer/runs/{first['run_id']}/sessions", json={"index": 0, "step": 1, "size": 1}, headers=h2)
+    r = client.post(
+        f"/api/trainer/runs/{first['run_id']}/sessions", json={"index": 0, "step": 1, "size": 1}, headers=h2
+    )
     assert r.status_code == 200 and not r.json()["created"]  # the resumed worker gets session 0 back
 
 
 def test_admin_routes_need_the_admin_token(client):
-    for method, path in (("get", "/api/admin/studies"), ("get", "/api/admin/runs"), ("get", "/api/admin/labels"),
-                         ("get", "/api/admin/queries/1/truth"), ("post", "/api/admin/studies")):
+    for method, path in (
+        ("get", "/api/admin/studies"),
+        ("get", "/api/admin/runs"),
+        ("get", "/api/admin/labels"),
+        ("get", "/api/admin/queries/1/truth"),
+        ("post", "/api/admin/studies"),
+    ):
         assert getattr(client, method)(path).status_code == 401
         assert getattr(client, method)(path, headers={"Authorization": "Bearer wrong"}).status_code == 403
     assert client.get("/api/admin/studies", headers=ADMIN).status_code == 200
