@@ -256,7 +256,6 @@ def run_worker(cfg: WorkerConfig) -> int:
     settings = RenderSettings(width=cfg.render_width, height=cfg.render_height)
     if cfg.render_fps:
         settings = dataclasses.replace(settings, fps=cfg.render_fps)
-    )
     pool = RenderPool(settings, workers=cfg.render_workers or None)
     idle_since = time.monotonic()
     try:
