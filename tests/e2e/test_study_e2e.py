@@ -21,6 +21,7 @@ from tests.server.conftest import study_body
 
 ROOT = Path(__file__).resolve().parents[2]
 TINY = dict(
+    threads=1,
     seed_steps=500,
     pretrain_steps=500,
     eval_every=500,

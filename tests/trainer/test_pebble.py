@@ -39,6 +39,7 @@ def tiny(algo: str, out: Path, **kw) -> TrainConfig:
         progress=False,
         out=str(out),
         seed=3,
+        threads=1,
     )
     base.update(kw)
     return TrainConfig(**base)
