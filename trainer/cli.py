@@ -122,7 +122,29 @@ def labeller_main(argv: list[str]) -> int:
     return 0 if all(r.finish == "finished" for r in results) else 1
 
 
-COMMANDS = {"train": train_main, "render": render_main, "worker": worker_main, "oracle-labeller": labeller_main}
+def plot_main(argv: list[str]) -> int:
+    from trainer.plot import PlotOptions, plot_command
+
+    p = parser_for(PlotOptions, "prefstudy plot")
+    p.add_argument("run_dirs", nargs="+", metavar="RUN_DIR", help="run directories (config.json, metrics.csv)")
+    ns = vars(p.parse_args(argv))
+    run_dirs = ns.pop("run_dirs")
+    try:
+        out = plot_command(PlotOptions(**ns), run_dirs)
+    except (ValueError, OSError) as e:
+        print(f"prefstudy plot: error: {e}", file=sys.stderr)
+        return 2
+    print(f"wrote {out}")
+    return 0
+
+
+COMMANDS = {
+    "train": train_main,
+    "render": render_main,
+    "worker": worker_main,
+    "oracle-labeller": labeller_main,
+    "plot": plot_main,
+}
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -97,6 +97,9 @@ class PrefEnv(gym.Env):
     def set_rng_state(self, state: dict[str, Any]) -> None:
         raise NotImplementedError
 
+    def close(self) -> None:
+        return None
+
 
 # ----------------------------------------------------------------------------------------------------------------
 # Meta-World

@@ -739,12 +739,19 @@ class ProgressBar:
         nxt = self.learn_start if st.step < self.learn_start else max(st.last_feedback_step, 0) + k
         phase = self.phase
         if phase == "training":
-            phase = "exploring" if st.step < self.cfg.seed_steps else (
-                "pretraining" if st.step < self.learn_start else "training")
+            phase = (
+                "exploring"
+                if st.step < self.cfg.seed_steps
+                else ("pretraining" if st.step < self.learn_start else "training")
+            )
         return {
-            "phase": phase, "step": st.step, "total_steps": self.cfg.steps, "feedback_used": st.feedback_used,
+            "phase": phase,
+            "step": st.step,
+            "total_steps": self.cfg.steps,
+            "feedback_used": st.feedback_used,
             "last_success": None if math.isnan(st.last_success) else st.last_success,
-            "steps_per_s": rate, "eta_s": (self.cfg.steps - st.step) / rate if rate else None,
+            "steps_per_s": rate,
+            "eta_s": (self.cfg.steps - st.step) / rate if rate else None,
             "next_session_in_s": max(nxt - st.step, 0) / rate if rate else None,
         }
 

@@ -88,12 +88,15 @@ class QuerySession:
 
     def segment_ids(self) -> list[tuple[str, str]]:
         s0, s1 = self.pairs.seg0, self.pairs.seg1
-        return [(self.segment_id(int(a), int(b)), self.segment_id(int(c), int(d)))
-                for a, b, c, d in zip(s0.episode, s0.start, s1.episode, s1.start, strict=True)]
+        return [
+            (self.segment_id(int(a), int(b)), self.segment_id(int(c), int(d)))
+            for a, b, c, d in zip(s0.episode, s0.start, s1.episode, s1.start, strict=True)
+        ]
 
     @classmethod
-    def of(cls, index: int, step: int, sampling: str, pairs: QueryPairs, window: EpisodeWindow,
-           behaviour: int = 2) -> QuerySession:
+    def of(
+        cls, index: int, step: int, sampling: str, pairs: QueryPairs, window: EpisodeWindow, behaviour: int = 2
+    ) -> QuerySession:
         length = pairs.seg0.obs.shape[1]
         ctx, states = [], []
         for seg in (pairs.seg0, pairs.seg1):
@@ -108,14 +111,29 @@ class QuerySession:
 
     def state_dict(self) -> dict:
         return {
-            "index": self.index, "step": self.step, "sampling": self.sampling,
-            "seg0": self.pairs.seg0._asdict(), "seg1": self.pairs.seg1._asdict(),
-            "contexts": self.contexts, "states": self.states, "behaviour_contexts": self.behaviour_contexts,
-            "behaviour_states": self.behaviour_states, "behaviour_success": self.behaviour_success,
+            "index": self.index,
+            "step": self.step,
+            "sampling": self.sampling,
+            "seg0": self.pairs.seg0._asdict(),
+            "seg1": self.pairs.seg1._asdict(),
+            "contexts": self.contexts,
+            "states": self.states,
+            "behaviour_contexts": self.behaviour_contexts,
+            "behaviour_states": self.behaviour_states,
+            "behaviour_success": self.behaviour_success,
         }
 
     @classmethod
     def from_state_dict(cls, d: dict) -> QuerySession:
         pairs = QueryPairs(Segments(**d["seg0"]), Segments(**d["seg1"]))
-        return cls(d["index"], d["step"], d["sampling"], pairs, d["contexts"], d["states"], d["behaviour_contexts"],
-                   d["behaviour_states"], d["behaviour_success"])
+        return cls(
+            d["index"],
+            d["step"],
+            d["sampling"],
+            pairs,
+            d["contexts"],
+            d["states"],
+            d["behaviour_contexts"],
+            d["behaviour_states"],
+            d["behaviour_success"],
+        )

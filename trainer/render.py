@@ -38,6 +38,7 @@ import multiprocessing as mp
 import re
 import textwrap
 import threading
+import warnings
 import weakref
 from collections.abc import Iterator, Sequence
 from concurrent.futures import Future, ProcessPoolExecutor
@@ -224,6 +225,22 @@ def check_pair_lengths(steps0: int, steps1: int) -> None:
 # ------------------------------------------------------------------------------------------------------------
 
 
+def _ensure_egl_backend() -> None:
+    """Make ``mujoco.Renderer`` use EGL when MUJOCO_GL was unset at the time mujoco was first imported.
+
+    mujoco picks its GL backend once, at import; a program that imported mujoco before this module (so before
+    ``MUJOCO_GL=egl`` was set) would get GLFW, which needs a display. An explicit MUJOCO_GL choice is kept.
+    """
+    from mujoco import gl_context
+
+    chosen_at_import = str(getattr(gl_context, "_MUJOCO_GL", "egl"))
+    if chosen_at_import == "" and os.environ.get("MUJOCO_GL", "").lower() == "egl":
+        from mujoco import egl
+
+        gl_context.GLContext = egl.GLContext
+        gl_context._MUJOCO_GL = "egl"
+
+
 @dataclass
 class _Slot:
     """What is held for one env id: the env (stored states are put in its simulator) and its renderer."""
@@ -232,22 +249,67 @@ class _Slot:
     renderer: mujoco.Renderer
     state_dim: int
     context_size: int
-    fast_state: bool
-    """The physics state is exactly MuJoCo's mjSTATE_PHYSICS (qpos, qvel, act): after the clip's first frame
-    is restored through env.restore, later frames only need mj_setState + mj_forward (Meta-World's restore
-    resets the env, about 7 ms a frame)."""
+    fast_spec: int | None
+    """The mj_getState spec whose vector equals ``env.physics_state()`` (checked on a live state), or None.
+    With it, after a clip's first frame is put in place by ``env.restore`` (which sets what the context
+    places), later frames need only mj_setState + mj_forward: Meta-World's restore resets the env, about 7 ms
+    a frame, longer than drawing it."""
     option: mujoco.MjvOption = field(default_factory=mujoco.MjvOption)
     scratch: dict[int, tuple[mujoco.MjModel, mujoco.MjData]] = field(default_factory=dict)
 
 
+#: Candidate layout of ``physics_state()``: MuJoCo's state vector of these parts, in MuJoCo's order.
+_FAST_SPEC = int(
+    mujoco.mjtState.mjSTATE_QPOS
+    | mujoco.mjtState.mjSTATE_QVEL
+    | mujoco.mjtState.mjSTATE_ACT
+    | mujoco.mjtState.mjSTATE_MOCAP_POS
+    | mujoco.mjtState.mjSTATE_MOCAP_QUAT
+)
+
+
+def _fast_state_spec(env: PrefEnv) -> int | None:
+    """``_FAST_SPEC`` if ``env.physics_state()`` is exactly that MuJoCo state vector, checked after a few random
+    steps (so positions, velocities and mocap are all non-trivial), else None (then every frame goes through
+    ``env.restore``). Only the env held for rendering is stepped."""
+    model = env.model
+    if mujoco.mj_stateSize(model, _FAST_SPEC) != env.state_dim:
+        return None
+    rng = np.random.default_rng(0)
+    env.reset(seed=0)
+    for _ in range(3):
+        env.step(rng.uniform(-1.0, 1.0, size=env.act_dim).astype(np.float32))
+    ours = np.empty(mujoco.mj_stateSize(model, _FAST_SPEC))
+    mujoco.mj_getState(model, env.data, ours, _FAST_SPEC)
+    return _FAST_SPEC if np.array_equal(ours, env.physics_state()) else None
+
+
 _LIVE_RENDERERS: weakref.WeakSet[SegmentRenderer] = weakref.WeakSet()
+_ATEXIT_REGISTERED = False
 
 
-@atexit.register
 def _close_live_renderers() -> None:
     """Free every GL context before the interpreter tears EGL down (else EGL errors print at exit)."""
     for renderer in list(_LIVE_RENDERERS):
         renderer.close()
+
+
+def _register_atexit() -> None:
+    # Registered after the first GL context exists, so after mujoco.egl registered its eglTerminate: atexit
+    # runs last-registered first, so the contexts are freed while the display is still up.
+    global _ATEXIT_REGISTERED
+    if not _ATEXIT_REGISTERED:
+        atexit.register(_close_live_renderers)
+        _ATEXIT_REGISTERED = True
+
+
+def _free_renderer(renderer: mujoco.Renderer) -> None:
+    try:
+        renderer.close()
+    except Exception:
+        # EGL already gone (interpreter exit): nothing left to free; keep __del__ from trying again.
+        renderer._gl_context = None
+        renderer._mjr_context = None
 
 
 class SegmentRenderer:
@@ -280,20 +342,27 @@ class SegmentRenderer:
         # The off-screen buffer bounds the image size; enlarge it in this render-only model if needed.
         model.vis.global_.offwidth = max(int(model.vis.global_.offwidth), s.width)
         model.vis.global_.offheight = max(int(model.vis.global_.offheight), s.height)
+        _ensure_egl_backend()
         renderer = mujoco.Renderer(model, height=s.height, width=s.width)
         flags = renderer.scene.flags
         flags[mujoco.mjtRndFlag.mjRND_SHADOW] = int(s.shadows)
         flags[mujoco.mjtRndFlag.mjRND_REFLECTION] = int(s.reflections)
         flags[mujoco.mjtRndFlag.mjRND_SKYBOX] = int(s.skybox)
         state_dim = env.state_dim
-        fast = mujoco.mj_stateSize(model, mujoco.mjtState.mjSTATE_PHYSICS) == state_dim
+        _register_atexit()
         slot = _Slot(
             env=env,
             renderer=renderer,
             state_dim=state_dim,
             context_size=int(env.episode_context().size),
-            fast_state=fast,
+            fast_spec=_fast_state_spec(env),
         )
+        if slot.fast_spec is None:
+            warnings.warn(
+                f"{env_id}: physics_state() is not a plain MuJoCo state vector; every frame goes through "
+                "env.restore (correct, but slower for Meta-World)",
+                stacklevel=2,
+            )
         self._slots[env_id] = slot
         return slot
 
@@ -371,8 +440,8 @@ class SegmentRenderer:
         cam = self._resolve_camera(env, data)
         for i in range(arr.shape[0]):
             if i > 0:
-                if slot.fast_state:
-                    mujoco.mj_setState(model, data, arr[i], mujoco.mjtState.mjSTATE_PHYSICS)
+                if slot.fast_spec is not None:
+                    mujoco.mj_setState(model, data, arr[i], slot.fast_spec)
                     mujoco.mj_forward(model, data)
                 else:
                     env.restore(ctx, arr[i])
@@ -418,7 +487,7 @@ class SegmentRenderer:
             return
         self._closed = True
         for slot in self._slots.values():
-            slot.renderer.close()
+            _free_renderer(slot.renderer)
             close = getattr(slot.env, "close", None)
             if close is not None:
                 close()
@@ -506,7 +575,7 @@ def clip_sha256(path: str | Path) -> str:
 _QUERY_ID = re.compile(r"[A-Za-z0-9][A-Za-z0-9._-]{0,127}")
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False)
 class PairRequest:
     """One query: two segments of the same env and length. Clips go to ``<out_dir>/<query_id>_{0,1}.mp4``."""
 
@@ -575,8 +644,20 @@ _WORKER_RENDERER: SegmentRenderer | None = None
 _WORKER_BARRIER: Any = None
 
 
+def _die_with_parent() -> None:
+    """Linux: end this render process when the process that started the pool dies (even by kill -9)."""
+    try:
+        import ctypes
+        import signal
+
+        ctypes.CDLL("libc.so.6", use_errno=True).prctl(1, signal.SIGTERM)  # PR_SET_PDEATHSIG
+    except (OSError, AttributeError):
+        pass
+
+
 def _worker_init(settings: RenderSettings, warm_envs: tuple[str, ...], barrier: Any, lp_threads: int) -> None:
     global _WORKER_RENDERER, _WORKER_BARRIER
+    _die_with_parent()
     # Before the first GL context: llvmpipe reads its thread count when the EGL display starts.
     os.environ["LP_NUM_THREADS"] = str(lp_threads)
     os.environ.setdefault("MUJOCO_GL", "egl")
@@ -602,6 +683,14 @@ def _worker_clip(env_id: str, context: np.ndarray, states: np.ndarray, path: str
     return _ClipDone(path=out, sha256=clip_sha256(out), frames=clip_frame_count(len(frames), fps))
 
 
+def _cores() -> int:
+    """CPU cores this process may run on."""
+    try:
+        return len(os.sched_getaffinity(0))
+    except AttributeError:  # not on Linux
+        return os.cpu_count() or 1
+
+
 _LIVE_POOLS: weakref.WeakSet[RenderPool] = weakref.WeakSet()
 
 
@@ -614,12 +703,14 @@ def _close_live_pools() -> None:
 class RenderPool:
     """Worker processes (spawned, one per core by default) that render and encode a session's clips.
 
-    Each worker holds its own :class:`SegmentRenderer` with ``LP_NUM_THREADS=1`` (llvmpipe on one core each is
-    faster in total than one process on all cores). The pool starts its workers in the constructor, building
-    the envs in ``warm_envs`` there too, so the first session does not wait for start-up. A clip is the unit
-    of work, submitted in order, so the two clips of the first pair render side by side first.
+    Each worker holds its own :class:`SegmentRenderer` with ``LP_NUM_THREADS=1`` (cores / workers when fewer
+    workers than cores): llvmpipe on one core each is faster in total than one process on all cores. The pool
+    starts its workers in the constructor, building the envs in ``warm_envs`` there too, so the first session
+    does not wait for start-up. A clip is the unit of work, submitted in order, so the two clips of the first
+    pair render side by side first.
 
-    Use as a context manager or call :meth:`close`.
+    Workers are spawned, so a script that makes a pool needs the ``if __name__ == "__main__":`` guard. Use as a
+    context manager or call :meth:`close`.
     """
 
     def __init__(
@@ -630,7 +721,8 @@ class RenderPool:
         warm_envs: Sequence[str] = (),
     ) -> None:
         self.settings = settings if settings is not None else RenderSettings()
-        n = workers if workers is not None else (os.cpu_count() or 1)
+        cores = _cores()
+        n = workers if workers is not None else cores
         if n < 1:
             raise ValueError(f"workers must be >= 1; got {n}")
         warm = tuple(warm_envs)
@@ -643,7 +735,7 @@ class RenderPool:
             max_workers=n,
             mp_context=ctx,
             initializer=_worker_init,
-            initargs=(self.settings, warm, barrier, 1),
+            initargs=(self.settings, warm, barrier, max(1, cores // n)),
         )
         self._closed = False
         _LIVE_POOLS.add(self)
@@ -853,7 +945,7 @@ def _parser() -> argparse.ArgumentParser:
         conv: type = int if kind.startswith("int") else str
         flag = "--" + f.name.replace("_", "-")
         if f.name == "env":
-            parser.add_argument(flag, required=True, choices=ENV_IDS, help=docs.get(f.name))
+            parser.add_argument(flag, required=True, choices=ENV_IDS, metavar="ID", help=docs.get(f.name))
         else:
             parser.add_argument(
                 flag, type=conv, default=f.default, help=f"{docs.get(f.name, '')} (default: %(default)s)"

@@ -5,6 +5,7 @@ Real envs, tiny budgets (a few steps per segment).
 
 from __future__ import annotations
 
+import functools
 import os
 import re
 import subprocess
@@ -142,6 +143,19 @@ def test_corner_camera_comes_out_upright():
     assert black[:16].mean() > black[-16:].mean(), "the black background must be at the top"
 
 
+def test_quadruped_camera_follows_the_torso(renderer):
+    env = renderer.env(DMC)
+    env.reset(seed=5)
+    state = env.physics_state()
+    far = state.copy()
+    far[:2] += (4.0, -3.0)  # the root free joint's x, y come first in qpos
+    frames = renderer.render_states(DMC, np.zeros(0), np.stack([state, far]))
+    for frame in frames:
+        center = frame[80:144, 80:144].astype(int)
+        orange = (center[..., 0] > center[..., 2] + 60).mean()
+        assert orange > 0.2, "the quadruped's body is in the middle of the frame"
+
+
 # ----------------------------------------------------------------------------------------------------------
 # Malformed requests
 # ----------------------------------------------------------------------------------------------------------
@@ -205,7 +219,7 @@ def test_every_cli_field_has_a_docstring():
 def test_pool_renders_session_first_pair_first(tmp_path):
     env = make_env(DMC, seed=1)
     segments = [rollout_states(env, 6, seed=k) for k in range(4)]
-    pairs = [
+    pairs: list[PairRequest | tuple] = [
         PairRequest(DMC, *segments[0], *segments[1], query_id="q0"),
         (DMC, *segments[2], *segments[3], "q1"),
     ]
@@ -222,7 +236,7 @@ def test_pool_renders_session_first_pair_first(tmp_path):
         done_at: dict[int, float] = {}
         futures = pool.render_session(pairs, tmp_path)
         for i, f in enumerate(futures):
-            f.add_done_callback(lambda _f, i=i: done_at.setdefault(i, time.perf_counter()))
+            f.add_done_callback(functools.partial(lambda i, _f: done_at.setdefault(i, time.perf_counter()), i))
         results = [f.result(timeout=120) for f in futures]
     assert done_at[0] <= done_at[1], "the first pair is ready first"
     assert [r.query_id for r in results] == ["q0", "q1"]

@@ -1,0 +1,137 @@
+"""SAC throughput: prefstudy's SAC against stable-baselines3's SAC, env steps/s with one update per env step.
+
+Same env (Meta-World door-open by default), same network (3 x 256), batch 512, float32, torch threads = cores.
+Each side runs in its own subprocess (prefstudy's trainer applies its malloc tuning; SB3 runs as its users run it),
+and the sides alternate for ``--rounds`` rounds so machine noise hits both alike. Prints the median env steps/s of
+each and the ratio. Needs the ``bench`` extra (``pip install -e '.[bench]'``).
+
+    python bench/throughput.py [--env metaworld/door-open] [--steps 1500] [--rounds 3]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import statistics
+import subprocess
+import sys
+import time
+
+WARMUP = 1000  # random steps before updates start (both sides), not timed
+
+
+def run_ours(env_id: str, steps: int, seed: int) -> float:
+    import numpy as np
+    import torch
+
+    from trainer.buffer import ReplayBuffer
+    from trainer.envs import make_env
+    from trainer.perf import tune_process
+    from trainer.sac import SAC, SACConfig
+
+    tune_process()
+    torch.manual_seed(seed)
+    env = make_env(env_id, seed=seed)
+    agent = SAC(env.obs_dim, env.act_dim, SACConfig(hidden=256, depth=3, batch_size=512))
+    buf = ReplayBuffer(WARMUP + steps + 1, env.obs_dim, env.act_dim)
+    gen = torch.Generator().manual_seed(seed)
+    rng = np.random.default_rng(seed)
+    obs, _ = env.reset()
+
+    def step(policy: bool) -> None:
+        nonlocal obs
+        a = agent.act(obs) if policy else rng.uniform(-1, 1, env.act_dim).astype(np.float32)
+        nxt, r, term, trunc, _ = env.step(a)
+        buf.add(obs, a, r, nxt, term)
+        obs = nxt
+        if term or trunc:
+            buf.label_pending(None)
+            obs, _ = env.reset()
+
+    for _ in range(WARMUP):
+        step(False)
+    buf.label_pending(None)
+    t0 = time.perf_counter()
+    for _ in range(steps):
+        step(True)
+        agent.update(buf.sample(512, gen))
+    return steps / (time.perf_counter() - t0)
+
+
+def run_sb3(env_id: str, steps: int, seed: int) -> float:
+    import torch
+    from stable_baselines3 import SAC as SB3SAC
+
+    from trainer.envs import make_env
+
+    torch.manual_seed(seed)
+    env = make_env(env_id, seed=seed)
+    model = SB3SAC(
+        "MlpPolicy",
+        env,
+        learning_rate=3e-4,
+        buffer_size=WARMUP + steps + 1,
+        learning_starts=WARMUP,
+        batch_size=512,
+        tau=0.005,
+        gamma=0.99,
+        train_freq=1,
+        gradient_steps=1,
+        ent_coef="auto_0.1",
+        target_update_interval=2,
+        policy_kwargs=dict(net_arch=[256, 256, 256]),
+        seed=seed,
+        device="cpu",
+        verbose=0,
+    )
+    model.learn(total_timesteps=WARMUP)
+    t0 = time.perf_counter()
+    model.learn(total_timesteps=steps, reset_num_timesteps=False)
+    return steps / (time.perf_counter() - t0)
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--env", default="metaworld/door-open")
+    p.add_argument("--steps", type=int, default=1500, help="timed env steps (each with one update) per side and round")
+    p.add_argument("--rounds", type=int, default=3)
+    p.add_argument("--side", choices=["ours", "sb3"], help=argparse.SUPPRESS)
+    p.add_argument("--seed", type=int, default=0)
+    args = p.parse_args()
+    if args.side:
+        fn = run_ours if args.side == "ours" else run_sb3
+        print(json.dumps({"steps_per_s": fn(args.env, args.steps, args.seed)}))
+        return
+
+    results: dict[str, list[float]] = {"ours": [], "sb3": []}
+    for r in range(args.rounds):
+        for side in ("ours", "sb3") if r % 2 == 0 else ("sb3", "ours"):
+            out = subprocess.run(
+                [
+                    sys.executable,
+                    __file__,
+                    "--side",
+                    side,
+                    "--env",
+                    args.env,
+                    "--steps",
+                    str(args.steps),
+                    "--seed",
+                    str(args.seed + r),
+                ],
+                check=True,
+                capture_output=True,
+                text=True,
+            ).stdout
+            v = json.loads(out.strip().splitlines()[-1])["steps_per_s"]
+            results[side].append(v)
+            print(f"round {r + 1} {side:4s}: {v:6.1f} env steps/s", flush=True)
+    ours, sb3 = statistics.median(results["ours"]), statistics.median(results["sb3"])
+    print(f"\nenv={args.env} batch=512 net=3x256 float32, one update per env step, median of {args.rounds} rounds")
+    print(f"prefstudy SAC        {ours:6.1f} env steps/s")
+    print(f"stable-baselines3 SAC {sb3:6.1f} env steps/s")
+    print(f"ratio prefstudy / SB3: {ours / sb3:.2f}x (target >= 1.6x)")
+
+
+if __name__ == "__main__":
+    main()
