@@ -2,12 +2,20 @@
 
 from __future__ import annotations
 
-from collections.abc import Iterator
-from typing import Annotated
+import functools
+from collections.abc import AsyncIterator, Callable
+from typing import Annotated, ParamSpec, TypeVar
 
 from fastapi import Depends, Request
 from sqlalchemy import Engine, create_engine, event
 from sqlalchemy.orm import DeclarativeBase, Session, sessionmaker
+
+P = ParamSpec("P")
+R = TypeVar("R")
+
+# At least as many connections as request threads (anyio's default of 40): a sync dependency holds its connection
+# while the endpoint waits for a thread, so a smaller pool can deadlock under load until the pool times out.
+POOL_SIZE = 48
 
 
 class Base(DeclarativeBase):
@@ -16,7 +24,9 @@ class Base(DeclarativeBase):
 
 def make_engine(url: str) -> Engine:
     if url.startswith("sqlite"):
-        engine = create_engine(url, connect_args={"check_same_thread": False, "timeout": 30})
+        engine = create_engine(
+            url, connect_args={"check_same_thread": False, "timeout": 30}, pool_size=POOL_SIZE, max_overflow=0
+        )
 
         @event.listens_for(engine, "connect")
         def _sqlite_pragmas(dbapi_conn, _record):
@@ -29,18 +39,56 @@ def make_engine(url: str) -> Engine:
             cur.close()
 
         @event.listens_for(engine, "begin")
-        def _sqlite_begin_immediate(conn):
-            # serialise writers up front instead of failing on lock upgrade mid-transaction
-            conn.exec_driver_sql("BEGIN IMMEDIATE")
+        def _sqlite_begin(conn):
+            # readers: a plain (deferred) BEGIN, lock-free under WAL; writers (begin_write) take the write lock up
+            # front, waiting for it, instead of failing on a lock upgrade in the middle of the transaction
+            conn.exec_driver_sql("BEGIN IMMEDIATE" if conn.get_execution_options().get("write") else "BEGIN")
 
         return engine
-    return create_engine(url, pool_size=10, max_overflow=20, pool_pre_ping=True)
+    return create_engine(url, pool_size=POOL_SIZE, max_overflow=0, pool_pre_ping=True)
 
 
-def get_session(request: Request) -> Iterator[Session]:
+def begin_write(session: Session) -> None:
+    """Start the session's next transaction as a write transaction (SQLite: BEGIN IMMEDIATE). Ends an open read
+    transaction first; loaded objects stay usable (sessions do not expire on commit)."""
+    if session.in_transaction():
+        session.commit()
+    session.connection(execution_options={"write": True})
+
+
+def writes(fn: Callable[P, R]) -> Callable[P, R]:
+    """A service function that writes: its transaction starts as a write transaction and never outlives the call
+    (committed on return, rolled back on an exception), so no lock is held while a request waits for anything."""
+
+    @functools.wraps(fn)
+    def wrapper(*args: P.args, **kwargs: P.kwargs) -> R:
+        session = kwargs["session"]
+        assert isinstance(session, Session)
+        begin_write(session)
+        try:
+            out = fn(*args, **kwargs)
+        except BaseException:
+            session.rollback()
+            raise
+        if session.in_transaction():
+            session.commit()
+        return out
+
+    return wrapper
+
+
+async def get_session(request: Request) -> AsyncIterator[Session]:
+    """One session per request, closed as soon as the endpoint returns (``scope="function"``), in the event loop.
+
+    Closing must not wait for a worker thread: with SQLite a session that still holds the write lock would
+    otherwise wait for a thread while every thread waits for that lock.
+    """
     factory: sessionmaker[Session] = request.app.state.sessionmaker
-    with factory() as session:
+    session = factory()
+    try:
         yield session
+    finally:
+        session.close()
 
 
-SessionDep = Annotated[Session, Depends(get_session)]
+SessionDep = Annotated[Session, Depends(get_session, scope="function")]

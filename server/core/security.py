@@ -75,6 +75,9 @@ def current_participant(request: Request, session: SessionDep, settings: Setting
     except (BadSignature, KeyError, TypeError, ValueError):
         raise HTTPException(status.HTTP_401_UNAUTHORIZED, "invalid participant session cookie") from None
     participant = session.get(Participant, pid)
+    # end the read transaction here: on SQLite it holds the write lock (BEGIN IMMEDIATE), and the endpoint may wait
+    # for a worker thread before it runs
+    session.commit()
     if participant is None:
         raise HTTPException(status.HTTP_401_UNAUTHORIZED, "participant session refers to no participant")
     return participant

@@ -5,6 +5,7 @@ from sqlalchemy import func, select
 from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session
 
+from server.core.db import writes
 from server.core.models_base import utcnow
 from server.labels.models import CHOICES, Label
 from server.labels.schemas import LabelAck, LabelIn
@@ -25,6 +26,7 @@ def _ack(label: Label, duplicate: bool) -> LabelAck:
     )
 
 
+@writes
 def submit(*, session: Session, participant: Participant, study: Study, data: LabelIn) -> LabelAck:
     """Store one label, committed before it is acknowledged; once per query."""
     require_consent(participant)

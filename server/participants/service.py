@@ -5,6 +5,7 @@ from sqlalchemy import select
 from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session
 
+from server.core.db import writes
 from server.core.models_base import utcnow
 from server.participants.models import Participant
 from server.participants.schemas import EnterRequest, ParticipantState
@@ -12,6 +13,7 @@ from server.runs.models import Run
 from server.studies.models import Study
 
 
+@writes
 def enter(*, session: Session, study: Study, data: EnterRequest) -> Participant:
     """Find or create the participant of ``study`` with this external id (a returning participant resumes)."""
     external = data.PROLIFIC_PID or data.pid
@@ -41,6 +43,7 @@ def run_of(*, session: Session, participant: Participant) -> Run | None:
     return session.scalar(select(Run).where(Run.participant_id == participant.id))
 
 
+@writes
 def consent(*, session: Session, participant: Participant, study: Study, agree: bool, version: str) -> Participant:
     """Record consent and create the participant's run once; or record a decline (no run)."""
     if version != study.consent_version:
@@ -71,6 +74,7 @@ def consent(*, session: Session, participant: Participant, study: Study, agree: 
     return participant
 
 
+@writes
 def finish(*, session: Session, participant: Participant, reason: str) -> None:
     """The participant ends the study (training complete, or they need to stop): the run stops too."""
     if participant.finished_at is None:

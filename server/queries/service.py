@@ -12,6 +12,7 @@ from sqlalchemy import func, select
 from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session
 
+from server.core.db import begin_write, writes
 from server.labels.models import Label
 from server.participants.models import Participant
 from server.queries.models import BehaviourClip, Clip, FeedbackSession, QueryPair
@@ -47,6 +48,7 @@ def store_clip(*, session: Session, clip_dir: Path, sha: str, body: bytes, max_b
         raise HTTPException(status.HTTP_422_UNPROCESSABLE_CONTENT, "clip bytes do not match their sha256")
     if body[4:8] != MP4_MAGIC:
         raise HTTPException(status.HTTP_415_UNSUPPORTED_MEDIA_TYPE, "clip is not an mp4 file")
+    begin_write(session)
     if session.get(Clip, sha) is not None:
         return False
     path = clip_path(clip_dir, sha)
@@ -70,6 +72,7 @@ def store_clip(*, session: Session, clip_dir: Path, sha: str, body: bytes, max_b
     return True
 
 
+@writes
 def create_session(*, session: Session, run: Run, data: SessionIn) -> SessionOut:
     """Open feedback session ``index`` of a run; a repeat (a resumed worker) returns the existing one."""
     existing = session.scalar(
@@ -108,6 +111,7 @@ def get_session_row(*, session: Session, run: Run, index: int) -> FeedbackSessio
     return fs
 
 
+@writes
 def add_pair(*, session: Session, run: Run, index: int, data: PairIn) -> bool:
     """Add one pair to an open session (idempotent on position); its clips must have been uploaded."""
     fs = get_session_row(session=session, run=run, index=index)
@@ -130,6 +134,7 @@ def add_pair(*, session: Session, run: Run, index: int, data: PairIn) -> bool:
     return True
 
 
+@writes
 def add_behaviour(*, session: Session, run: Run, index: int, data: BehaviourIn) -> None:
     fs = get_session_row(session=session, run=run, index=index)
     for sha in data.clips:
@@ -232,6 +237,7 @@ def next_for(*, session: Session, participant: Participant, study: Study) -> Nex
     )
 
 
+@writes
 def decide(*, session: Session, participant: Participant, decision: str) -> None:
     """The participant's choice at the end of a session: continue, or end the study."""
     from server.participants.service import finish

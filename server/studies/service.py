@@ -7,6 +7,7 @@ from sqlalchemy import select
 from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session
 
+from server.core.db import writes
 from server.studies.models import Study
 from server.studies.schemas import StudyCreate
 
@@ -14,6 +15,7 @@ from server.studies.schemas import StudyCreate
 ENV_ID_RE = re.compile(r"^(metaworld|dmc)/[a-z0-9-]+$")
 
 
+@writes
 def create_study(*, session: Session, data: StudyCreate) -> Study:
     if not ENV_ID_RE.match(data.env_id):
         raise HTTPException(
