@@ -4,17 +4,19 @@ from __future__ import annotations
 
 import sys
 
-TRAINER_COMMANDS = ("train", "render", "worker", "oracle-labeller")
-SERVER_COMMANDS = ("serve", "up", "study")
+TRAINER_COMMANDS = ("train", "render", "worker", "oracle-labeller", "plot")
+SERVER_COMMANDS = ("serve", "up", "study", "export")
 HELP = """usage: prefstudy COMMAND ...
 
   train            run SAC, PEBBLE or ADLoss with a scripted teacher
   render           render a quick clip of an env
   worker           claim runs from a study server and train them with people's labels
   oracle-labeller  simulated participants labelling through the participant API
+  plot             learning curves (success rate or return vs steps and feedback) of run directories, PNG
   serve            run the study server
   up               server + worker + demo study on SQLite (the embedded default)
   study create     create a study from a TOML or YAML file
+  export           feedback counts (Table 6), labels or consent records as CSV or JSON
 
 prefstudy COMMAND --help shows a command's options."""
 

@@ -1,4 +1,4 @@
-"""Server commands: ``prefstudy serve``, ``up``, ``study create``."""
+"""Server commands: ``prefstudy serve``, ``up``, ``study create``, ``export``."""
 
 from __future__ import annotations
 
@@ -128,6 +128,51 @@ def up(port: int, data_dir: Path, study_file: Path) -> int:
                     proc.kill()
 
 
+def export(kind: str, study_slug: str | None, fmt: str, out: Path | None) -> int:
+    """Write an export (counts, labels, consent) of one study, or of all studies, read from the database of the
+    settings (PREFSTUDY_DATABASE_URL or PREFSTUDY_DATA_DIR), to stdout or ``out``. The database is read, never
+    migrated or created."""
+    from sqlalchemy import inspect, select
+    from sqlalchemy.engine import make_url
+    from sqlalchemy.exc import SQLAlchemyError
+    from sqlalchemy.orm import sessionmaker
+
+    from server.admin.exports import export as export_text
+    from server.core.db import make_engine
+    from server.core.settings import get_settings
+    from server.studies.models import Study
+
+    url = get_settings().resolved_database_url
+    parsed = make_url(url)
+    if parsed.get_backend_name() == "sqlite" and parsed.database and not Path(parsed.database).exists():
+        raise ValueError(
+            f"no database at {parsed.database}: set PREFSTUDY_DATA_DIR (`prefstudy up --data-dir D` keeps the "
+            "server's in D/server) or PREFSTUDY_DATABASE_URL"
+        )
+    engine = make_engine(url)
+    try:
+        if not inspect(engine).has_table("studies"):
+            raise ValueError(f"{parsed.render_as_string(hide_password=True)} has no prefstudy tables")
+        with sessionmaker(engine)() as s:
+            study = None
+            if study_slug is not None:
+                study = s.scalar(select(Study).where(Study.slug == study_slug))
+                if study is None:
+                    raise ValueError(f"no study {study_slug!r}")
+            text = export_text(session=s, kind=kind, fmt=fmt, study=study)
+    except SQLAlchemyError as e:
+        raise ValueError(f"reading the database failed: {e}") from None
+    finally:
+        engine.dispose()
+    if out is None:
+        sys.stdout.write(text)
+        sys.stdout.flush()
+    else:
+        out.write_text(text, encoding="utf-8", newline="")
+        print(f"wrote {out}", file=sys.stderr)
+    return 0
+
+
 def main(argv: list[str]) -> int:
     p = argparse.ArgumentParser(prog="prefstudy")
     sub = p.add_subparsers(dest="cmd", required=True)
@@ -142,8 +187,22 @@ def main(argv: list[str]) -> int:
     st_sub = st.add_subparsers(dest="study_cmd", required=True)
     c = st_sub.add_parser("create", help="create a study from a TOML or YAML file")
     c.add_argument("file", type=Path)
+    ex = sub.add_parser(
+        "export",
+        help="export feedback counts (the paper's Table 6), labels or consent records as CSV or JSON",
+        description="counts: one row per (env, algorithm), a column per participant with the labels they gave, then "
+        "mean and the sample standard deviation (ddof=1, as in the paper's Table 6); labels: every label with its "
+        "context; consent: one record per participant. Timestamps in UTC (ISO 8601). Without --study: all studies "
+        "(counts grouped by env and algorithm).",
+    )
+    ex.add_argument("kind", choices=("counts", "labels", "consent"))
+    ex.add_argument("--study", metavar="SLUG", help="one study (default: all studies)")
+    ex.add_argument("--format", dest="fmt", choices=("csv", "json"), default="csv")
+    ex.add_argument("--out", type=Path, metavar="FILE", help="write here instead of stdout")
     args = p.parse_args(argv)
     try:
+        if args.cmd == "export":
+            return export(args.kind, args.study, args.fmt, args.out)
         if args.cmd == "serve":
             return serve(args.host, args.port)
         if args.cmd == "up":

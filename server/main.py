@@ -5,6 +5,7 @@ from __future__ import annotations
 from contextlib import asynccontextmanager
 
 from fastapi import FastAPI
+from fastapi.staticfiles import StaticFiles
 from sqlalchemy.orm import sessionmaker
 
 from server.admin.router import router as admin_router
@@ -15,6 +16,8 @@ from server.participants.router import router as participants_router
 from server.queries.router import router as queries_router
 from server.runs.router import router as runs_router
 from server.studies.router import router as studies_router
+from server.web.router import STATIC_DIR
+from server.web.router import router as web_router
 
 
 def create_app(settings: Settings | None = None) -> FastAPI:
@@ -39,6 +42,8 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     app.state.sessionmaker = sessionmaker(engine, expire_on_commit=False)
     for r in (studies_router, participants_router, queries_router, labels_router, runs_router, admin_router):
         app.include_router(r)
+    app.include_router(web_router)
+    app.mount("/static", StaticFiles(directory=STATIC_DIR), name="static")
 
     @app.get("/healthz", tags=["ops"])
     def healthz() -> dict[str, str]:

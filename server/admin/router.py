@@ -53,7 +53,8 @@ class LabelRow(BaseModel):
 
 @router.get("/api/admin/labels", response_model=list[LabelRow], responses=EADMIN)
 def labels(session: SessionDep, _: AdminDep, run_id: int | None = None) -> list[LabelRow]:
-    """Every label with its context (the full export with counts lands with the researcher tools)."""
+    """Every label with its context (the researcher's export, CSV or JSON with more context, is
+    /api/admin/studies/{slug}/export/labels)."""
     q = (
         select(Label, QueryPair, FeedbackSession, Participant)
         .join(QueryPair, QueryPair.id == Label.query_id)
@@ -120,3 +121,10 @@ def behaviour_truth(slug: str, pid: str, session: SessionDep, _: AdminDep) -> Be
         select(BehaviourClip).where(BehaviourClip.session_id == fs.id).order_by(BehaviourClip.position)
     )
     return BehaviourTruth(session_index=fs.index, success=[c.success for c in clips])
+
+
+# the researcher tools (exports, run curves) and the admin area's HTML pages
+from server.admin import pages, researcher  # noqa: E402
+
+router.include_router(researcher.router)
+router.include_router(pages.router)

@@ -1,0 +1,310 @@
+"""What a researcher exports: feedback counts in the shape of the paper's Table 6, every label with its context, and
+the consent records. Each kind is a :class:`Table` (column names and rows of plain values) that renders as CSV or
+JSON; the admin pages, the admin API and ``prefstudy export`` all call :func:`export`.
+
+Conventions:
+
+- Timestamps are ISO 8601 in UTC with the zone (``2025-01-31T09:15:02.123456+00:00``).
+- The standard deviation of the counts is the *sample* standard deviation (ddof=1, divisor n-1): the paper's Table 6
+  uses it (620, 580, 580 -> mean 593.3, std 23.1; the population std would be 18.9). It is empty for fewer than two
+  participants.
+- CSV: UTF-8, a header row, no index column, ``\\r\\n`` after every record (RFC 4180), fields quoted when they need
+  it. Text that a spreadsheet would run as a formula (beginning with ``= + - @``, a tab or a carriage return) is
+  prefixed with ``'``; participant ids come from URLs, so they are untrusted. Empty cells are missing values.
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+import json
+import statistics
+from dataclasses import dataclass, field
+from datetime import datetime
+from typing import Any
+
+from sqlalchemy import func, select
+from sqlalchemy.orm import Session
+
+from server.labels.models import Label
+from server.participants.models import Participant
+from server.queries.models import FeedbackSession, QueryPair
+from server.runs.models import Run
+from server.studies.models import Study
+
+KINDS = ("counts", "labels", "consent")
+FORMATS = ("csv", "json")
+STD_CONVENTION = "sample standard deviation (ddof=1, divisor n-1), as in the paper's Table 6"
+FORMULA_START = ("=", "+", "-", "@", "\t", "\r")
+
+
+@dataclass
+class Table:
+    columns: list[str]
+    rows: list[list[Any]]
+    meta: dict[str, Any] = field(default_factory=dict)
+    """Extra JSON fields (the counts' std convention, their nested rows)."""
+
+
+# ---- counts (Table 6)
+
+
+@dataclass
+class CountCell:
+    column: str
+    participant: str
+    study: str
+    labels: int
+
+
+@dataclass
+class CountsRow:
+    env: str
+    algo: str
+    cells: list[CountCell]
+
+    @property
+    def values(self) -> list[int]:
+        return [c.labels for c in self.cells]
+
+    @property
+    def mean(self) -> float | None:
+        return statistics.fmean(self.values) if self.values else None
+
+    @property
+    def std(self) -> float | None:
+        return statistics.stdev(self.values) if len(self.values) >= 2 else None
+
+
+def counts_rows(*, session: Session, study: Study | None) -> list[CountsRow]:
+    """One row per (env, algo); one cell per participant with a run (consented): the labels they gave. The server
+    refuses labels once a participant has ended the study, so every label counts as given before they ended
+    training. Over all studies (``study`` None) a participant id that has runs in two studies of one (env, algo)
+    gets a column per study, named ``id@slug``."""
+    n_labels = select(Label.participant_id, func.count(Label.id).label("n")).group_by(Label.participant_id).subquery()
+    q = (
+        select(Study.env_id, Study.algo, Study.slug, Participant.external_id, func.coalesce(n_labels.c.n, 0))
+        .select_from(Run)
+        .join(Participant, Participant.id == Run.participant_id)
+        .join(Study, Study.id == Run.study_id)
+        .outerjoin(n_labels, n_labels.c.participant_id == Participant.id)
+        .order_by(Study.id, Participant.id)
+    )
+    if study is not None:
+        q = q.where(Study.id == study.id)
+    rows: dict[tuple[str, str], CountsRow] = {}
+    for env, algo, slug, pid, n in session.execute(q):
+        row = rows.setdefault((env, algo), CountsRow(env, algo, []))
+        row.cells.append(CountCell(column=pid, participant=pid, study=slug, labels=int(n)))
+    for row in rows.values():
+        seen: dict[str, int] = {}
+        for c in row.cells:
+            seen[c.participant] = seen.get(c.participant, 0) + 1
+        for c in row.cells:
+            if seen[c.participant] > 1:
+                c.column = f"{c.participant}@{c.study}"
+    return list(rows.values())
+
+
+def counts_table(*, session: Session, study: Study | None) -> Table:
+    rows = counts_rows(session=session, study=study)
+    participants: list[str] = []
+    for r in rows:
+        participants += [c.column for c in r.cells if c.column not in participants]
+    table_rows = []
+    for r in rows:
+        by_col = {c.column: c.labels for c in r.cells}
+        table_rows.append([r.env, r.algo, *(by_col.get(p) for p in participants), r.mean, r.std])
+    json_rows = [
+        {
+            "env": r.env,
+            "algo": r.algo,
+            "counts": {c.column: c.labels for c in r.cells},
+            "studies": sorted({c.study for c in r.cells}),
+            "n": len(r.cells),
+            "mean": r.mean,
+            "std": r.std,
+        }
+        for r in rows
+    ]
+    return Table(
+        columns=["env", "algo", *participants, "mean", "std"],
+        rows=table_rows,
+        meta={"std": STD_CONVENTION, "participants": participants, "rows": json_rows},
+    )
+
+
+# ---- labels
+
+
+LABEL_COLUMNS = [
+    "study",
+    "env",
+    "algo",
+    "participant",
+    "run_id",
+    "session_index",
+    "session_step",
+    "query_id",
+    "position",
+    "segment0",
+    "segment1",
+    "choice",
+    "y",
+    "response_ms",
+    "goal_answer",
+    "session_decision",
+    "query_created_at",
+    "label_created_at",
+    "session_completed_at",
+]
+
+
+def labels_table(*, session: Session, study: Study | None) -> Table:
+    """Every label with its participant, run, session, query, the pair's segment ids, the choice, y (the
+    probability that the right clip is preferred; empty for can't tell), response time, the goal answer given at
+    the session's last query, the participant's decision at the session's end, and the times."""
+    q = (
+        select(Label, QueryPair, FeedbackSession, Participant, Study)
+        .join(QueryPair, QueryPair.id == Label.query_id)
+        .join(FeedbackSession, FeedbackSession.id == QueryPair.session_id)
+        .join(Participant, Participant.id == Label.participant_id)
+        .join(Study, Study.id == Participant.study_id)
+        .order_by(Label.id)
+    )
+    if study is not None:
+        q = q.where(Study.id == study.id)
+    rows = [
+        [
+            st.slug,
+            st.env_id,
+            st.algo,
+            p.external_id,
+            qp.run_id,
+            fs.index,
+            fs.step,
+            qp.id,
+            qp.position,
+            qp.segment0,
+            qp.segment1,
+            lab.choice,
+            lab.y,
+            lab.response_ms,
+            lab.goal_answer,
+            fs.decision,
+            qp.created_at,
+            lab.created_at,
+            fs.completed_at,
+        ]
+        for lab, qp, fs, p, st in session.execute(q)
+    ]
+    return Table(columns=list(LABEL_COLUMNS), rows=rows)
+
+
+# ---- consent
+
+
+CONSENT_COLUMNS = [
+    "study",
+    "participant",
+    "status",
+    "consent_version",
+    "consent_at",
+    "declined",
+    "declined_at",
+    "entered_at",
+    "finished_at",
+    "finish_reason",
+]
+
+
+def consent_status(p: Participant) -> str:
+    if p.declined_at is not None:
+        return "declined"
+    return "consented" if p.consent_at is not None else "pending"
+
+
+def consent_table(*, session: Session, study: Study | None) -> Table:
+    """One record per participant who entered: consented (version and time), declined (time), or pending."""
+    q = select(Participant, Study).join(Study, Study.id == Participant.study_id).order_by(Participant.id)
+    if study is not None:
+        q = q.where(Study.id == study.id)
+    rows = [
+        [
+            st.slug,
+            p.external_id,
+            consent_status(p),
+            p.consent_version,
+            p.consent_at,
+            p.declined_at is not None,
+            p.declined_at,
+            p.created_at,
+            p.finished_at,
+            p.finish_reason,
+        ]
+        for p, st in session.execute(q)
+    ]
+    return Table(columns=list(CONSENT_COLUMNS), rows=rows)
+
+
+# ---- rendering
+
+
+def export_table(*, session: Session, kind: str, study: Study | None) -> Table:
+    if kind == "counts":
+        return counts_table(session=session, study=study)
+    if kind == "labels":
+        return labels_table(session=session, study=study)
+    if kind == "consent":
+        return consent_table(session=session, study=study)
+    raise ValueError(f"unknown export {kind!r}: one of {', '.join(KINDS)}")
+
+
+def json_value(v: Any) -> Any:
+    return v.isoformat() if isinstance(v, datetime) else v
+
+
+def csv_cell(v: Any) -> str:
+    if v is None:
+        return ""
+    if isinstance(v, bool):
+        return "true" if v else "false"
+    if isinstance(v, datetime):
+        return v.isoformat()
+    if isinstance(v, float):
+        return repr(v)
+    s = str(v)
+    return "'" + s if isinstance(v, str) and s.startswith(FORMULA_START) else s
+
+
+def to_csv(table: Table) -> str:
+    buf = io.StringIO(newline="")
+    w = csv.writer(buf, lineterminator="\r\n", quoting=csv.QUOTE_MINIMAL)
+    w.writerow([csv_cell(c) for c in table.columns])
+    for row in table.rows:
+        w.writerow([csv_cell(v) for v in row])
+    return buf.getvalue()
+
+
+def to_json_data(table: Table, kind: str, study: Study | None) -> dict[str, Any]:
+    out: dict[str, Any] = {"kind": kind, "study": study.slug if study else None}
+    if kind == "counts":
+        out.update(table.meta)
+    else:
+        out["columns"] = table.columns
+        out["rows"] = [{c: json_value(v) for c, v in zip(table.columns, row, strict=True)} for row in table.rows]
+    return out
+
+
+def export(*, session: Session, kind: str, fmt: str, study: Study | None) -> str:
+    """The export ``kind`` (counts, labels, consent) of ``study`` (None: all studies) as CSV or JSON text."""
+    if fmt not in FORMATS:
+        raise ValueError(f"unknown format {fmt!r}: csv or json")
+    table = export_table(session=session, kind=kind, study=study)
+    if fmt == "csv":
+        return to_csv(table)
+    return json.dumps(to_json_data(table, kind, study), indent=2, ensure_ascii=False) + "\n"
+
+
+def filename(kind: str, fmt: str, study: Study | None) -> str:
+    return f"prefstudy-{study.slug if study else 'all'}-{kind}.{fmt}"

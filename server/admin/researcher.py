@@ -1,0 +1,97 @@
+"""The researcher's tools over HTTP: exports (feedback counts as in the paper's Table 6, labels, consent records) as
+CSV or JSON, and a run's success-rate curve as a PNG. Admin token as a bearer header, or the admin area's cookie."""
+
+from __future__ import annotations
+
+from typing import Annotated, Literal
+
+from fastapi import APIRouter, HTTPException, Query, Response, status
+from sqlalchemy import select
+from sqlalchemy.orm import Session
+
+from server.admin import exports
+from server.admin.auth import AdminBrowserDep
+from server.admin.pages import end_read
+from server.core.db import SessionDep
+from server.core.responses import EADMIN
+from server.participants.models import Participant
+from server.runs.models import Run, RunMetric
+from server.studies.models import Study
+
+router = APIRouter(tags=["admin"])
+
+
+# ---- researcher tools: exports and run curves (bearer token, or the admin area's cookie)
+
+ExportKind = Literal["counts", "labels", "consent"]
+ExportFormat = Annotated[Literal["csv", "json"], Query(alias="format", description="csv or json")]
+MEDIA = {"csv": "text/csv; charset=utf-8", "json": "application/json"}
+EXPORT_DOC = (
+    "counts: feedback counts in the shape of the paper's Table 6, one row per (env, algorithm), a column per "
+    "participant (external id) with the labels they gave, then mean and the sample standard deviation (ddof=1); "
+    "labels: every label with its context; consent: one consent record per participant. Timestamps are ISO 8601 in "
+    "UTC with the zone. CSV: UTF-8, header row, CRLF line ends."
+)
+
+
+def export_response(*, session: Session, kind: str, fmt: str, study: Study | None) -> Response:
+    body = exports.export(session=session, kind=kind, fmt=fmt, study=study)
+    end_read(session)
+    disposition = f'attachment; filename="{exports.filename(kind, fmt, study)}"'
+    return Response(
+        body.encode("utf-8"),
+        media_type=MEDIA[fmt],
+        headers={"Content-Disposition": disposition, "Cache-Control": "no-store"},
+    )
+
+
+@router.get(
+    "/api/admin/studies/{slug}/export/{kind}",
+    response_class=Response,
+    description=EXPORT_DOC,
+    responses={
+        **EADMIN,
+        404: {"description": "no such study"},
+        200: {"content": {"text/csv": {}, "application/json": {}}},
+    },
+)
+def export_study(
+    slug: str, kind: ExportKind, session: SessionDep, _: AdminBrowserDep, fmt: ExportFormat = "csv"
+) -> Response:
+    study = session.scalar(select(Study).where(Study.slug == slug))
+    if study is None:
+        raise HTTPException(status.HTTP_404_NOT_FOUND, f"no study {slug!r}")
+    return export_response(session=session, kind=kind, fmt=fmt, study=study)
+
+
+@router.get(
+    "/api/admin/export/{kind}",
+    response_class=Response,
+    description=EXPORT_DOC + " Over all studies.",
+    responses={**EADMIN, 200: {"content": {"text/csv": {}, "application/json": {}}}},
+)
+def export_all(kind: ExportKind, session: SessionDep, _: AdminBrowserDep, fmt: ExportFormat = "csv") -> Response:
+    return export_response(session=session, kind=kind, fmt=fmt, study=None)
+
+
+@router.get(
+    "/api/admin/runs/{run_id}/success.png",
+    response_class=Response,
+    responses={**EADMIN, 404: {"description": "no such run"}, 200: {"content": {"image/png": {}}}},
+)
+def run_success_png(run_id: int, session: SessionDep, _: AdminBrowserDep) -> Response:
+    """The run's success rate over env steps (and the feedback used), from the evaluations its worker posted."""
+    from server.admin.plots import success_curve_png
+
+    run = session.get(Run, run_id)
+    if run is None:
+        raise HTTPException(status.HTTP_404_NOT_FOUND, f"no run {run_id}")
+    metrics = list(session.scalars(select(RunMetric).where(RunMetric.run_id == run.id).order_by(RunMetric.step)))
+    p = session.get(Participant, run.participant_id)
+    study = session.get(Study, run.study_id)
+    title = (
+        f"run {run.id}: {p.external_id if p else '?'}, {study.algo if study else '?'} on "
+        f"{study.env_id if study else '?'}"
+    )
+    end_read(session)  # before the (slow) drawing
+    return Response(success_curve_png(metrics, title), media_type="image/png", headers={"Cache-Control": "no-store"})
