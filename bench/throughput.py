@@ -20,7 +20,7 @@ import time
 WARMUP = 1000  # random steps before updates start (both sides), not timed
 
 
-def run_ours(env_id: str, steps: int, seed: int) -> float:
+def run_ours(env_id: str, steps: int, seed: int, precision: str = "float32") -> float:
     import numpy as np
     import torch
 
@@ -32,7 +32,7 @@ def run_ours(env_id: str, steps: int, seed: int) -> float:
     tune_process()
     torch.manual_seed(seed)
     env = make_env(env_id, seed=seed)
-    agent = SAC(env.obs_dim, env.act_dim, SACConfig(hidden=256, depth=3, batch_size=512))
+    agent = SAC(env.obs_dim, env.act_dim, SACConfig(hidden=256, depth=3, batch_size=512, precision=precision))
     buf = ReplayBuffer(WARMUP + steps + 1, env.obs_dim, env.act_dim)
     gen = torch.Generator().manual_seed(seed)
     rng = np.random.default_rng(seed)
@@ -95,42 +95,38 @@ def main() -> None:
     p.add_argument("--env", default="metaworld/door-open")
     p.add_argument("--steps", type=int, default=1500, help="timed env steps (each with one update) per side and round")
     p.add_argument("--rounds", type=int, default=3)
-    p.add_argument("--side", choices=["ours", "sb3"], help=argparse.SUPPRESS)
+    p.add_argument("--side", choices=["ours", "ours-bf16", "sb3"], help=argparse.SUPPRESS)
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--bf16", action="store_true", help="also measure prefstudy's bfloat16 update (a third side)")
     args = p.parse_args()
     if args.side:
-        fn = run_ours if args.side == "ours" else run_sb3
-        print(json.dumps({"steps_per_s": fn(args.env, args.steps, args.seed)}))
+        if args.side == "sb3":
+            v = run_sb3(args.env, args.steps, args.seed)
+        else:
+            v = run_ours(args.env, args.steps, args.seed, "bfloat16" if args.side == "ours-bf16" else "float32")
+        print(json.dumps({"steps_per_s": v}))
         return
 
-    results: dict[str, list[float]] = {"ours": [], "sb3": []}
+    sides = ["ours", "sb3"] + (["ours-bf16"] if args.bf16 else [])
+    results: dict[str, list[float]] = {s: [] for s in sides}
     for r in range(args.rounds):
-        for side in ("ours", "sb3") if r % 2 == 0 else ("sb3", "ours"):
-            out = subprocess.run(
-                [
-                    sys.executable,
-                    __file__,
-                    "--side",
-                    side,
-                    "--env",
-                    args.env,
-                    "--steps",
-                    str(args.steps),
-                    "--seed",
-                    str(args.seed + r),
-                ],
-                check=True,
-                capture_output=True,
-                text=True,
-            ).stdout
+        for side in sides if r % 2 == 0 else sides[::-1]:
+            cmd = [sys.executable, __file__, "--side", side, "--env", args.env, "--steps", str(args.steps),
+                   "--seed", str(args.seed + r)]  # fmt: skip
+            out = subprocess.run(cmd, check=True, capture_output=True, text=True).stdout
             v = json.loads(out.strip().splitlines()[-1])["steps_per_s"]
             results[side].append(v)
-            print(f"round {r + 1} {side:4s}: {v:6.1f} env steps/s", flush=True)
-    ours, sb3 = statistics.median(results["ours"]), statistics.median(results["sb3"])
-    print(f"\nenv={args.env} batch=512 net=3x256 float32, one update per env step, median of {args.rounds} rounds")
-    print(f"prefstudy SAC        {ours:6.1f} env steps/s")
-    print(f"stable-baselines3 SAC {sb3:6.1f} env steps/s")
-    print(f"ratio prefstudy / SB3: {ours / sb3:.2f}x (target >= 1.6x)")
+            print(f"round {r + 1} {side:9s}: {v:6.1f} env steps/s", flush=True)
+    med = {s: statistics.median(v) for s, v in results.items()}
+    print(f"\nenv={args.env} batch=512 net=3x256, one update per env step, median of {args.rounds} rounds")
+    print(f"prefstudy SAC float32   {med['ours']:6.1f} env steps/s")
+    print(f"stable-baselines3 SAC   {med['sb3']:6.1f} env steps/s")
+    print(f"ratio prefstudy / SB3 (float32): {med['ours'] / med['sb3']:.2f}x (target >= 1.6x)")
+    if "ours-bf16" in med:
+        print(
+            f"prefstudy SAC bfloat16  {med['ours-bf16']:6.1f} env steps/s, "
+            f"ratio to SB3 {med['ours-bf16'] / med['sb3']:.2f}x"
+        )
 
 
 if __name__ == "__main__":

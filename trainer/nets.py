@@ -47,7 +47,7 @@ class EnsembleMLP(nn.Module):
         out_dim: int,
         hidden: int = 256,
         depth: int = 3,
-        activation: Callable[[torch.Tensor], torch.Tensor] = torch.relu,
+        activation: Callable[[torch.Tensor], torch.Tensor] = torch.relu_,
     ) -> None:
         super().__init__()
         dims = [in_dim] + [hidden] * depth
@@ -71,7 +71,7 @@ def mlp(in_dim: int, out_dim: int, hidden: int = 256, depth: int = 3) -> nn.Sequ
     layers: list[nn.Module] = []
     d = in_dim
     for _ in range(depth):
-        layers += [nn.Linear(d, hidden), nn.ReLU()]
+        layers += [nn.Linear(d, hidden), nn.ReLU(inplace=True)]
         d = hidden
     layers.append(nn.Linear(d, out_dim))
     return nn.Sequential(*layers)

@@ -117,6 +117,8 @@ class TrainConfig:
     """torch threads (0 = all cores)."""
     progress: bool = True
     """Show a progress bar."""
+    precision: str = "float32"
+    """SAC update matmul precision: float32, or bfloat16 (faster on CPUs with AMX; learning parity not yet shown)."""
     stop_at_budget: bool = False
     """End the run once the feedback budget is spent and learned from (human studies)."""
     lambda_aux: float = 20.0
@@ -182,6 +184,8 @@ def resolve(cfg: TrainConfig) -> TrainConfig:
         problems.append(f"--teacher must be one of {', '.join(PRESETS)}, got {c.teacher!r}")
     if c.sampling not in SAMPLINGS:
         problems.append(f"--sampling must be one of {', '.join(SAMPLINGS)}, got {c.sampling!r}")
+    if c.precision not in ("float32", "bfloat16"):
+        problems.append(f"--precision must be float32 or bfloat16, got {c.precision!r}")
     if c.ad_target not in ("raw", "normalized"):
         problems.append(f"--ad-target must be raw or normalized, got {c.ad_target!r}")
     for name in (
@@ -342,7 +346,11 @@ def train(
             f"({cfg.feedback_every}) must be multiples of the episode length ({T}): sessions start at episode ends"
         )
     sac_cfg = SACConfig(
-        hidden=cfg.hidden or 256, depth=cfg.depth or 3, batch_size=cfg.batch_size or 512, lr=cfg.lr or 3e-4
+        hidden=cfg.hidden or 256,
+        depth=cfg.depth or 3,
+        batch_size=cfg.batch_size or 512,
+        lr=cfg.lr or 3e-4,
+        precision=cfg.precision,
     )
     parts = Parts(
         agent=SAC(env.obs_dim, env.act_dim, sac_cfg),

@@ -44,6 +44,8 @@ class SACConfig:
     """Lower bound of the policy's log standard deviation."""
     log_std_max: float = 2.0
     """Upper bound of the policy's log standard deviation."""
+    precision: str = "float32"
+    """Matmul precision of the update: float32, or bfloat16 (autocast; weights, losses and optimiser stay float32)."""
 
 
 class Batch(NamedTuple):
@@ -70,7 +72,7 @@ class Actor(nn.Module):
         self.log_std_min, self.log_std_max = cfg.log_std_min, cfg.log_std_max
 
     def dist_params(self, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        mu, log_std = self.net(obs).chunk(2, dim=-1)
+        mu, log_std = self.net(obs).float().chunk(2, dim=-1)
         log_std = torch.tanh(log_std)
         log_std = self.log_std_min + 0.5 * (self.log_std_max - self.log_std_min) * (log_std + 1.0)
         return mu, log_std
@@ -129,23 +131,27 @@ class SAC:
         """One critic step, one actor step, one temperature step; target EMA every ``target_update_every``."""
         cfg = self.cfg
         alpha = self.alpha.detach()
+        low = cfg.precision == "bfloat16"
 
         # ---- critic: y = r + gamma * not_done * (min_k Q'_k(s', a') - alpha log pi(a'|s'))
-        with torch.no_grad():
+        with torch.no_grad(), torch.autocast("cpu", dtype=torch.bfloat16, enabled=low):
             next_a, next_logp = self.actor.sample(batch.next_obs)
-            q_next, _ = self.critic_target(torch.cat([batch.next_obs, next_a], -1))
-            v_next = q_next.min(0).values - alpha * next_logp
+            q_next, _ = self.critic_target(torch.cat([batch.next_obs, next_a.to(batch.obs.dtype)], -1))
+            v_next = q_next.float().min(0).values - alpha * next_logp.float()
             y = batch.reward + cfg.discount * batch.not_done * v_next
-        q, _ = self.critic(torch.cat([batch.obs, batch.act], -1))  # [2, B, 1]
-        critic_loss = (q - y).pow(2).mean(dim=(1, 2)).sum()
+        with torch.autocast("cpu", dtype=torch.bfloat16, enabled=low):
+            q, _ = self.critic(torch.cat([batch.obs, batch.act], -1))  # [2, B, 1]
+        critic_loss = (q.float() - y).pow(2).mean(dim=(1, 2)).sum()
         self.critic_opt.zero_grad(set_to_none=True)
         critic_loss.backward()
         self.critic_opt.step()
 
         # ---- actor: E[alpha log pi(a|s) - min_k Q_k(s, a)], critic parameters detached (no weight grads)
-        a, logp = self.actor.sample(batch.obs)
-        q_pi, _ = self.critic(torch.cat([batch.obs, a], -1), detach_params=True)
-        actor_loss = (alpha * logp - q_pi.min(0).values).mean()
+        with torch.autocast("cpu", dtype=torch.bfloat16, enabled=low):
+            a, logp = self.actor.sample(batch.obs)
+            q_pi, _ = self.critic(torch.cat([batch.obs, a.to(batch.obs.dtype)], -1), detach_params=True)
+        logp = logp.float()
+        actor_loss = (alpha * logp - q_pi.float().min(0).values).mean()
         self.actor_opt.zero_grad(set_to_none=True)
         actor_loss.backward()
         self.actor_opt.step()

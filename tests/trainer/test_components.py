@@ -1,6 +1,7 @@
 """Query selection, the buffer and its relabelling, the reward model's training, the SAC update."""
 
 import numpy as np
+import pytest
 import torch
 
 from trainer.buffer import EpisodeWindow, ReplayBuffer
@@ -99,9 +100,10 @@ def test_select_queries_shapes_and_unknown_method():
         raise AssertionError("unknown sampling accepted")
 
 
-def test_sac_update_moves_q_towards_target():
+@pytest.mark.parametrize("precision", ["float32", "bfloat16"])
+def test_sac_update_moves_q_towards_target(precision):
     torch.manual_seed(0)
-    agent = SAC(3, 2, SACConfig(hidden=32, batch_size=16))
+    agent = SAC(3, 2, SACConfig(hidden=32, batch_size=16, precision=precision))
     from trainer.sac import Batch
 
     b = Batch(
