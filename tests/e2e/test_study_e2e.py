@@ -170,3 +170,80 @@ def test_two_participants_label_through_the_platform(platform, db_url):
                 }
             assert trained == db_labels
     engine.dispose()
+
+
+def test_killed_worker_is_replaced_and_the_run_resumes_without_a_gap(db_url, tmp_path):
+    """kill -9 a worker while its participant labels; after the lease expires a second worker claims the run,
+    resumes from the checkpoint and the run finishes: every session once, every label the one the participant gave."""
+    if not db_url.startswith("sqlite"):
+        pytest.skip("the PostgreSQL path is covered by the main end-to-end test")
+    port = free_port()
+    env = {**os.environ, "PREFSTUDY_DATABASE_URL": db_url, "PREFSTUDY_DATA_DIR": str(tmp_path / "server"),
+           "PREFSTUDY_LEASE_SECONDS": "4", "PYTHONPATH": str(ROOT)}  # fmt: skip
+    server = start(["serve", "--port", str(port)], env, tmp_path / "server.log")
+    base = f"http://127.0.0.1:{port}"
+    procs = [server]
+    try:
+        deadline = time.monotonic() + 60
+        while True:
+            try:
+                if httpx.get(f"{base}/healthz", timeout=1).status_code == 200:
+                    break
+            except httpx.TransportError:
+                pass
+            assert time.monotonic() < deadline
+            time.sleep(0.2)
+        r = httpx.post(f"{base}/api/admin/studies", headers={"Authorization": "Bearer dev-admin-token"},
+                       json=study_body(feedback_budget=6, queries_per_session=2, feedback_every=500, segment_length=10,
+                                       steps=4000, trainer_options=TINY))  # fmt: skip
+        assert r.status_code == 201
+        wargs = ["--server", base, "--data-dir", str(tmp_path / "worker"), "--render-width", "64", "--render-height",
+                 "64", "--render-workers", "1", "--poll-s", "0.3", "--once"]  # fmt: skip
+        first = start(["worker", *wargs, "--worker-id", "first"], env, tmp_path / "w1.log")
+        procs.append(first)
+        labeller = subprocess.Popen(
+            [sys.executable, "-m", "prefstudy", "oracle-labeller", "--server", base, "--study", "demo",
+             "--participants", "1", "--timeout-s", "400"], env=env, cwd=ROOT, stdout=subprocess.PIPE, text=True,
+        )  # fmt: skip
+        procs.append(labeller)
+        engine = create_engine(db_url)
+        # wait until the first session is answered and the worker is training towards the second one
+        deadline = time.monotonic() + 300
+        while True:
+            with Session(engine) as s:
+                n = len(s.scalars(select(Label)).all())
+            if n >= 2:
+                break
+            assert time.monotonic() < deadline, (tmp_path / "w1.log").read_text()
+            time.sleep(0.2)
+        first.kill()  # kill -9: no goodbye, the lease just stops being renewed
+        first.wait()
+        second = start(["worker", *wargs, "--worker-id", "second"], env, tmp_path / "w2.log")
+        procs.append(second)
+        out, _ = labeller.communicate(timeout=400)
+        assert labeller.returncode == 0, out + (tmp_path / "w2.log").read_text()
+        assert second.wait(timeout=120) == 0
+        with Session(engine) as s:
+            (run,) = s.scalars(select(Run)).all()
+            assert run.status == "finished" and run.feedback_used == 6 and run.claims == 2 and run.worker_id == "second"
+            sessions = s.scalars(select(FeedbackSession).order_by(FeedbackSession.index)).all()
+            assert [fs.index for fs in sessions] == [0, 1, 2]  # no gap, no repeat
+            db_labels = {(fs.index, qp.position, qp.segment0, qp.segment1): lab.y for lab, qp, fs in s.execute(
+                select(Label, QueryPair, FeedbackSession).join(QueryPair, QueryPair.id == Label.query_id)
+                .join(FeedbackSession, FeedbackSession.id == QueryPair.session_id))}  # fmt: skip
+        engine.dispose()
+        assert len(db_labels) == 6
+        with (tmp_path / "worker" / "runs" / f"run-{run.id}" / "queries.csv").open() as f:
+            trained = {(int(r["round"]), int(r["position"]), r["segment0"], r["segment1"]): float(r["label"])
+                       for r in csv.DictReader(f)}  # fmt: skip
+        assert trained == db_labels
+        assert "resume=True" in (tmp_path / "w2.log").read_text()
+    finally:
+        for p in procs:
+            if p.poll() is None:
+                p.terminate()
+        for p in procs:
+            try:
+                p.wait(timeout=20)
+            except subprocess.TimeoutExpired:
+                p.kill()

@@ -1,0 +1,52 @@
+from __future__ import annotations
+
+from typing import Annotated
+
+from fastapi import APIRouter, Depends, Response, status
+from sqlalchemy import select
+
+from server.core.db import SessionDep
+from server.core.responses import EADMIN, ERUN
+from server.core.security import AdminDep, BearerDep, SettingsDep, WorkerDep
+from server.runs import service
+from server.runs.models import Run
+from server.runs.schemas import ClaimRequest, ClaimResponse, FinishIn, HeartbeatResponse, MetricIn, Progress, RunAdmin
+
+router = APIRouter(tags=["trainer"])
+
+
+def current_run(run_id: int, creds: BearerDep, session: SessionDep) -> Run:
+    return service.authenticate_run(session=session, run_id=run_id, token=creds.credentials if creds else None)
+
+
+RunDep = Annotated[Run, Depends(current_run)]
+
+
+@router.post("/api/trainer/claim", response_model=ClaimResponse,
+             responses={204: {"description": "no run to claim"}, 401: {"description": "no worker token"},
+                        403: {"description": "wrong worker token"}})
+def claim(data: ClaimRequest, session: SessionDep, settings: SettingsDep, _: WorkerDep) -> ClaimResponse | Response:
+    got = service.claim(session=session, worker_id=data.worker_id, lease_seconds=settings.lease_seconds)
+    return got if got is not None else Response(status_code=status.HTTP_204_NO_CONTENT)
+
+
+@router.post("/api/trainer/runs/{run_id}/heartbeat", response_model=HeartbeatResponse, responses=ERUN)
+def heartbeat(progress: Progress, run: RunDep, session: SessionDep, settings: SettingsDep) -> HeartbeatResponse:
+    stop = service.heartbeat(session=session, run=run, progress=progress, lease_seconds=settings.lease_seconds)
+    return HeartbeatResponse(status=run.status, stop=stop, lease_seconds=settings.lease_seconds)
+
+
+@router.post("/api/trainer/runs/{run_id}/metrics", status_code=status.HTTP_204_NO_CONTENT, responses=ERUN)
+def metrics(data: MetricIn, run: RunDep, session: SessionDep) -> None:
+    service.add_metric(session=session, run=run, data=data)
+
+
+@router.post("/api/trainer/runs/{run_id}/finish", status_code=status.HTTP_204_NO_CONTENT, responses=ERUN)
+def finish(data: FinishIn, run: RunDep, session: SessionDep) -> None:
+    service.finish(session=session, run=run, data=data)
+
+
+@router.get("/api/admin/runs", response_model=list[RunAdmin],
+            responses=EADMIN)
+def list_runs(session: SessionDep, _: AdminDep) -> list[Run]:
+    return list(session.scalars(select(Run).order_by(Run.id)))

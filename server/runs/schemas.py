@@ -1,0 +1,75 @@
+from __future__ import annotations
+
+from typing import Any
+
+from pydantic import BaseModel, ConfigDict, Field
+
+
+class ClaimRequest(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+    worker_id: str = Field(min_length=1, max_length=128)
+
+
+class ClaimResponse(BaseModel):
+    run_id: int
+    token: str
+    """Bearer token of this run for this claim; a later claim by another worker invalidates it."""
+    lease_seconds: float
+    resume: bool
+    """True when the run was claimed before (continue from its checkpoint)."""
+    config: dict[str, Any]
+    """`prefstudy train` options of the run (study settings plus the study's trainer options)."""
+
+
+class Progress(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+    phase: str = Field("training", max_length=32)
+    step: int = Field(0, ge=0)
+    total_steps: int | None = Field(None, ge=0)
+    feedback_used: int = Field(0, ge=0)
+    last_success: float | None = None
+    steps_per_s: float | None = Field(None, ge=0)
+    eta_s: float | None = Field(None, ge=0)
+    next_session_in_s: float | None = Field(None, ge=0)
+    """Estimated seconds until the next feedback session is ready (for the waiting page)."""
+
+
+class HeartbeatResponse(BaseModel):
+    status: str
+    stop: bool
+    """True when the worker should stop: the participant ended the study or the run is finished."""
+    lease_seconds: float
+
+
+class MetricIn(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+    step: int = Field(ge=0)
+    feedback_used: int = Field(ge=0)
+    success_rate: float
+    values: dict[str, float | int | str | None] = Field(default_factory=dict)
+
+
+class FinishIn(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+    reason: str = Field("budget", max_length=32)
+    failed: bool = False
+    step: int | None = Field(None, ge=0)
+    feedback_used: int | None = Field(None, ge=0)
+
+
+class RunAdmin(BaseModel):
+    model_config = ConfigDict(from_attributes=True)
+
+    id: int
+    study_id: int
+    participant_id: int
+    status: str
+    phase: str
+    step: int
+    feedback_used: int
+    last_success: float | None
+    progress: dict[str, Any]
+    worker_id: str | None
+    claims: int
