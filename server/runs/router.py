@@ -22,9 +22,15 @@ def current_run(run_id: int, creds: BearerDep, session: SessionDep) -> Run:
 RunDep = Annotated[Run, Depends(current_run)]
 
 
-@router.post("/api/trainer/claim", response_model=ClaimResponse,
-             responses={204: {"description": "no run to claim"}, 401: {"description": "no worker token"},
-                        403: {"description": "wrong worker token"}})
+@router.post(
+    "/api/trainer/claim",
+    response_model=ClaimResponse,
+    responses={
+        204: {"description": "no run to claim"},
+        401: {"description": "no worker token"},
+        403: {"description": "wrong worker token"},
+    },
+)
 def claim(data: ClaimRequest, session: SessionDep, settings: SettingsDep, _: WorkerDep) -> ClaimResponse | Response:
     got = service.claim(session=session, worker_id=data.worker_id, lease_seconds=settings.lease_seconds)
     return got if got is not None else Response(status_code=status.HTTP_204_NO_CONTENT)
@@ -46,7 +52,6 @@ def finish(data: FinishIn, run: RunDep, session: SessionDep) -> None:
     service.finish(session=session, run=run, data=data)
 
 
-@router.get("/api/admin/runs", response_model=list[RunAdmin],
-            responses=EADMIN)
+@router.get("/api/admin/runs", response_model=list[RunAdmin], responses=EADMIN)
 def list_runs(session: SessionDep, _: AdminDep) -> list[Run]:
     return list(session.scalars(select(Run).order_by(Run.id)))
