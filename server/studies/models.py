@@ -28,5 +28,6 @@ class Study(Base):
     consent_version: Mapped[str] = mapped_column(String(32))
     task_text: Mapped[str] = mapped_column(Text)
     completion_url: Mapped[str | None] = mapped_column(String(500), nullable=True)
+    completion_code: Mapped[str | None] = mapped_column(String(64), nullable=True)
     trainer_options: Mapped[dict[str, Any]] = mapped_column(JSON, default=dict)
     created_at: Mapped[datetime] = mapped_column(UTCDateTime, default=utcnow)

@@ -28,6 +28,7 @@ class StudyCreate(BaseModel):
     consent_version: str = "1"
     task_text: str
     completion_url: str | None = None
+    completion_code: str | None = Field(None, max_length=64, description="sent as ?cc=CODE to completion_url")
     trainer_options: dict[str, Any] = Field(default_factory=dict, description="extra `prefstudy train` options")
 
     @field_validator("slug")
@@ -76,4 +77,5 @@ class StudyAdmin(StudyPublic):
     segment_length: int
     steps: int
     completion_url: str | None
+    completion_code: str | None
     trainer_options: dict[str, Any]

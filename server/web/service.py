@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import re
 from typing import Literal
+from urllib.parse import parse_qsl, urlencode, urlsplit, urlunsplit
 
 from fastapi import HTTPException, Request, Response
 from markupsafe import Markup, escape
@@ -81,6 +82,10 @@ def completion_info(*, session: Session, participant: Participant, study: Study)
         if study.completion_url and study.completion_url.startswith(("https://", "http://"))
         else None
     )
+    if url and study.completion_code:
+        parts = urlsplit(url)
+        query = urlencode([*parse_qsl(parts.query), ("cc", study.completion_code)])
+        url = urlunsplit(parts._replace(query=query))
     return {
         "labels_given": view.labels_given,
         "completion_url": url,
