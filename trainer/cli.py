@@ -54,9 +54,12 @@ def parser_for(cls: type, prog: str) -> argparse.ArgumentParser:
     for f in dataclasses.fields(cls):
         flag = "--" + f.name.replace("_", "-")
         kind = _base_type(hints[f.name])
-        default = f.default if f.default is not dataclasses.MISSING else None
+        required = f.default is dataclasses.MISSING and f.default_factory is dataclasses.MISSING
+        default = None if required else f.default
         help_ = docs.get(f.name, "")
-        if kind is bool:
+        if required:
+            p.add_argument(flag, type=kind, required=True, help=help_, metavar=kind.__name__.upper())
+        elif kind is bool:
             p.add_argument(flag, action=argparse.BooleanOptionalAction, default=default, help=help_)
         else:
             p.add_argument(flag, type=kind, default=default, help=help_, metavar=kind.__name__.upper())

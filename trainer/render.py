@@ -27,22 +27,18 @@ import os
 
 os.environ.setdefault("MUJOCO_GL", "egl")
 
-import argparse
-import ast
 import atexit
 import hashlib
-import inspect
-import itertools
 import math
 import multiprocessing as mp
 import re
-import textwrap
+import sys
 import threading
 import warnings
 import weakref
 from collections.abc import Iterator, Sequence
 from concurrent.futures import Future, ProcessPoolExecutor
-from dataclasses import dataclass, field, fields
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -50,7 +46,7 @@ import imageio_ffmpeg
 import mujoco
 import numpy as np
 
-from trainer.envs import DMC_TASKS, ENV_IDS, METAWORLD_TASKS, PrefEnv, make_env, parse_env_id
+from trainer.envs import DMC_TASKS, METAWORLD_TASKS, PrefEnv, make_env, parse_env_id
 
 #: Largest width or height accepted (pixels); the model's off-screen buffer is enlarged to fit.
 MAX_SIZE = 1024
@@ -920,42 +916,10 @@ def render_command(cmd: RenderCommand) -> Path:
     return out
 
 
-def field_docs(cls: type) -> dict[str, str]:
-    """The docstring literal under each field of a dataclass, by field name (for generated CLIs)."""
-    tree = ast.parse(textwrap.dedent(inspect.getsource(cls)))
-    body = tree.body[0].body if tree.body and isinstance(tree.body[0], ast.ClassDef) else []
-    docs: dict[str, str] = {}
-    for node, nxt in itertools.pairwise(body):
-        if (
-            isinstance(node, ast.AnnAssign)
-            and isinstance(node.target, ast.Name)
-            and isinstance(nxt, ast.Expr)
-            and isinstance(nxt.value, ast.Constant)
-            and isinstance(nxt.value.value, str)
-        ):
-            docs[node.target.id] = " ".join(nxt.value.value.split())
-    return docs
-
-
-def _parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="python -m trainer.render", description=(RenderCommand.__doc__ or "").strip())
-    docs = field_docs(RenderCommand)
-    for f in fields(RenderCommand):
-        kind = str(f.type)
-        conv: type = int if kind.startswith("int") else str
-        flag = "--" + f.name.replace("_", "-")
-        if f.name == "env":
-            parser.add_argument(flag, required=True, choices=ENV_IDS, metavar="ID", help=docs.get(f.name))
-        else:
-            parser.add_argument(
-                flag, type=conv, default=f.default, help=f"{docs.get(f.name, '')} (default: %(default)s)"
-            )
-    return parser
-
-
 def main(argv: Sequence[str] | None = None) -> int:
-    args = _parser().parse_args(argv)
-    cmd = RenderCommand(**vars(args))
+    from trainer.cli import config_from_args
+
+    cmd = config_from_args(RenderCommand, list(sys.argv[1:] if argv is None else argv), "python -m trainer.render")
     try:
         out = render_command(cmd)
     except ValueError as exc:

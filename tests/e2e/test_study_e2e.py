@@ -48,27 +48,33 @@ def start(args: list[str], env: dict[str, str], log: Path) -> subprocess.Popen:
     )
 
 
-@pytest.fixture
-def platform(db_url, tmp_path):
+def serve(db_url: str, tmp_path: Path, lease_s: float) -> tuple[subprocess.Popen, str, dict[str, str]]:
+    """`prefstudy serve` on a free loopback port, once /healthz answers: (process, base URL, its environment)."""
     port = free_port()
     env = {
         **os.environ,
         "PREFSTUDY_DATABASE_URL": db_url,
         "PREFSTUDY_DATA_DIR": str(tmp_path / "server"),
-        "PREFSTUDY_LEASE_SECONDS": "10",
+        "PREFSTUDY_LEASE_SECONDS": str(lease_s),
         "PYTHONPATH": str(ROOT),
     }
-    procs = [start(["serve", "--port", str(port)], env, tmp_path / "server.log")]
+    proc = start(["serve", "--port", str(port)], env, tmp_path / "server.log")
     base = f"http://127.0.0.1:{port}"
     deadline = time.monotonic() + 60
     while True:
         try:
             if httpx.get(f"{base}/healthz", timeout=1).status_code == 200:
-                break
+                return proc, base, env
         except httpx.TransportError:
             pass
-        assert procs[0].poll() is None and time.monotonic() < deadline, (tmp_path / "server.log").read_text()
+        assert proc.poll() is None and time.monotonic() < deadline, (tmp_path / "server.log").read_text()
         time.sleep(0.2)
+
+
+@pytest.fixture
+def platform(db_url, tmp_path):
+    server, base, env = serve(db_url, tmp_path, lease_s=10)
+    procs = [server]
     r = httpx.post(
         f"{base}/api/admin/studies",
         headers={"Authorization": "Bearer dev-admin-token"},
@@ -177,22 +183,9 @@ def test_killed_worker_is_replaced_and_the_run_resumes_without_a_gap(db_url, tmp
     resumes from the checkpoint and the run finishes: every session once, every label the one the participant gave."""
     if not db_url.startswith("sqlite"):
         pytest.skip("the PostgreSQL path is covered by the main end-to-end test")
-    port = free_port()
-    env = {**os.environ, "PREFSTUDY_DATABASE_URL": db_url, "PREFSTUDY_DATA_DIR": str(tmp_path / "server"),
-           "PREFSTUDY_LEASE_SECONDS": "4", "PYTHONPATH": str(ROOT)}  # fmt: skip
-    server = start(["serve", "--port", str(port)], env, tmp_path / "server.log")
-    base = f"http://127.0.0.1:{port}"
+    server, base, env = serve(db_url, tmp_path, lease_s=4)
     procs = [server]
     try:
-        deadline = time.monotonic() + 60
-        while True:
-            try:
-                if httpx.get(f"{base}/healthz", timeout=1).status_code == 200:
-                    break
-            except httpx.TransportError:
-                pass
-            assert time.monotonic() < deadline
-            time.sleep(0.2)
         r = httpx.post(f"{base}/api/admin/studies", headers={"Authorization": "Bearer dev-admin-token"},
                        json=study_body(feedback_budget=6, queries_per_session=2, feedback_every=500, segment_length=10,
                                        steps=4000, trainer_options=TINY))  # fmt: skip

@@ -2,7 +2,6 @@
 head learning on a fixed batch, heads in checkpoints, every algorithm with every teacher preset, and a tiny real run
 of each new algorithm on Meta-World."""
 
-import csv
 import json
 import math
 from dataclasses import replace
@@ -13,6 +12,8 @@ import pytest
 import torch
 
 import trainer.pebble as pebble
+from tests.trainer.test_pebble import rows
+from tests.trainer.test_pebble import tiny as pebble_tiny
 from trainer.aux_losses import (
     action_distance_loss,
     bisimulation_loss,
@@ -390,38 +391,8 @@ def test_every_algo_learns_from_every_teacher(algo, extra, teacher):
 
 
 def tiny(algo: str, out: Path, **kw) -> TrainConfig:
-    base = dict(
-        algo=algo,
-        env="metaworld/window-open",
-        steps=1500,
-        seed_steps=500,
-        pretrain_steps=500,
-        feedback_every=200,
-        queries_per_session=5,
-        feedback_budget=13,
-        eval_every=500,
-        eval_episodes=1,
-        hidden=32,
-        depth=2,
-        batch_size=32,
-        segment_length=10,
-        reward_epochs=2,
-        ad_batch=32,
-        reset_updates=5,
-        checkpoint_every=500,
-        progress=False,
-        out=str(out),
-        seed=3,
-        tloss_batch=8,
-        threads=1,
-    )
-    base.update(kw)
-    return TrainConfig(**base)
-
-
-def rows(path: Path) -> list[dict[str, str]]:
-    with path.open() as f:
-        return list(csv.DictReader(f))
+    """test_pebble's tiny run, with the smallest triplet batch."""
+    return pebble_tiny(algo, out, **{"tloss_batch": 8, **kw})
 
 
 @pytest.fixture

@@ -19,6 +19,7 @@ import imageio_ffmpeg
 import numpy as np
 import pytest
 
+from trainer.cli import field_docs
 from trainer.envs import make_env
 from trainer.render import (
     MAX_SIZE,
@@ -30,7 +31,6 @@ from trainer.render import (
     clip_frame_count,
     clip_sha256,
     encode_mp4,
-    field_docs,
     hold_frames,
     main,
     render_command,
