@@ -374,9 +374,9 @@ def train(
     run_dir.mkdir(parents=True, exist_ok=True)
     if cfg.resume and (run_dir / "checkpoint.pt").exists():
         st, pending = load_checkpoint(run_dir, parts)
-        truncate_rows(run_dir / "metrics.csv", st.metrics_rows)
-        truncate_rows(run_dir / "feedback.csv", st.feedback_rows)
-        truncate_rows(run_dir / "queries.csv", st.query_rows)
+        truncate_rows(run_dir / "metrics.csv", METRIC_COLUMNS, st.metrics_rows)
+        truncate_rows(run_dir / "feedback.csv", FEEDBACK_COLUMNS, st.feedback_rows)
+        truncate_rows(run_dir / "queries.csv", QUERY_COLUMNS, st.query_rows)
         buffer.relabel(model.predict if preference and st.rounds > 0 else None)
     else:
         for stale in ("metrics.csv", "feedback.csv", "queries.csv", "checkpoint.pt"):
@@ -696,6 +696,7 @@ class CsvLog:
         self._w = csv.DictWriter(self._f, fieldnames=columns)
         if new:
             self._w.writeheader()
+            self._f.flush()
 
     def write(self, row: dict[str, Any]) -> None:
         self._w.writerow({k: (f"{v:.6g}" if isinstance(v, float) else v) for k, v in row.items()})
@@ -711,18 +712,17 @@ def read_csv(path: Path) -> list[dict[str, str]]:
         return list(csv.DictReader(f))
 
 
-def truncate_rows(path: Path, n: int) -> None:
-    """Keep the first ``n`` rows: the killed process wrote the rest after its last checkpoint."""
-    if not path.exists():
-        return
-    with path.open(newline="") as f:
-        reader = csv.DictReader(f)
-        header, rows = reader.fieldnames or [], list(reader)[:n]
+def truncate_rows(path: Path, columns: list[str], n: int) -> None:
+    """Keep the header and the first ``n`` rows: the killed process wrote the rest after its last checkpoint
+    (a file it never got to write, or that is empty, comes back as the header alone)."""
+    rows = read_csv(path)[:n]
     tmp = path.with_suffix(".tmp")
     with tmp.open("w", newline="") as f:
-        w = csv.DictWriter(f, fieldnames=header)
+        w = csv.DictWriter(f, fieldnames=columns)
         w.writeheader()
         w.writerows(rows)
+        f.flush()
+        os.fsync(f.fileno())
     tmp.replace(path)
 
 
