@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import functools
+import threading
 from collections.abc import AsyncIterator, Callable
 from typing import Annotated, ParamSpec, TypeVar
 
@@ -38,11 +39,30 @@ def make_engine(url: str) -> Engine:
             cur.execute("PRAGMA busy_timeout=30000")
             cur.close()
 
+        # Writers of this process queue on a lock before BEGIN IMMEDIATE: a waiting thread wakes the moment the
+        # writer before it ends, where SQLite's own busy handler would poll with sleeps of up to 100 ms.
+        writer = threading.Lock()
+
         @event.listens_for(engine, "begin")
         def _sqlite_begin(conn):
             # readers: a plain (deferred) BEGIN, lock-free under WAL; writers (begin_write) take the write lock up
             # front, waiting for it, instead of failing on a lock upgrade in the middle of the transaction
-            conn.exec_driver_sql("BEGIN IMMEDIATE" if conn.get_execution_options().get("write") else "BEGIN")
+            if not conn.get_execution_options().get("write"):
+                conn.exec_driver_sql("BEGIN")
+                return
+            writer.acquire()
+            try:
+                conn.exec_driver_sql("BEGIN IMMEDIATE")
+            except BaseException:
+                writer.release()
+                raise
+            conn.info["prefstudy_writer"] = True
+
+        @event.listens_for(engine, "commit")
+        @event.listens_for(engine, "rollback")
+        def _sqlite_end(conn):
+            if conn.info.pop("prefstudy_writer", False):
+                writer.release()
 
         return engine
     return create_engine(url, pool_size=POOL_SIZE, max_overflow=0, pool_pre_ping=True)
