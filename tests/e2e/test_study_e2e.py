@@ -48,9 +48,11 @@ def start(args: list[str], env: dict[str, str], log: Path) -> subprocess.Popen:
     )
 
 
-def serve(db_url: str, tmp_path: Path, lease_s: float) -> tuple[subprocess.Popen, str, dict[str, str]]:
-    """`prefstudy serve` on a free loopback port, once /healthz answers: (process, base URL, its environment)."""
-    port = free_port()
+def serve(
+    db_url: str, tmp_path: Path, lease_s: float, port: int | None = None
+) -> tuple[subprocess.Popen, str, dict[str, str]]:
+    """`prefstudy serve` on a (free) loopback port, once /healthz answers: (process, base URL, its environment)."""
+    port = port or free_port()
     env = {
         **os.environ,
         "PREFSTUDY_DATABASE_URL": db_url,
@@ -58,7 +60,7 @@ def serve(db_url: str, tmp_path: Path, lease_s: float) -> tuple[subprocess.Popen
         "PREFSTUDY_LEASE_SECONDS": str(lease_s),
         "PYTHONPATH": str(ROOT),
     }
-    proc = start(["serve", "--port", str(port)], env, tmp_path / "server.log")
+    proc = start(["serve", "--port", str(port)], env, tmp_path / f"server-{time.monotonic_ns()}.log")
     base = f"http://127.0.0.1:{port}"
     deadline = time.monotonic() + 60
     while True:
