@@ -21,7 +21,7 @@ from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 
 X_AXES = ("steps", "feedback")
-METRICS = {"success_rate": "success rate", "true_return": "return (true reward)"}
+METRICS = {"success_rate": "success rate (%)", "true_return": "return (true reward)"}
 NAMES = {
     "adloss": "ADLoss",
     "pebble": "PEBBLE",
@@ -210,7 +210,7 @@ def plot_runs(run_dirs: Sequence[str | Path], x: str = "both", metric: str = "su
             ax.set_xlabel("environment steps" if kind == "steps" else "feedback used (queries)")
             ax.set_ylabel(METRICS[metric])
             if metric == "success_rate":
-                ax.set_ylim(-0.03, 1.03)
+                ax.set_ylim(-3, 103)  # metrics.csv holds success in percent
             ax.grid(alpha=0.3)
             if ax.lines:
                 ax.legend(fontsize=8, loc="best")

@@ -18,8 +18,8 @@ def success_curve_png(metrics: Sequence[RunMetric], title: str) -> bytes:
     ax = fig.add_subplot()
     ax.set_title(title, fontsize=10)
     ax.set_xlabel("environment steps")
-    ax.set_ylabel("success rate")
-    ax.set_ylim(-0.03, 1.03)
+    ax.set_ylabel("success rate (%)")
+    ax.set_ylim(-3, 103)  # the trainer reports success in percent
     ax.grid(alpha=0.3)
     if metrics:
         steps = [m.step for m in metrics]
