@@ -306,6 +306,7 @@ FEEDBACK_COLUMNS = [
     "reward_accuracy",
     "ce_loss",
     "ad_loss",
+    "aux_losses",
 ]
 
 
@@ -681,6 +682,7 @@ def log_feedback(log: CsvLog, st: LoopState, method: str, n: int, answered: int,
             "reward_accuracy": stats.accuracy,
             "ce_loss": stats.ce,
             "ad_loss": stats.aux.get("ad", ""),
+            "aux_losses": json.dumps({k: round(v, 6) for k, v in stats.aux.items()}, sort_keys=True),
         }
     )
 
