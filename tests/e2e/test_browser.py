@@ -496,7 +496,8 @@ def test_pages_explain_problems_in_words(browser, live):
     assert r.status == 422 and "too long" in page.locator("main").inner_text()
     # typing a pid into the form enters the study
     page.goto(f"{live.base}/study/demo")
-    page.keyboard.type("typed-pid")  # the field has the focus
+    page.wait_for_function("document.activeElement && document.activeElement.id === 'pid'")  # autofocus
+    page.keyboard.type("typed-pid")
     page.keyboard.press("Enter")
     page.wait_for_selector("body[data-page=consent]")
     assert page.locator(".who code").inner_text() == "typed-pid"
