@@ -304,7 +304,8 @@ def test_participant_labels_two_sessions_with_the_keyboard(browser, live, clips)
     assert "Quadruped has raised right-front leg" in page.locator("#task-text").inner_text()
     assert live.count(Run) == 1
     shot(page, "02-task")
-    page.keyboard.press("Enter")  # Start has the focus
+    page.wait_for_function("document.activeElement && document.activeElement.id === 'start'")  # autofocus
+    page.keyboard.press("Enter")
 
     # waiting for the trainer: the progress it reports
     page.wait_for_selector("body[data-screen=wait]")
