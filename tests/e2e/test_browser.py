@@ -327,7 +327,9 @@ def test_participant_labels_two_sessions_with_the_keyboard(browser, live, clips)
     shot(page, "04-labelling-1024x600")
     page.set_viewport_size({"width": 1280, "height": 720})
 
-    # a held Left key: one label, also once the next pair is on screen
+    # a held Left key: one label, also once the next pair is on screen (pressed once the next pair is prefetched;
+    # pairs arrive one by one, so the page looks ahead until the next one is there)
+    page.wait_for_function(f"document.body.dataset.prefetched && document.body.dataset.prefetched !== '{q0}'")
     pause_like_a_person(page)
     page.keyboard.down("ArrowLeft")
     q1 = ready_pair(page, not_query=q0)

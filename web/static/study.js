@@ -19,7 +19,7 @@
   const body = document.body;
   const CLIP_TIMEOUT_MS = 30000;
   const POLL_MS = 1000;
-  const LOOK_AHEAD_MS = 2000; // while the next pair is still being uploaded, ask again this often to prefetch it
+  const LOOK_AHEAD_MS = 700; // while the next pair is still being uploaded, ask again this often to prefetch it
   const END_KEY_GUARD_MS = 400; // keys on the end-of-session screen count only once it has been visible this long
 
   // ------------------------------------------------------------------ talking to the server
@@ -324,7 +324,10 @@
     const keep = new Set([q.query_id]);
     if (v.next_query) {
       keep.add(v.next_query.query_id);
-      loadPair(v.next_query).promise.catch(() => {}); // prefetch; a failure shows when it is needed
+      const nextId = String(v.next_query.query_id);
+      loadPair(v.next_query).promise
+        .then(() => { if (view === v) body.dataset.prefetched = nextId; }) // the next pair is ready to show
+        .catch(() => {}); // prefetch; a failure shows when it is needed
     }
     prune(keep, new Set(behaviourShas));
   }
