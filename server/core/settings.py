@@ -36,6 +36,10 @@ class Settings(BaseSettings):
     """Longest a worker's wait-for-labels request is held open."""
     cookie_secure: bool = False
     """Mark the session cookie Secure (set in production behind HTTPS)."""
+    label_rate_per_s: float = 5.0
+    """Labels a participant may post per second, sustained (people label a pair in a second or more)."""
+    label_burst: int = 20
+    """Labels a participant may post at once before the rate applies."""
 
     @model_validator(mode="after")
     def _refuse_default_secrets(self) -> Settings:

@@ -17,7 +17,8 @@ ADMIN = {"Authorization": "Bearer dev-admin-token"}
 WORKER = {"Authorization": "Bearer dev-worker-token"}
 
 
-def test_server_killed_mid_labelling_loses_and_repeats_nothing(db_url, tmp_path):
+def test_server_killed_mid_labelling_loses_and_repeats_nothing(db_url, tmp_path, monkeypatch):
+    monkeypatch.setenv("PREFSTUDY_LABEL_RATE_PER_S", "1000")  # this participant labels as fast as the server answers
     server, base, _ = serve(db_url, tmp_path, lease_s=30)
     try:
         assert httpx.post(f"{base}/api/admin/studies", headers=ADMIN, json=study_body(
