@@ -145,7 +145,8 @@ async def participants(base: str, n: int, seconds: float, think_s: float) -> dic
     await asyncio.gather(*(one(i) for i in range(n)))
     wall = time.monotonic() - t0
     async with httpx.AsyncClient(base_url=base, timeout=60) as a:
-        stored = [row["query_id"] for row in (await a.get("/api/admin/labels", headers=ADMIN)).json()]
+        export = (await a.get("/api/admin/export/labels", params={"format": "json"}, headers=ADMIN)).json()
+        stored = [row["query_id"] for row in export["rows"]]
     return {"lat": lat, "errors": errors, "acked": acked, "stored": stored, "dup_acks": dup_acks, "wall": wall}
 
 

@@ -9,7 +9,6 @@ from sqlalchemy import select
 from server.core.db import SessionDep
 from server.core.responses import EADMIN
 from server.core.security import AdminDep
-from server.labels.models import Label
 from server.participants.models import Participant
 from server.queries.models import FeedbackSession, QueryPair
 
@@ -33,55 +32,6 @@ def query_truth(query_id: int, session: SessionDep, _: AdminDep) -> QueryTruth:
     if pair is None:
         raise HTTPException(status.HTTP_404_NOT_FOUND, f"no query {query_id}")
     return QueryTruth(query_id=pair.id, true_return0=pair.true_return0, true_return1=pair.true_return1)
-
-
-class LabelRow(BaseModel):
-    label_id: int
-    participant: str
-    run_id: int
-    session_index: int
-    query_id: int
-    position: int
-    segment0: str
-    segment1: str
-    choice: str
-    y: float | None
-    response_ms: int
-    goal_answer: str | None
-    created_at: str
-
-
-@router.get("/api/admin/labels", response_model=list[LabelRow], responses=EADMIN)
-def labels(session: SessionDep, _: AdminDep, run_id: int | None = None) -> list[LabelRow]:
-    """Every label with its context (the researcher's export, CSV or JSON with more context, is
-    /api/admin/studies/{slug}/export/labels)."""
-    q = (
-        select(Label, QueryPair, FeedbackSession, Participant)
-        .join(QueryPair, QueryPair.id == Label.query_id)
-        .join(FeedbackSession, FeedbackSession.id == QueryPair.session_id)
-        .join(Participant, Participant.id == Label.participant_id)
-        .order_by(Label.id)
-    )
-    if run_id is not None:
-        q = q.where(QueryPair.run_id == run_id)
-    return [
-        LabelRow(
-            label_id=lab.id,
-            participant=p.external_id,
-            run_id=qp.run_id,
-            session_index=fs.index,
-            query_id=qp.id,
-            position=qp.position,
-            segment0=qp.segment0,
-            segment1=qp.segment1,
-            choice=lab.choice,
-            y=lab.y,
-            response_ms=lab.response_ms,
-            goal_answer=lab.goal_answer,
-            created_at=lab.created_at.isoformat(),
-        )
-        for lab, qp, fs, p in session.execute(q)
-    ]
 
 
 class BehaviourTruth(BaseModel):

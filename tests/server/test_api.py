@@ -222,7 +222,7 @@ def test_admin_routes_need_the_admin_token(client):
     for method, path in (
         ("get", "/api/admin/studies"),
         ("get", "/api/admin/runs"),
-        ("get", "/api/admin/labels"),
+        ("get", "/api/admin/export/labels"),
         ("get", "/api/admin/queries/1/truth"),
         ("post", "/api/admin/studies"),
     ):

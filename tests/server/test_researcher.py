@@ -315,7 +315,6 @@ def test_every_admin_route_refuses_a_missing_or_wrong_token(client, app, setting
         "/api/admin/export/counts",
         "/api/admin/studies",
         "/api/admin/runs",
-        "/api/admin/labels",
     } <= paths
     other = create_app(
         Settings(
