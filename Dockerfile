@@ -14,7 +14,8 @@ COPY migrations migrations
 COPY web web
 COPY examples examples
 RUN pip install --no-cache-dir -e .
-RUN useradd --create-home prefstudy && mkdir -p /data && chown prefstudy /data
+# the mount points exist in the image, owned by the user: named volumes start from them (root-owned otherwise)
+RUN useradd --create-home prefstudy && mkdir -p /data/server /data/worker && chown -R prefstudy /data
 USER prefstudy
 EXPOSE 8000
 CMD ["prefstudy", "serve", "--host", "0.0.0.0", "--port", "8000"]

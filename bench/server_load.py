@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import argparse
 import asyncio
+import contextlib
 import hashlib
 import os
 import random
@@ -22,6 +23,8 @@ import sys
 import tempfile
 import time
 import uuid
+from collections import defaultdict
+from collections.abc import Iterator
 from pathlib import Path
 
 import httpx
@@ -42,12 +45,54 @@ def fake_mp4(seed: int) -> tuple[str, bytes]:
     return hashlib.sha256(body).hexdigest(), body
 
 
+CLIPS = [fake_mp4(k) for k in range(2)]
+
+
 def pct(xs: list[float], q: float) -> float:
     xs = sorted(xs)
     return xs[min(len(xs) - 1, int(q * len(xs)))] * 1000 if xs else float("nan")
 
 
-async def setup(base: str, n: int, pairs: int) -> None:
+class Timings:
+    """Latencies (s) per request kind, and when each request started (s since this object was made)."""
+
+    def __init__(self) -> None:
+        self.t0 = time.perf_counter()
+        self.lat: dict[str, list[float]] = defaultdict(list)
+        self.at: dict[str, list[float]] = defaultdict(list)
+
+    @contextlib.contextmanager
+    def time(self, kind: str) -> Iterator[None]:
+        t = time.perf_counter()
+        try:
+            yield
+        finally:
+            self.lat[kind].append(time.perf_counter() - t)
+            self.at[kind].append(t - self.t0)
+
+
+async def add_pairs(
+    http: httpx.AsyncClient, claim: dict, start: int, stop: int, timings: Timings | None = None
+) -> None:
+    """Upload pairs ``start`` to ``stop`` (positions) of session 0 of a claimed run, in order, as a worker does."""
+    h = {"Authorization": f"Bearer {claim['token']}"}
+    for pos in range(start, stop):
+        body = {
+            "position": pos,
+            "segment0": f"a{pos}",
+            "segment1": f"b{pos}",
+            "clip0": CLIPS[0][0],
+            "clip1": CLIPS[1][0],
+        }
+        with timings.time("pair") if timings else contextlib.nullcontext():
+            r = await http.post(f"/api/trainer/runs/{claim['run_id']}/sessions/0/pairs", headers=h, json=body)
+        r.raise_for_status()
+
+
+async def setup(base: str, n: int, pairs: int, size: int | None = None) -> list[dict]:
+    """A study, n consenting participants p0..p{n-1} and their claimed runs, each with session 0 of ``size``
+    (default ``pairs``) pairs of which the first ``pairs`` are uploaded. Returns the claims: claims[i] is p{i}'s run."""
+    size = size or pairs
     async with httpx.AsyncClient(base_url=base, timeout=60) as http:
         r = await http.post(
             "/api/admin/studies",
@@ -57,81 +102,85 @@ async def setup(base: str, n: int, pairs: int) -> None:
                 "title": "load",
                 "consent_text": "c",
                 "task_text": "t",
-                "feedback_budget": pairs,
-                "queries_per_session": pairs,
+                "feedback_budget": size,
+                "queries_per_session": size,
                 "allowed_answers": ["left", "right"],
             },
         )
         r.raise_for_status()
     sem = asyncio.Semaphore(8)
-
-    async def one(i: int) -> None:
-        async with httpx.AsyncClient(base_url=base, timeout=60) as p:
-            (await p.post("/api/studies/load/enter", json={"pid": f"p{i}"})).raise_for_status()
-            (await p.post("/api/me/consent", json={"agree": True, "consent_version": "1"})).raise_for_status()
-
-    await asyncio.gather(*(one(i) for i in range(n)))
     async with httpx.AsyncClient(base_url=base, timeout=60) as w:
         claims = []
-        for _ in range(n):
+        for i in range(n):  # one at a time, each run claimed right after its consent: claims[i] is p{i}'s run
+            async with httpx.AsyncClient(base_url=base, timeout=60) as p:
+                (await p.post("/api/studies/load/enter", json={"pid": f"p{i}"})).raise_for_status()
+                (await p.post("/api/me/consent", json={"agree": True, "consent_version": "1"})).raise_for_status()
             r = await w.post("/api/trainer/claim", headers=WORKER, json={"worker_id": "bench"})
+            r.raise_for_status()
             claims.append(r.json())
-        clips = [fake_mp4(k) for k in range(2)]
 
         async def upload(c: dict) -> None:
             async with sem:
                 h = {"Authorization": f"Bearer {c['token']}"}
                 rid = c["run_id"]
-                for sha, body in clips:
+                for sha, body in CLIPS:
                     (await w.put(f"/api/trainer/runs/{rid}/clips/{sha}", content=body, headers=h)).raise_for_status()
                 r = await w.post(
-                    f"/api/trainer/runs/{rid}/sessions", json={"index": 0, "step": 0, "size": pairs}, headers=h
+                    f"/api/trainer/runs/{rid}/sessions", json={"index": 0, "step": 0, "size": size}, headers=h
                 )
                 r.raise_for_status()
-                for pos in range(pairs):
-                    (
-                        await w.post(
-                            f"/api/trainer/runs/{rid}/sessions/0/pairs",
-                            headers=h,
-                            json={
-                                "position": pos,
-                                "segment0": f"a{pos}",
-                                "segment1": f"b{pos}",
-                                "clip0": clips[0][0],
-                                "clip1": clips[1][0],
-                            },
-                        )
-                    ).raise_for_status()
+                await add_pairs(w, c, 0, pairs)
 
         await asyncio.gather(*(upload(c) for c in claims))
+    return claims
 
 
-async def participants(base: str, n: int, seconds: float, think_s: float) -> dict:
-    lat: dict[str, list[float]] = {"next": [], "label": []}
+async def participants(
+    base: str, n: int, seconds: float, think_s: float, timings: Timings | None = None, progress: list[int] | None = None
+) -> dict:
+    """Participants p0..p{n-1} label until ``seconds`` have passed or their pairs run out. ``progress[i]``, when
+    given, is kept at the number of pairs p{i} has been through; a participant whose next pair is not uploaded yet
+    ("preparing") waits and counts as starved."""
+    timings = timings or Timings()
+    lat = timings.lat
     errors: list[str] = []
     acked: set[int] = set()
-    dup_acks = 0
+    dup_acks = starved = 0
+    ended: list[str] = []
     stop_at = time.monotonic() + seconds
 
     async def one(i: int) -> None:
-        nonlocal dup_acks
+        nonlocal dup_acks, starved
         rnd = random.Random(i)
         async with httpx.AsyncClient(base_url=base, timeout=30) as p:
             (await p.post("/api/studies/load/enter", json={"pid": f"p{i}"})).raise_for_status()
             while time.monotonic() < stop_at:
-                t0 = time.perf_counter()
-                r = await p.get("/api/me/next")
-                lat["next"].append(time.perf_counter() - t0)
+                try:
+                    with timings.time("next"):
+                        r = await p.get("/api/me/next")
+                except httpx.TransportError as e:
+                    errors.append(f"next {type(e).__name__}")
+                    continue
                 if r.status_code != 200:
                     errors.append(f"next {r.status_code}")
                     continue
                 nxt = r.json()
+                if nxt["state"] == "preparing":  # the next pair is not uploaded yet
+                    starved += 1
+                    await asyncio.sleep(max(think_s, 0.1))
+                    continue
                 if nxt["state"] != "query":
+                    ended.append(nxt["state"])
                     return  # this participant labelled every pair
                 q = nxt["query"]["query_id"]
-                t0 = time.perf_counter()
-                r = await p.post("/api/me/labels", json={"query_id": q, "choice": "left", "response_ms": 500})
-                lat["label"].append(time.perf_counter() - t0)
+                try:
+                    with timings.time("label"):
+                        r = await p.post("/api/me/labels", json={"query_id": q, "choice": "left", "response_ms": 500})
+                except httpx.TransportError as e:
+                    errors.append(f"label {type(e).__name__}")
+                    continue
+                if progress is not None:
+                    progress[i] = nxt["query"]["position"] + 1
                 if think_s:
                     await asyncio.sleep(rnd.uniform(0.5, 1.5) * think_s)  # a person watching the next pair
                 if r.status_code == 201:
@@ -147,10 +196,22 @@ async def participants(base: str, n: int, seconds: float, think_s: float) -> dic
     async with httpx.AsyncClient(base_url=base, timeout=60) as a:
         export = (await a.get("/api/admin/export/labels", params={"format": "json"}, headers=ADMIN)).json()
         stored = [row["query_id"] for row in export["rows"]]
-    return {"lat": lat, "errors": errors, "acked": acked, "stored": stored, "dup_acks": dup_acks, "wall": wall}
+    return {
+        "lat": lat,
+        "timings": timings,
+        "errors": errors,
+        "acked": acked,
+        "stored": stored,
+        "dup_acks": dup_acks,
+        "starved": starved,
+        "ended": ended,
+        "wall": wall,
+    }
 
 
-def run_one(name: str, url: str, n: int, seconds: float, pairs: int, think_s: float) -> dict:
+@contextlib.contextmanager
+def serve(url: str) -> Iterator[tuple[str, subprocess.Popen]]:
+    """`prefstudy serve` on ``url`` as a separate process, on a free loopback port; yields (base URL, process)."""
     data = Path(tempfile.mkdtemp(prefix="prefstudy-load-"))
     port = free_port()
     env = {
@@ -163,17 +224,24 @@ def run_one(name: str, url: str, n: int, seconds: float, pairs: int, think_s: fl
     server = subprocess.Popen([sys.executable, "-m", "prefstudy", "serve", "--port", str(port)], env=env, cwd=ROOT)
     base = f"http://127.0.0.1:{port}"
     try:
-        for _ in range(300):
+        deadline = time.monotonic() + 120
+        while True:
             try:
                 if httpx.get(f"{base}/healthz", timeout=1).status_code == 200:
                     break
             except httpx.TransportError:
                 time.sleep(0.1)
-        asyncio.run(setup(base, n, pairs))
-        res = asyncio.run(participants(base, n, seconds, think_s))
+            if server.poll() is not None or time.monotonic() > deadline:
+                raise RuntimeError(f"prefstudy serve did not start on {base}")
+        yield base, server
     finally:
         server.terminate()
         server.wait(timeout=20)
+
+
+def summarize(name: str, res: dict) -> dict:
+    """Print one line of a run's results (``participants``' answer); lost and duplicated labels come from comparing
+    acknowledged labels with the database."""
     stored = res["stored"]
     lost = len(res["acked"] - set(stored))
     dup = len(stored) - len(set(stored))
@@ -184,7 +252,37 @@ def run_one(name: str, url: str, n: int, seconds: float, pairs: int, think_s: fl
         f"p99 {pct(nxt, 0.99):6.1f} ms | errors {len(res['errors'])} lost {lost} duplicated {dup}",
         flush=True,
     )
-    return {"p99": pct(lab, 0.99), "rate": len(lab) / res["wall"]}
+    return {
+        "p99": pct(lab, 0.99),
+        "rate": len(lab) / res["wall"],
+        "errors": len(res["errors"]),
+        "lost": lost,
+        "dup": dup,
+    }
+
+
+def run_one(name: str, url: str, n: int, seconds: float, pairs: int, think_s: float) -> dict:
+    with serve(url) as (base, _):
+        asyncio.run(setup(base, n, pairs))
+        res = asyncio.run(participants(base, n, seconds, think_s))
+    return summarize(name, res)
+
+
+@contextlib.contextmanager
+def postgres_database(admin_url: str) -> Iterator[str]:
+    """A fresh database on the PostgreSQL server of ``admin_url``, dropped afterwards; yields its URL."""
+    from sqlalchemy import create_engine, text
+
+    name = f"prefstudy_load_{uuid.uuid4().hex[:8]}"
+    admin = create_engine(admin_url, isolation_level="AUTOCOMMIT")
+    with admin.connect() as c:
+        c.execute(text(f'CREATE DATABASE "{name}"'))
+    try:
+        yield admin_url.rsplit("/", 1)[0] + f"/{name}"
+    finally:
+        with admin.connect() as c:
+            c.execute(text(f'DROP DATABASE IF EXISTS "{name}" WITH (FORCE)'))
+        admin.dispose()
 
 
 def main() -> None:
@@ -219,24 +317,8 @@ def main() -> None:
         )
     }
     if args.postgres:
-        from sqlalchemy import create_engine, text
-
-        name = f"prefstudy_load_{uuid.uuid4().hex[:8]}"
-        admin = create_engine(args.postgres, isolation_level="AUTOCOMMIT")
-        with admin.connect() as c:
-            c.execute(text(f'CREATE DATABASE "{name}"'))
-        try:
-            out["postgres"] = run_one(
-                "PostgreSQL",
-                args.postgres.rsplit("/", 1)[0] + f"/{name}",
-                args.participants,
-                args.seconds,
-                args.pairs,
-                args.think_s,
-            )
-        finally:
-            with admin.connect() as c:
-                c.execute(text(f'DROP DATABASE IF EXISTS "{name}" WITH (FORCE)'))
+        with postgres_database(args.postgres) as url:
+            out["postgres"] = run_one("PostgreSQL", url, args.participants, args.seconds, args.pairs, args.think_s)
     for k, v in out.items():
         print(f"{k}: label p99 {v['p99']:.1f} ms (target < 25 ms: {'met' if v['p99'] < 25 else 'missed'})")
     if "postgres" in out:

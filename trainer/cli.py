@@ -141,8 +141,40 @@ def plot_main(argv: list[str]) -> int:
     return 0
 
 
+def sweep_main(argv: list[str]) -> int:
+    from trainer.sweep import SweepOptions, run_sweep
+
+    p = parser_for(SweepOptions, "prefstudy sweep")
+    p.add_argument("spec", metavar="SPEC", help="TOML grid spec, for example bench/protocols/smoke.toml")
+    ns = vars(p.parse_args(argv))
+    spec = ns.pop("spec")
+    try:
+        return run_sweep(spec, SweepOptions(**ns))
+    except ValueError as e:
+        print(f"prefstudy sweep: error: {e}", file=sys.stderr)
+        return 2
+
+
+def report_main(argv: list[str]) -> int:
+    from trainer.report import ReportOptions, report_command
+
+    p = parser_for(ReportOptions, "prefstudy report")
+    p.add_argument("results", metavar="RESULTS_DIR", help="a sweep's results directory (or any directory of runs)")
+    ns = vars(p.parse_args(argv))
+    results = ns.pop("results")
+    try:
+        out = report_command(results, ReportOptions(**ns))
+    except (ValueError, OSError) as e:
+        print(f"prefstudy report: error: {e}", file=sys.stderr)
+        return 2
+    print(f"wrote {out}")
+    return 0
+
+
 COMMANDS = {
     "train": train_main,
+    "sweep": sweep_main,
+    "report": report_main,
     "render": render_main,
     "worker": worker_main,
     "oracle-labeller": labeller_main,

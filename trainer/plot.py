@@ -67,6 +67,7 @@ class RunCurve:
 
     path: Path
     algo: str
+    variant: str
     env: str
     seed: int
     feedback_budget: int | None
@@ -102,6 +103,7 @@ def load_run(run_dir: str | Path, metric: str = "success_rate") -> RunCurve:
     return RunCurve(
         path=path,
         algo=str(cfg["algo"]),
+        variant=variant_of_run(path, cfg),
         env=str(cfg["env"]),
         seed=int(cfg.get("seed", 0)),
         feedback_budget=int(budget) if budget is not None else None,
@@ -111,12 +113,44 @@ def load_run(run_dir: str | Path, metric: str = "success_rate") -> RunCurve:
     )
 
 
+def variant_of_run(path: Path, cfg: dict) -> str:
+    """The line a run belongs to: the sweep's variant (``run.json``: algorithm, teacher, ablation values) when there
+    is one; else the algorithm, with the teacher when it is not the oracle."""
+    meta = path / "run.json"
+    if meta.is_file():
+        variant = json.loads(meta.read_text()).get("variant")
+        if variant:
+            return str(variant)
+    algo, teacher = str(cfg["algo"]), str(cfg.get("teacher", "oracle"))
+    return algo if algo == "sac" or teacher == "oracle" else f"{algo}-{teacher}"
+
+
 def group_runs(runs: Sequence[RunCurve]) -> dict[str, dict[str, list[RunCurve]]]:
-    """env -> algo -> its seeds, in the order first given."""
+    """env -> variant -> its seeds, in the order first given."""
     groups: dict[str, dict[str, list[RunCurve]]] = {}
     for r in runs:
-        groups.setdefault(r.env, {}).setdefault(r.algo, []).append(r)
+        groups.setdefault(r.env, {}).setdefault(r.variant, []).append(r)
     return groups
+
+
+def name_of(variant: str) -> str:
+    algo, _, rest = variant.partition("-")
+    if variant in NAMES:
+        return NAMES[variant]
+    return f"{NAMES.get(algo, algo)} {rest}".strip()
+
+
+def color_of(variant: str, taken: set[str]) -> str | None:
+    """The algorithm's colour for its plain variant; other variants of it get the next free tab colour."""
+    color = COLORS.get(variant)
+    if color is None or color in taken:
+        free = [
+            c for c in ("tab:cyan", "tab:olive", "tab:gray", "tab:pink", "tab:purple", "tab:brown") if c not in taken
+        ]
+        color = free[0] if free else None
+    if color is not None:
+        taken.add(color)
+    return color
 
 
 def seed_stats(values: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -160,8 +194,8 @@ def over_feedback(seeds: Sequence[RunCurve]) -> MeanCurve | None:
     return MeanCurve(grid.astype(np.float64), mean, std, len(seeds))
 
 
-def label_of(algo: str, seeds: int) -> str:
-    return f"{NAMES.get(algo, algo)} ({seeds} seed{'s' if seeds != 1 else ''})"
+def label_of(variant: str, seeds: int) -> str:
+    return f"{name_of(variant)} ({seeds} seed{'s' if seeds != 1 else ''})"
 
 
 def draw(ax: Axes, curve: MeanCurve, algo: str, color: str | None, steps: bool) -> None:
@@ -198,14 +232,16 @@ def plot_runs(run_dirs: Sequence[str | Path], x: str = "both", metric: str = "su
     FigureCanvasAgg(fig)
     grid = fig.subplots(len(groups), len(axes_x), squeeze=False)
     for row, (env, algos) in zip(grid, groups.items(), strict=True):
+        taken: set[str] = {COLORS[v] for v in algos if v in COLORS}
+        colors = {v: COLORS[v] if v in COLORS else color_of(v, taken) for v in algos}
         for ax, kind in zip(row, axes_x, strict=True):
             for algo, seeds in algos.items():
                 if kind == "steps":
-                    draw(ax, over_steps(seeds), algo, COLORS.get(algo), steps=False)
+                    draw(ax, over_steps(seeds), algo, colors[algo], steps=False)
                 else:
                     curve = over_feedback(seeds)
                     if curve is not None:
-                        draw(ax, curve, algo, COLORS.get(algo), steps=True)
+                        draw(ax, curve, algo, colors[algo], steps=True)
             ax.set_title(env_title(env, algos), fontsize=10)
             ax.set_xlabel("environment steps" if kind == "steps" else "feedback used (queries)")
             ax.set_ylabel(METRICS[metric])

@@ -67,3 +67,22 @@ def test_environment_names_settings_and_secrets_have_no_defaults():
     assert SECRET.match(services["worker"]["environment"]["PREFSTUDY_WORKER_TOKEN"])
     assert SECRET.match(services["db"]["environment"]["POSTGRES_PASSWORD"])
     assert env["PREFSTUDY_DATABASE_URL"].startswith("postgresql+psycopg://")
+
+
+def test_volume_mount_points_exist_in_the_image_owned_by_its_user():
+    """A named volume starts as a copy of the image's directory (owner included); a mount point missing from the
+    image becomes a root-owned directory the unprivileged server and workers cannot write."""
+    dockerfile = (ROOT / "Dockerfile").read_text()
+    user = re.search(r"^USER (\S+)", dockerfile, re.M)
+    assert user is not None
+    mounts = {
+        v.split(":", 1)[1]
+        for s in compose()["services"].values()
+        if s.get("image") is None or "postgres" not in s.get("image", "")
+        for v in s.get("volumes", [])
+        if v.split(":", 1)[1].startswith("/data")
+    }
+    assert mounts == {"/data/server", "/data/worker"}
+    made = re.search(r"mkdir -p ([^&\n]+)", dockerfile)
+    assert made is not None and mounts <= set(made.group(1).split())
+    assert re.search(rf"chown -R {user.group(1)} /data\b", dockerfile)

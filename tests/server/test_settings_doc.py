@@ -1,0 +1,81 @@
+"""README's settings table against server/core/settings.py: every setting has its row, with its default and docstring.
+
+The table is generated from the Settings fields and their docstrings: `python tests/server/test_settings_doc.py`
+prints it, to paste into README.md's "## Operations" section.
+"""
+
+from __future__ import annotations
+
+import ast
+import re
+from pathlib import Path
+
+from server.core.settings import Settings
+
+ROOT = Path(__file__).resolve().parents[2]
+GENERATOR = "tests/server/test_settings_doc.py"
+ROW = re.compile(r"^\| `(PREFSTUDY_[A-Z_]+)` \|")
+
+
+def docstrings() -> dict[str, str]:
+    """Each field's docstring: the string literal right after its annotated assignment in the Settings class."""
+    tree = ast.parse((ROOT / "server" / "core" / "settings.py").read_text())
+    cls = next(n for n in tree.body if isinstance(n, ast.ClassDef) and n.name == "Settings")
+    out = {}
+    for field, doc in zip(cls.body, cls.body[1:], strict=False):
+        if (
+            isinstance(field, ast.AnnAssign)
+            and isinstance(field.target, ast.Name)
+            and isinstance(doc, ast.Expr)
+            and isinstance(doc.value, ast.Constant)
+            and isinstance(doc.value.value, str)
+        ):
+            out[field.target.id] = " ".join(doc.value.value.split())
+    return out
+
+
+def cell(text: str) -> str:
+    return text.replace("|", "\\|").replace("<", "&lt;").replace(">", "&gt;")
+
+
+def default(value: object) -> str:
+    if isinstance(value, bool):
+        return "`true`" if value else "`false`"
+    if value == "":
+        return "empty"
+    return f"`{value}`"
+
+
+def table() -> str:
+    docs = docstrings()
+    lines = ["| Variable | Default | What it does |", "| --- | --- | --- |"]
+    for name, field in Settings.model_fields.items():
+        lines.append(f"| `PREFSTUDY_{name.upper()}` | {default(field.default)} | {cell(docs.get(name, ''))} |")
+    return "\n".join(lines)
+
+
+def operations_section() -> str:
+    text = (ROOT / "README.md").read_text()
+    start = text.index("\n## Operations\n")
+    end = text.find("\n## ", start + 1)
+    return text[start : end if end != -1 else len(text)]
+
+
+def test_every_setting_has_a_docstring():
+    assert set(docstrings()) == set(Settings.model_fields)
+
+
+def test_readme_table_lists_every_setting_as_generated():
+    section = operations_section()
+    rows = {m.group(1): line for line in section.splitlines() if (m := ROW.match(line))}
+    expected = {f"PREFSTUDY_{name.upper()}" for name in Settings.model_fields}
+    missing, unknown = sorted(expected - set(rows)), sorted(set(rows) - expected)
+    assert not missing, f"README's settings table lacks {missing}: regenerate it (python {GENERATOR})"
+    assert not unknown, f"README's settings table lists {unknown}, which are not settings"
+    for line in table().splitlines()[2:]:
+        name = ROW.match(line).group(1)  # type: ignore[union-attr]
+        assert rows[name] == line, f"README's row of {name} differs from the generated one:\n{rows[name]}\n{line}"
+
+
+if __name__ == "__main__":
+    print(table())

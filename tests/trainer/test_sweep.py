@@ -1,0 +1,229 @@
+"""prefstudy sweep and prefstudy report: spec checks, run ids, the smoke protocol end to end on a local Ray, and a
+sweep killed mid-run that resumes without redoing finished runs."""
+
+from __future__ import annotations
+
+import csv
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from trainer.report import RunResult, auc_of, feedback_to_reach
+from trainer.sweep import load_spec, plan
+
+ROOT = Path(__file__).resolve().parents[2]
+SMOKE = ROOT / "bench" / "protocols" / "smoke.toml"
+
+
+def write(tmp_path: Path, text: str) -> Path:
+    p = tmp_path / "spec.toml"
+    p.write_text(text)
+    return p
+
+
+@pytest.mark.parametrize(
+    ("text", "message"),
+    [
+        ('name = "x"\n', "at least one [[grid]]"),
+        ('[[grid]]\nalgo = ["sac"]\nenv = ["metaworld/window-open"]\nseed = [0]\n', "needs a name"),
+        (
+            'name = "x"\n[[grid]]\nalgo = ["sac"]\nenv = ["metaworld/window-open"]\nseed = [0]\nlr_typo = [1]\n',
+            "unknown setting 'lr_typo'",
+        ),
+        (
+            'name = "x"\n[defaults]\nout = "here"\n[[grid]]\nalgo = ["sac"]\nenv = ["metaworld/window-open"]\n'
+            "seed = [0]\n",
+            "'out' is set by the sweep",
+        ),
+        ('name = "x"\n[[grid]]\nalgo = ["sac"]\nseed = [0]\n', "no env"),
+        ('name = "x"\n[[grid]]\nalgo = []\nenv = ["metaworld/window-open"]\nseed = [0]\n', "algo is an empty list"),
+        (
+            'name = "x"\nfoo = 1\n[[grid]]\nalgo = ["sac"]\nenv = ["metaworld/window-open"]\nseed = [0]\n',
+            "unknown top-level keys",
+        ),
+        ("name = ", "not valid TOML"),
+    ],
+)
+def test_bad_specs_say_what_is_wrong(tmp_path: Path, text: str, message: str) -> None:
+    with pytest.raises(ValueError, match=None) as e:
+        plan(load_spec(write(tmp_path, text)), tmp_path / "out")
+    assert message in str(e.value)
+
+
+def test_bad_values_are_refused_at_plan_time(tmp_path: Path) -> None:
+    spec = load_spec(
+        write(tmp_path, 'name = "x"\n[[grid]]\nalgo = ["pebbel"]\nenv = ["metaworld/window-open"]\nseed = [0]\n')
+    )
+    with pytest.raises(ValueError, match="run window-open/pebbel/seed0: --algo must be one of"):
+        plan(spec, tmp_path / "out")
+
+
+def test_run_ids_variants_and_dedup(tmp_path: Path) -> None:
+    spec = load_spec(
+        write(
+            tmp_path,
+            """
+name = "x"
+[defaults]
+steps = 3000
+seed_steps = 500
+pretrain_steps = 500
+[[grid]]
+env = ["metaworld/window-open", "metaworld/drawer-open"]
+algo = ["sac", "adloss"]
+seed = [0, 1]
+[[grid]]
+env = ["metaworld/window-open"]
+algo = ["adloss"]
+ad_target = ["raw", "normalized"]
+seed = [0]
+[[grid]]
+env = ["metaworld/window-open"]
+algo = ["adloss", "sac"]
+teacher = ["mistake"]
+seed = [0]
+""",
+        )
+    )
+    runs = plan(spec, tmp_path / "out")
+    ids = [r.run_id for r in runs]
+    # 8 from the first grid; ad_target=raw is the default and the same run as window-open/adloss/seed0; the mistake
+    # oracle does not apply to SAC, so its SAC run is window-open/sac/seed0 again.
+    assert len(ids) == len(set(ids)) == 10
+    assert "window-open/adloss-ad_target=normalized/seed0" in ids
+    assert "window-open/adloss-mistake/seed0" in ids
+    assert "window-open/sac-mistake/seed0" not in ids
+    assert ids[:6] == sorted(ids[:6], key=lambda i: (i.split("/")[0], i.split("/")[1]))  # seed 0 first
+    assert all(r.config["seed"] == 0 for r in runs[:6])
+    run = next(r for r in runs if r.run_id == "window-open/adloss-ad_target=normalized/seed0")
+    assert run.config["ad_target"] == "normalized" and run.config["steps"] == 3000
+    assert run.config["out"] == str(tmp_path / "out" / "runs" / run.run_id)
+
+
+def test_report_measures_by_hand() -> None:
+    step = np.array([1000, 2000, 3000, 4000])
+    success = np.array([0.0, 20.0, 60.0, 40.0])
+    # trapezoid: (0+20)/2 + (20+60)/2 + (60+40)/2 = 10 + 40 + 50 = 100 per 1000 steps over 3000 steps -> 33.33
+    assert auc_of(step, success) == pytest.approx(100 / 3)
+    r = RunResult(
+        Path("."), "t", "adloss", "adloss", 0, True, 4000, 80, 40.0, 0.0, step, np.array([10, 30, 60, 80]), success
+    )
+    assert feedback_to_reach(r, 50.0) == 60  # first evaluation at or above 50% is step 3000, after 60 queries
+    assert feedback_to_reach(r, 20.0) == 30
+    assert feedback_to_reach(r, 61.0) is None
+
+
+def sweep_cmd(out: Path) -> list[str]:
+    return [
+        sys.executable,
+        "-m",
+        "prefstudy.cli",
+        "sweep",
+        str(SMOKE),
+        "--out",
+        str(out),
+        "--slots",
+        "1",
+        "--progress-every",
+        "5",
+    ]
+
+
+def test_smoke_protocol_sweep_killed_resumes_and_reports(tmp_path: Path) -> None:
+    out = tmp_path / "smoke"
+    env = {**os.environ, "PYTHONUNBUFFERED": "1"}
+    log = (tmp_path / "first.log").open("w")
+    first = subprocess.Popen(
+        sweep_cmd(out), cwd=ROOT, stdout=log, stderr=subprocess.STDOUT, env=env, start_new_session=True
+    )
+    sweep_log = out / "sweep-log.csv"
+    deadline = time.monotonic() + 240
+    while not sweep_log.exists() and time.monotonic() < deadline and first.poll() is None:
+        time.sleep(0.5)
+    assert sweep_log.exists(), (tmp_path / "first.log").read_text()
+    time.sleep(3)  # into the second run
+    os.killpg(first.pid, signal.SIGKILL)  # the whole sweep: driver, Ray and the run it was training
+    first.wait()
+    with sweep_log.open() as f:
+        done_first = [r["run_id"] for r in csv.DictReader(f) if r["status"] == "finished"]
+    assert done_first
+    finished_before = {rid: (out / "runs" / rid / "metrics.csv").stat().st_mtime_ns for rid in done_first}
+
+    second = subprocess.run(sweep_cmd(out), cwd=ROOT, capture_output=True, text=True, env=env, timeout=400)
+    assert second.returncode == 0, second.stdout + second.stderr
+    assert f"({len(done_first)} finished, skipped;" in second.stdout
+    for rid, mtime in finished_before.items():  # not redone
+        assert (out / "runs" / rid / "metrics.csv").stat().st_mtime_ns == mtime
+    with sweep_log.open() as f:
+        rows = list(csv.DictReader(f))
+    ids = [r["run_id"] for r in rows]
+    assert sorted(ids) == sorted(f"window-open/{a}/seed0" for a in ("sac", "pebble", "surf", "adloss"))  # once each
+    for rid in ids:
+        d = out / "runs" / rid
+        assert json.loads((d / "summary.json").read_text())["step"] == 1500
+        with (d / "metrics.csv").open() as f:
+            assert [int(r["step"]) for r in csv.DictReader(f)] == [750, 1500]  # no evaluation lost or repeated
+        assert json.loads((d / "run.json").read_text())["run_id"] == rid
+
+    third = subprocess.run(sweep_cmd(out), cwd=ROOT, capture_output=True, text=True, env=env, timeout=120)
+    assert third.returncode == 0 and "(4 finished, skipped; 0 to resume; 0 new)" in third.stdout
+
+    rep = subprocess.run(
+        [sys.executable, "-m", "prefstudy.cli", "report", str(out)],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
+    assert rep.returncode == 0, rep.stderr
+    text = (out / "report.md").read_text()
+    assert "### window-open" in text
+    for name in ("| SAC | 1 |", "| PEBBLE | 1 |", "| SURF | 1 |", "| ADLoss | 1 |"):
+        assert name in text
+    assert (out / "curves-window-open.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    with (out / "summary.csv").open() as f:
+        assert len(list(csv.DictReader(f))) == 4
+
+
+def test_cli_errors_exit_2(tmp_path: Path) -> None:
+    r = subprocess.run(
+        [sys.executable, "-m", "prefstudy.cli", "sweep", str(tmp_path / "missing.toml")],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+    )
+    assert r.returncode == 2 and "no such spec file" in r.stderr
+    r = subprocess.run(
+        [sys.executable, "-m", "prefstudy.cli", "report", str(tmp_path)], cwd=ROOT, capture_output=True, text=True
+    )
+    assert r.returncode == 2 and "no run directories" in r.stderr
+
+
+def test_shipped_protocols_plan(tmp_path: Path) -> None:
+    paper = plan(load_spec(ROOT / "bench" / "protocols" / "paper.toml"), tmp_path)
+    assert len(paper) == 6 * 4 * 5
+    by_id = {r.run_id: r for r in paper}
+    # a per-task budget is not a variant: the ids stay <task>/<algo>/seed<k>
+    assert by_id["button-press/adloss/seed4"].config["feedback_budget"] == 2000
+    assert by_id["hammer/pebble/seed0"].config["queries_per_session"] == 50
+    assert by_id["window-open/surf/seed2"].config["steps"] == 1_000_000
+    cpu = plan(load_spec(ROOT / "bench" / "protocols" / "cpu.toml"), tmp_path)
+    assert len(cpu) == 33
+    assert {r.variant for r in cpu if r.task == "window-open"} == {
+        "sac",
+        "pebble",
+        "surf",
+        "adloss",
+        "adloss-ad_target=normalized",
+        "pebble-mistake",
+        "adloss-mistake",
+    }
+    assert {r.variant for r in cpu if r.task == "drawer-open"} == {"sac", "pebble", "surf", "adloss"}
+    assert len(plan(load_spec(SMOKE), tmp_path)) == 4

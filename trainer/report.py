@@ -1,0 +1,253 @@
+"""``prefstudy report RESULTS_DIR``: what a sweep found, as Markdown tables and PNG learning curves.
+
+Per task, one table row per variant (algorithm, teacher, ablation value) over its seeds:
+
+- final success: the last evaluation's success rate (percent), mean and sample standard deviation (ddof=1) over seeds;
+- AUC: the area under the success curve divided by the steps it spans (the mean success rate over training, percent),
+  trapezoidal between evaluations;
+- feedback to reach 50% / 80% of SAC's final success: for each seed the feedback used (queries asked, as the budget
+  counts them) at the first evaluation whose success reaches that fraction of the task's mean final SAC success; the
+  mean over the seeds that got there, with how many did. SAC learns from the true reward: it is the yardstick.
+
+Next to the tables: ``summary.csv`` (one row per run) and ``curves-<task>.png`` (success against env steps and against
+feedback, mean and standard deviation over seeds, like the paper's Figures 2 and 3). Any directory holding run
+directories (``config.json`` + ``metrics.csv``) works; a sweep's ``run.json`` names each run's variant.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import math
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from trainer.plot import load_run, name_of, plot_runs
+
+
+@dataclass
+class ReportOptions:
+    """``prefstudy report RESULTS_DIR``: Markdown tables (final success, feedback to reach 50%/80% of SAC's final
+    success, area under the success curve) and PNG learning curves of a sweep's runs."""
+
+    out: str | None = None
+    """Directory for report.md, summary.csv and curves-<task>.png (default: RESULTS_DIR itself)."""
+    dpi: int = 110
+    """Resolution of the PNGs."""
+
+
+@dataclass
+class RunResult:
+    path: Path
+    task: str
+    variant: str
+    algo: str
+    seed: int
+    finished: bool
+    steps: int
+    feedback_used: int
+    final: float
+    auc: float
+    step: np.ndarray
+    feedback: np.ndarray
+    success: np.ndarray
+
+
+def auc_of(step: np.ndarray, value: np.ndarray) -> float:
+    """Mean of a piecewise-linear curve over the steps it spans (its only point when there is one)."""
+    if len(step) == 1:
+        return float(value[0])
+    return float(np.trapezoid(value, step) / (step[-1] - step[0]))
+
+
+def feedback_to_reach(r: RunResult, threshold: float) -> int | None:
+    """Feedback used at the first evaluation with success >= threshold; None if never."""
+    hit = np.nonzero(r.success >= threshold)[0]
+    return int(r.feedback[hit[0]]) if len(hit) else None
+
+
+def find_runs(results: Path) -> list[RunResult]:
+    if not results.is_dir():
+        raise ValueError(f"{results}: no such directory")
+    runs = []
+    for cfg_path in sorted(results.rglob("config.json")):
+        d = cfg_path.parent
+        if not (d / "metrics.csv").is_file():
+            continue
+        curve = load_run(d, "success_rate")
+        cfg = json.loads(cfg_path.read_text())
+        summary = d / "summary.json"
+        finished = summary.is_file() and json.loads(summary.read_text()).get("step") == cfg.get("steps")
+        runs.append(
+            RunResult(
+                path=d,
+                task=curve.env.split("/", 1)[-1],
+                variant=curve.variant,
+                algo=curve.algo,
+                seed=curve.seed,
+                finished=finished,
+                steps=int(curve.step[-1]),
+                feedback_used=int(curve.feedback[-1]),
+                final=float(curve.value[-1]),
+                auc=auc_of(curve.step, curve.value),
+                step=curve.step,
+                feedback=curve.feedback,
+                success=curve.value,
+            )
+        )
+    if not runs:
+        raise ValueError(f"{results}: no run directories (config.json + metrics.csv) under it")
+    return runs
+
+
+def mean_std(values: list[float]) -> tuple[float, float]:
+    a = np.asarray(values, dtype=np.float64)
+    return float(a.mean()), float(a.std(ddof=1)) if len(a) > 1 else math.nan
+
+
+def fmt_ms(values: list[float]) -> str:
+    m, s = mean_std(values)
+    return f"{m:.1f}" if math.isnan(s) else f"{m:.1f} ± {s:.1f}"
+
+
+def fmt_reach(hits: list[int | None]) -> str:
+    got = [h for h in hits if h is not None]
+    if not got:
+        return f"not reached (0/{len(hits)})"
+    return f"{np.mean(got):.0f} ({len(got)}/{len(hits)})"
+
+
+ORDER = ("sac", "pebble", "surf", "adloss")
+
+
+def variant_key(v: str) -> tuple[int, str]:
+    algo = v.split("-", 1)[0]
+    return (ORDER.index(algo) if algo in ORDER else len(ORDER), v)
+
+
+def task_table(task: str, runs: list[RunResult]) -> tuple[list[str], dict[str, list[RunResult]]]:
+    by_variant: dict[str, list[RunResult]] = {}
+    for r in sorted(runs, key=lambda r: (variant_key(r.variant), r.seed)):
+        by_variant.setdefault(r.variant, []).append(r)
+    sac = by_variant.get("sac", [])
+    sac_final = mean_std([r.final for r in sac])[0] if sac else math.nan
+    lines = [f"### {task}", ""]
+    if not sac:
+        lines.append("No SAC runs for this task: the feedback-to-reach columns need SAC's final success.")
+    elif sac_final <= 0:
+        lines.append(f"SAC's final success is {sac_final:.1f}%: the feedback-to-reach columns are not defined.")
+    else:
+        lines.append(
+            f"SAC's final success (mean over {len(sac)} seeds): {sac_final:.1f}%; 50% of it is "
+            f"{sac_final / 2:.1f}%, 80% is {0.8 * sac_final:.1f}%."
+        )
+    lines += [
+        "",
+        "| variant | seeds | steps | final success % | AUC (mean success %) | feedback to 50% of SAC | "
+        "feedback to 80% of SAC | final success per seed |",
+        "| --- | --- | --- | --- | --- | --- | --- | --- |",
+    ]
+    for variant, rs in by_variant.items():
+        unfinished = sum(not r.finished for r in rs)
+        seeds = f"{len(rs)}" + (f" ({unfinished} unfinished)" if unfinished else "")
+        if variant == "sac" or not sac or sac_final <= 0:
+            r50 = r80 = "—"
+        else:
+            r50 = fmt_reach([feedback_to_reach(r, 0.5 * sac_final) for r in rs])
+            r80 = fmt_reach([feedback_to_reach(r, 0.8 * sac_final) for r in rs])
+        per_seed = ", ".join(f"{r.final:.0f}" for r in rs)
+        steps = "/".join(sorted({f"{r.steps:,}" for r in rs}))
+        lines.append(
+            f"| {name_of(variant)} | {seeds} | {steps} | {fmt_ms([r.final for r in rs])} | "
+            f"{fmt_ms([r.auc for r in rs])} | {r50} | {r80} | {per_seed} |"
+        )
+    lines.append("")
+    return lines, by_variant
+
+
+def write_summary_csv(path: Path, runs: list[RunResult], sac_final: dict[str, float]) -> None:
+    cols = [
+        "task",
+        "variant",
+        "seed",
+        "finished",
+        "steps",
+        "feedback_used",
+        "final_success",
+        "auc_success",
+        "feedback_to_50pct_sac",
+        "feedback_to_80pct_sac",
+        "run_dir",
+    ]
+    with path.open("w", newline="") as f:
+        w = csv.writer(f)
+        w.writerow(cols)
+        for r in sorted(runs, key=lambda r: (r.task, variant_key(r.variant), r.seed)):
+            sf = sac_final.get(r.task, math.nan)
+            ok = r.variant != "sac" and sf > 0
+            r50 = feedback_to_reach(r, 0.5 * sf) if ok else None
+            r80 = feedback_to_reach(r, 0.8 * sf) if ok else None
+            w.writerow(
+                [
+                    r.task,
+                    r.variant,
+                    r.seed,
+                    int(r.finished),
+                    r.steps,
+                    r.feedback_used,
+                    f"{r.final:.2f}",
+                    f"{r.auc:.2f}",
+                    "" if r50 is None else r50,
+                    "" if r80 is None else r80,
+                    str(r.path),
+                ]
+            )
+
+
+def report_command(results_dir: str | Path, opts: ReportOptions) -> Path:
+    results = Path(results_dir)
+    out = Path(opts.out) if opts.out else results
+    out.mkdir(parents=True, exist_ok=True)
+    runs = find_runs(results)
+    tasks: dict[str, list[RunResult]] = {}
+    for r in runs:
+        tasks.setdefault(r.task, []).append(r)
+    lines = [f"# Report: {results}", ""]
+    meta_path = results / "sweep.json"
+    if meta_path.is_file():
+        meta = json.loads(meta_path.read_text())
+        lines += [
+            f"Sweep `{meta.get('spec', '?')}`; machine: {meta.get('machine', '?')}; Python {meta.get('python', '?')}.",
+            "",
+        ]
+    log = results / "sweep-log.csv"
+    if log.is_file():
+        with log.open(newline="") as f:
+            rows = list(csv.DictReader(f))
+        wall = sum(float(r["wall_s"]) for r in rows if r.get("wall_s"))
+        lines += [
+            f"Run time summed over runs (sweep-log.csv): {wall / 3600:.2f} h over {len(rows)} run executions.",
+            "",
+        ]
+    lines += [
+        "Success in percent (10-episode evaluations unless the runs' config says otherwise); mean ± sample standard "
+        "deviation over seeds. Feedback columns: queries used when a seed first reached that fraction of SAC's final "
+        "success, mean over the seeds that reached it (how many of them did).",
+        "",
+    ]
+    sac_final: dict[str, float] = {}
+    for task in sorted(tasks):
+        table, by_variant = task_table(task, tasks[task])
+        if "sac" in by_variant:
+            sac_final[task] = mean_std([r.final for r in by_variant["sac"]])[0]
+        png = out / f"curves-{task}.png"
+        fig = plot_runs([r.path for r in tasks[task]], x="both", metric="success_rate")
+        fig.savefig(png, format="png", dpi=opts.dpi)
+        lines += [*table, f"![{task} learning curves]({png.name})", ""]
+    write_summary_csv(out / "summary.csv", runs, sac_final)
+    lines += ["Per-run figures: `summary.csv`.", ""]
+    report = out / "report.md"
+    report.write_text("\n".join(lines))
+    return report
