@@ -9,8 +9,11 @@ Per task, one table row per variant (algorithm, teacher, ablation value) over it
   counts them) at the first evaluation whose success reaches that fraction of the task's mean final SAC success; the
   mean over the seeds that got there, with how many did. SAC learns from the true reward: it is the yardstick.
 
-Next to the tables: ``summary.csv`` (one row per run) and ``curves-<task>.png`` (success against env steps and against
-feedback, mean and standard deviation over seeds, like the paper's Figures 2 and 3). Any directory holding run
+The same table is given for the evaluation episodes' true return (the task's reward, which the agent never sees in
+the preference runs): at CPU scale the success rate often stays at 0 while the return already tells the algorithms
+apart. Next to the tables: ``summary.csv`` (one row per run, both metrics) and ``curves-<task>.png`` /
+``curves-<task>-return.png`` (success and return against env steps and against feedback, mean and standard deviation
+over seeds, like the paper's Figures 2 and 3). Any directory holding run
 directories (``config.json`` + ``metrics.csv``) works; a sweep's ``run.json`` names each run's variant.
 """
 
@@ -52,7 +55,7 @@ class RunResult:
     auc: float
     step: np.ndarray
     feedback: np.ndarray
-    success: np.ndarray
+    values: np.ndarray
 
 
 def auc_of(step: np.ndarray, value: np.ndarray) -> float:
@@ -63,12 +66,15 @@ def auc_of(step: np.ndarray, value: np.ndarray) -> float:
 
 
 def feedback_to_reach(r: RunResult, threshold: float) -> int | None:
-    """Feedback used at the first evaluation with success >= threshold; None if never."""
-    hit = np.nonzero(r.success >= threshold)[0]
+    """Feedback used at the first evaluation whose value is >= threshold; None if never."""
+    hit = np.nonzero(r.values >= threshold)[0]
     return int(r.feedback[hit[0]]) if len(hit) else None
 
 
-def find_runs(results: Path) -> list[RunResult]:
+METRIC_TEXT = {"success_rate": ("success", "%"), "true_return": ("return", "")}
+
+
+def find_runs(results: Path, metric: str = "success_rate") -> list[RunResult]:
     if not results.is_dir():
         raise ValueError(f"{results}: no such directory")
     runs = []
@@ -76,7 +82,7 @@ def find_runs(results: Path) -> list[RunResult]:
         d = cfg_path.parent
         if not (d / "metrics.csv").is_file():
             continue
-        curve = load_run(d, "success_rate")
+        curve = load_run(d, metric)
         cfg = json.loads(cfg_path.read_text())
         summary = d / "summary.json"
         finished = summary.is_file() and json.loads(summary.read_text()).get("step") == cfg.get("steps")
@@ -94,7 +100,7 @@ def find_runs(results: Path) -> list[RunResult]:
                 auc=auc_of(curve.step, curve.value),
                 step=curve.step,
                 feedback=curve.feedback,
-                success=curve.value,
+                values=curve.value,
             )
         )
     if not runs:
@@ -127,26 +133,27 @@ def variant_key(v: str) -> tuple[int, str]:
     return (ORDER.index(algo) if algo in ORDER else len(ORDER), v)
 
 
-def task_table(task: str, runs: list[RunResult]) -> tuple[list[str], dict[str, list[RunResult]]]:
+def task_table(task: str, runs: list[RunResult], metric: str) -> tuple[list[str], dict[str, list[RunResult]]]:
+    word, unit = METRIC_TEXT[metric]
     by_variant: dict[str, list[RunResult]] = {}
     for r in sorted(runs, key=lambda r: (variant_key(r.variant), r.seed)):
         by_variant.setdefault(r.variant, []).append(r)
     sac = by_variant.get("sac", [])
     sac_final = mean_std([r.final for r in sac])[0] if sac else math.nan
-    lines = [f"### {task}", ""]
+    lines = [f"#### {task}: {word}", ""]
     if not sac:
-        lines.append("No SAC runs for this task: the feedback-to-reach columns need SAC's final success.")
+        lines.append(f"No SAC runs for this task: the feedback-to-reach columns need SAC's final {word}.")
     elif sac_final <= 0:
-        lines.append(f"SAC's final success is {sac_final:.1f}%: the feedback-to-reach columns are not defined.")
+        lines.append(f"SAC's final {word} is {sac_final:.1f}{unit}: the feedback-to-reach columns are not defined.")
     else:
         lines.append(
-            f"SAC's final success (mean over {len(sac)} seeds): {sac_final:.1f}%; 50% of it is "
-            f"{sac_final / 2:.1f}%, 80% is {0.8 * sac_final:.1f}%."
+            f"SAC's final {word} (mean over {len(sac)} seeds): {sac_final:.1f}{unit}; 50% of it is "
+            f"{sac_final / 2:.1f}{unit}, 80% is {0.8 * sac_final:.1f}{unit}."
         )
     lines += [
         "",
-        "| variant | seeds | steps | final success % | AUC (mean success %) | feedback to 50% of SAC | "
-        "feedback to 80% of SAC | final success per seed |",
+        f"| variant | seeds | steps | final {word} | AUC (mean {word} over training) | feedback to 50% of SAC | "
+        f"feedback to 80% of SAC | final {word} per seed |",
         "| --- | --- | --- | --- | --- | --- | --- | --- |",
     ]
     for variant, rs in by_variant.items():
@@ -167,61 +174,55 @@ def task_table(task: str, runs: list[RunResult]) -> tuple[list[str], dict[str, l
     return lines, by_variant
 
 
-def write_summary_csv(path: Path, runs: list[RunResult], sac_final: dict[str, float]) -> None:
-    cols = [
-        "task",
-        "variant",
-        "seed",
-        "finished",
-        "steps",
-        "feedback_used",
-        "final_success",
-        "auc_success",
-        "feedback_to_50pct_sac",
-        "feedback_to_80pct_sac",
-        "run_dir",
-    ]
+def reach_text(r: RunResult, sac_final: float, frac: float) -> str:
+    if r.variant == "sac" or not sac_final > 0:
+        return ""
+    hit = feedback_to_reach(r, frac * sac_final)
+    return "" if hit is None else str(hit)
+
+
+def write_summary_csv(
+    path: Path, per_metric: dict[str, list[RunResult]], sac_final: dict[tuple[str, str], float]
+) -> None:
+    cols = ["task", "variant", "seed", "finished", "steps", "feedback_used"]
+    for metric in per_metric:
+        cols += [
+            f"final_{metric}",
+            f"auc_{metric}",
+            f"feedback_to_50pct_sac_{metric}",
+            f"feedback_to_80pct_sac_{metric}",
+        ]
+    cols.append("run_dir")
+    rows: dict[Path, dict[str, object]] = {}
+    for metric, runs in per_metric.items():
+        for r in runs:
+            row = rows.setdefault(
+                r.path,
+                {"task": r.task, "variant": r.variant, "seed": r.seed, "finished": int(r.finished), "steps": r.steps,
+                 "feedback_used": r.feedback_used, "run_dir": str(r.path)},
+            )  # fmt: skip
+            sf = sac_final.get((r.task, metric), math.nan)
+            row[f"final_{metric}"] = f"{r.final:.2f}"
+            row[f"auc_{metric}"] = f"{r.auc:.2f}"
+            row[f"feedback_to_50pct_sac_{metric}"] = reach_text(r, sf, 0.5)
+            row[f"feedback_to_80pct_sac_{metric}"] = reach_text(r, sf, 0.8)
     with path.open("w", newline="") as f:
-        w = csv.writer(f)
-        w.writerow(cols)
-        for r in sorted(runs, key=lambda r: (r.task, variant_key(r.variant), r.seed)):
-            sf = sac_final.get(r.task, math.nan)
-            ok = r.variant != "sac" and sf > 0
-            r50 = feedback_to_reach(r, 0.5 * sf) if ok else None
-            r80 = feedback_to_reach(r, 0.8 * sf) if ok else None
-            w.writerow(
-                [
-                    r.task,
-                    r.variant,
-                    r.seed,
-                    int(r.finished),
-                    r.steps,
-                    r.feedback_used,
-                    f"{r.final:.2f}",
-                    f"{r.auc:.2f}",
-                    "" if r50 is None else r50,
-                    "" if r80 is None else r80,
-                    str(r.path),
-                ]
-            )
+        w = csv.DictWriter(f, fieldnames=cols)
+        w.writeheader()
+        for row in sorted(rows.values(), key=lambda x: (str(x["task"]), variant_key(str(x["variant"])), x["seed"])):
+            w.writerow(row)
 
 
 def report_command(results_dir: str | Path, opts: ReportOptions) -> Path:
     results = Path(results_dir)
     out = Path(opts.out) if opts.out else results
     out.mkdir(parents=True, exist_ok=True)
-    runs = find_runs(results)
-    tasks: dict[str, list[RunResult]] = {}
-    for r in runs:
-        tasks.setdefault(r.task, []).append(r)
+    per_metric = {m: find_runs(results, m) for m in METRIC_TEXT}
     lines = [f"# Report: {results}", ""]
     meta_path = results / "sweep.json"
     if meta_path.is_file():
         meta = json.loads(meta_path.read_text())
-        lines += [
-            f"Sweep `{meta.get('spec', '?')}`; machine: {meta.get('machine', '?')}; Python {meta.get('python', '?')}.",
-            "",
-        ]
+        lines += [f"Sweep `{meta.get('spec', '?')}`; machine: {meta.get('machine', '?')}.", ""]
     log = results / "sweep-log.csv"
     if log.is_file():
         with log.open(newline="") as f:
@@ -232,21 +233,26 @@ def report_command(results_dir: str | Path, opts: ReportOptions) -> Path:
             "",
         ]
     lines += [
-        "Success in percent (10-episode evaluations unless the runs' config says otherwise); mean ± sample standard "
-        "deviation over seeds. Feedback columns: queries used when a seed first reached that fraction of SAC's final "
-        "success, mean over the seeds that reached it (how many of them did).",
+        "Success (percent) and true-reward return over each run's evaluation episodes (deterministic actions); "
+        "mean ± sample standard deviation over seeds. Feedback columns: queries used when a seed first reached that "
+        "fraction of SAC's final value, mean over the seeds that reached it (how many of them did).",
         "",
     ]
-    sac_final: dict[str, float] = {}
-    for task in sorted(tasks):
-        table, by_variant = task_table(task, tasks[task])
-        if "sac" in by_variant:
-            sac_final[task] = mean_std([r.final for r in by_variant["sac"]])[0]
-        png = out / f"curves-{task}.png"
-        fig = plot_runs([r.path for r in tasks[task]], x="both", metric="success_rate")
-        fig.savefig(png, format="png", dpi=opts.dpi)
-        lines += [*table, f"![{task} learning curves]({png.name})", ""]
-    write_summary_csv(out / "summary.csv", runs, sac_final)
+    sac_final: dict[tuple[str, str], float] = {}
+    tasks = sorted({r.task for r in per_metric["success_rate"]})
+    for task in tasks:
+        lines += [f"### {task}", ""]
+        for metric, runs in per_metric.items():
+            task_runs = [r for r in runs if r.task == task]
+            table, by_variant = task_table(task, task_runs, metric)
+            if "sac" in by_variant:
+                sac_final[(task, metric)] = mean_std([r.final for r in by_variant["sac"]])[0]
+            suffix = "" if metric == "success_rate" else "-return"
+            png = out / f"curves-{task}{suffix}.png"
+            fig = plot_runs([r.path for r in task_runs], x="both", metric=metric)
+            fig.savefig(png, format="png", dpi=opts.dpi)
+            lines += [*table, f"![{task} learning curves: {METRIC_TEXT[metric][0]}]({png.name})", ""]
+    write_summary_csv(out / "summary.csv", per_metric, sac_final)
     lines += ["Per-run figures: `summary.csv`.", ""]
     report = out / "report.md"
     report.write_text("\n".join(lines))
