@@ -327,7 +327,11 @@ def _drive(todo: list[PlannedRun], runs: list[PlannedRun], results: Path, opts: 
             done, _ = ray.wait(list(pending), num_returns=1, timeout=2.0)
             for ref in done:
                 run_id = pending.pop(ref)
-                res = ray.get(ref)
+                try:
+                    res = ray.get(ref)
+                except Exception as e:  # the worker process died (killed, out of memory): the run resumes next time
+                    res = {"run_id": run_id, "status": "failed", "resumed": "", "wall_s": 0.0, "host": "",
+                           "error": f"{type(e).__name__}: {e}"}  # fmt: skip
                 res["utc"] = datetime.now(UTC).isoformat(timespec="seconds")
                 res["wall_s"] = f"{res['wall_s']:.1f}"
                 log_row(results, res)

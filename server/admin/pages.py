@@ -28,6 +28,7 @@ from server.admin.auth import (
     token_matches,
 )
 from server.core.db import SessionDep
+from server.core.params import PathId
 from server.core.security import SettingsDep
 from server.labels.models import Label
 from server.participants.models import Participant
@@ -244,7 +245,7 @@ def study_page(slug: str, request: Request, session: SessionDep, _: AdminBrowser
 
 
 @router.get("/admin/runs/{run_id}", response_class=HTMLResponse)
-def run_page(run_id: int, request: Request, session: SessionDep, _: AdminBrowserDep) -> HTMLResponse:
+def run_page(run_id: PathId, request: Request, session: SessionDep, _: AdminBrowserDep) -> HTMLResponse:
     run = session.get(Run, run_id)
     if run is None:
         raise HTTPException(status.HTTP_404_NOT_FOUND, f"no run {run_id}")

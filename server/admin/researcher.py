@@ -13,6 +13,7 @@ from server.admin import exports
 from server.admin.auth import AdminBrowserDep
 from server.admin.pages import end_read
 from server.core.db import SessionDep
+from server.core.params import PathId
 from server.core.responses import EADMIN
 from server.participants.models import Participant
 from server.runs.models import Run, RunMetric
@@ -79,7 +80,7 @@ def export_all(kind: ExportKind, session: SessionDep, _: AdminBrowserDep, fmt: E
     response_class=Response,
     responses={**EADMIN, 404: {"description": "no such run"}, 200: {"content": {"image/png": {}}}},
 )
-def run_success_png(run_id: int, session: SessionDep, _: AdminBrowserDep) -> Response:
+def run_success_png(run_id: PathId, session: SessionDep, _: AdminBrowserDep) -> Response:
     """The run's success rate over env steps (and the feedback used), from the evaluations its worker posted."""
     from server.admin.plots import success_curve_png
 

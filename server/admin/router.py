@@ -7,6 +7,7 @@ from pydantic import BaseModel
 from sqlalchemy import select
 
 from server.core.db import SessionDep
+from server.core.params import PathId
 from server.core.responses import EADMIN
 from server.core.security import AdminDep
 from server.participants.models import Participant
@@ -27,7 +28,7 @@ class QueryTruth(BaseModel):
     response_model=QueryTruth,
     responses={**EADMIN, 404: {"description": "no such query"}},
 )
-def query_truth(query_id: int, session: SessionDep, _: AdminDep) -> QueryTruth:
+def query_truth(query_id: PathId, session: SessionDep, _: AdminDep) -> QueryTruth:
     pair = session.get(QueryPair, query_id)
     if pair is None:
         raise HTTPException(status.HTTP_404_NOT_FOUND, f"no query {query_id}")

@@ -5,11 +5,13 @@ from typing import Literal
 
 from pydantic import BaseModel, ConfigDict, Field
 
+from server.core.params import INT_MAX
+
 
 class LabelIn(BaseModel):
     model_config = ConfigDict(extra="forbid")
 
-    query_id: int
+    query_id: int = Field(ge=0, le=INT_MAX)
     choice: Literal["left", "right", "equal", "cant_tell"]
     response_ms: int = Field(ge=0, le=3_600_000)
     """Milliseconds from the clips being shown to the key press."""

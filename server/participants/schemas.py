@@ -3,7 +3,7 @@ from __future__ import annotations
 from datetime import datetime
 from typing import Literal
 
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import BaseModel, ConfigDict, Field, field_validator
 
 
 class EnterRequest(BaseModel):
@@ -15,6 +15,13 @@ class EnterRequest(BaseModel):
     STUDY_ID: str | None = Field(None, max_length=128)
     SESSION_ID: str | None = Field(None, max_length=128)
     pid: str | None = Field(None, max_length=128)
+
+    @field_validator("PROLIFIC_PID", "STUDY_ID", "SESSION_ID", "pid")
+    @classmethod
+    def _no_nul(cls, v: str | None) -> str | None:
+        if v is not None and "\x00" in v:
+            raise ValueError("must not contain a NUL character")
+        return v
 
 
 class ConsentRequest(BaseModel):

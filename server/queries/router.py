@@ -3,13 +3,15 @@ from __future__ import annotations
 import asyncio
 import re
 import time
+from typing import Annotated
 
-from fastapi import APIRouter, HTTPException, Request, Response, status
+from fastapi import APIRouter, HTTPException, Query, Request, Response, status
 from fastapi.concurrency import run_in_threadpool
 from fastapi.responses import FileResponse
 from pydantic import BaseModel, ConfigDict
 
 from server.core.db import SessionDep
+from server.core.params import PathId
 from server.core.responses import ERUN
 from server.core.security import CurrentParticipant, SettingsDep
 from server.participants.service import require_consent
@@ -73,7 +75,7 @@ def create_session(data: SessionIn, run: RunDep, session: SessionDep, response: 
     tags=["trainer"],
     responses={**ERUN, 422: {"description": "position outside the session, or a clip missing"}},
 )
-def add_pair(index: int, data: PairIn, run: RunDep, session: SessionDep) -> None:
+def add_pair(index: PathId, data: PairIn, run: RunDep, session: SessionDep) -> None:
     """Add one pair (its two clips already uploaded); the participant can label it at once."""
     service.add_pair(session=session, run=run, index=index, data=data)
 
@@ -84,7 +86,7 @@ def add_pair(index: int, data: PairIn, run: RunDep, session: SessionDep) -> None
     tags=["trainer"],
     responses=ERUN,
 )
-def add_behaviour(index: int, data: BehaviourIn, run: RunDep, session: SessionDep) -> None:
+def add_behaviour(index: PathId, data: BehaviourIn, run: RunDep, session: SessionDep) -> None:
     """Clips of the agent's recent behaviour, shown at the end of the session."""
     service.add_behaviour(session=session, run=run, index=index, data=data)
 
@@ -93,7 +95,11 @@ def add_behaviour(index: int, data: BehaviourIn, run: RunDep, session: SessionDe
     "/api/trainer/runs/{run_id}/sessions/{index}/labels", response_model=SessionLabels, tags=["trainer"], responses=ERUN
 )
 async def session_labels(
-    run_id: int, index: int, request: Request, settings: SettingsDep, wait: float = 0.0
+    run_id: PathId,
+    index: PathId,
+    request: Request,
+    settings: SettingsDep,
+    wait: Annotated[float, Query(allow_inf_nan=False)] = 0.0,
 ) -> SessionLabels:
     """The session's labels; with ``wait`` > 0 the request is held (long poll) until the session is complete or
     ``wait`` seconds (at most the server's long-poll limit) have passed."""

@@ -4,21 +4,23 @@ from typing import Literal
 
 from pydantic import BaseModel, ConfigDict, Field
 
+from server.core.params import INT_MAX
+
 SHA_PATTERN = r"^[0-9a-f]{64}$"
 
 
 class SessionIn(BaseModel):
     model_config = ConfigDict(extra="forbid")
 
-    index: int = Field(ge=0)
-    step: int = Field(ge=0)
+    index: int = Field(ge=0, le=INT_MAX)
+    step: int = Field(ge=0, le=INT_MAX)
     size: int = Field(gt=0, le=1000)
 
 
 class PairIn(BaseModel):
     model_config = ConfigDict(extra="forbid")
 
-    position: int = Field(ge=0)
+    position: int = Field(ge=0, le=INT_MAX)
     segment0: str = Field(max_length=64)
     segment1: str = Field(max_length=64)
     clip0: str = Field(pattern=SHA_PATTERN)

@@ -6,6 +6,7 @@ from fastapi import APIRouter, Depends, Response, status
 from sqlalchemy import select
 
 from server.core.db import SessionDep
+from server.core.params import PathId
 from server.core.responses import EADMIN, ERUN
 from server.core.security import AdminDep, BearerDep, SettingsDep, WorkerDep
 from server.runs import service
@@ -15,7 +16,7 @@ from server.runs.schemas import ClaimRequest, ClaimResponse, FinishIn, Heartbeat
 router = APIRouter(tags=["trainer"])
 
 
-def current_run(run_id: int, creds: BearerDep, session: SessionDep) -> Run:
+def current_run(run_id: PathId, creds: BearerDep, session: SessionDep) -> Run:
     return service.authenticate_run(session=session, run_id=run_id, token=creds.credentials if creds else None)
 
 

@@ -4,6 +4,8 @@ from typing import Any
 
 from pydantic import BaseModel, ConfigDict, Field
 
+from server.core.params import INT_MAX
+
 
 class ClaimRequest(BaseModel):
     model_config = ConfigDict(extra="forbid")
@@ -22,12 +24,12 @@ class ClaimResponse(BaseModel):
 
 
 class Progress(BaseModel):
-    model_config = ConfigDict(extra="forbid")
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)  # stored as JSON, which has no NaN
 
     phase: str = Field("training", max_length=32)
-    step: int = Field(0, ge=0)
-    total_steps: int | None = Field(None, ge=0)
-    feedback_used: int = Field(0, ge=0)
+    step: int = Field(0, ge=0, le=INT_MAX)
+    total_steps: int | None = Field(None, ge=0, le=INT_MAX)
+    feedback_used: int = Field(0, ge=0, le=INT_MAX)
     last_success: float | None = None
     steps_per_s: float | None = Field(None, ge=0)
     eta_s: float | None = Field(None, ge=0)
@@ -43,10 +45,10 @@ class HeartbeatResponse(BaseModel):
 
 
 class MetricIn(BaseModel):
-    model_config = ConfigDict(extra="forbid")
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)  # stored as JSON, which has no NaN
 
-    step: int = Field(ge=0)
-    feedback_used: int = Field(ge=0)
+    step: int = Field(ge=0, le=INT_MAX)
+    feedback_used: int = Field(ge=0, le=INT_MAX)
     success_rate: float
     values: dict[str, float | int | str | None] = Field(default_factory=dict)
 
@@ -55,8 +57,8 @@ class FinishIn(BaseModel):
     model_config = ConfigDict(extra="forbid")
     reason: str = Field("budget", max_length=32)
     failed: bool = False
-    step: int | None = Field(None, ge=0)
-    feedback_used: int | None = Field(None, ge=0)
+    step: int | None = Field(None, ge=0, le=INT_MAX)
+    feedback_used: int | None = Field(None, ge=0, le=INT_MAX)
 
 
 class RunAdmin(BaseModel):

@@ -5,6 +5,8 @@ from typing import Any
 
 from pydantic import BaseModel, ConfigDict, Field, field_validator
 
+from server.core.params import INT_MAX
+
 ANSWERS = ("left", "right", "equal", "cant_tell")
 SLUG_RE = re.compile(r"^[a-z0-9][a-z0-9-]{0,63}$")
 
@@ -15,19 +17,19 @@ class StudyCreate(BaseModel):
     model_config = ConfigDict(extra="forbid")
 
     slug: str = Field(description="URL name: /study/<slug>")
-    title: str
-    env_id: str = "metaworld/window-open"
+    title: str = Field(max_length=200)
+    env_id: str = Field("metaworld/window-open", max_length=100)
     algo: str = "adloss"
-    feedback_budget: int = Field(200, gt=0)
-    queries_per_session: int = Field(10, gt=0)
-    feedback_every: int = Field(5000, gt=0)
+    feedback_budget: int = Field(200, gt=0, le=INT_MAX)
+    queries_per_session: int = Field(10, gt=0, le=INT_MAX)
+    feedback_every: int = Field(5000, gt=0, le=INT_MAX)
     segment_length: int = Field(50, gt=0, le=500)
-    steps: int = Field(200_000, gt=0)
+    steps: int = Field(200_000, gt=0, le=INT_MAX)
     allowed_answers: list[str] = Field(default_factory=lambda: ["left", "right"])
     consent_text: str
-    consent_version: str = "1"
+    consent_version: str = Field("1", max_length=32)
     task_text: str
-    completion_url: str | None = None
+    completion_url: str | None = Field(None, max_length=500)
     completion_code: str | None = Field(None, max_length=64, description="sent as ?cc=CODE to completion_url")
     trainer_options: dict[str, Any] = Field(default_factory=dict, description="extra `prefstudy train` options")
 

@@ -9,7 +9,7 @@ from sqlalchemy.orm import Session
 
 from server.core.db import writes
 from server.studies.models import Study
-from server.studies.schemas import StudyCreate
+from server.studies.schemas import SLUG_RE, StudyCreate
 
 # the server never imports the trainer: a worker refuses an env it does not know by failing the run
 ENV_ID_RE = re.compile(r"^(metaworld|dmc)/[a-z0-9-]+$")
@@ -34,7 +34,8 @@ def create_study(*, session: Session, data: StudyCreate) -> Study:
 
 
 def get_study(*, session: Session, slug: str) -> Study:
-    study = session.scalar(select(Study).where(Study.slug == slug))
+    # a slug no study can have is not looked up (PostgreSQL refuses some, e.g. one with a NUL character)
+    study = session.scalar(select(Study).where(Study.slug == slug)) if SLUG_RE.match(slug) else None
     if study is None:
         raise HTTPException(status.HTTP_404_NOT_FOUND, f"no study {slug!r}")
     return study

@@ -29,14 +29,16 @@ Page = Literal["consent", "declined", "study", "completion"]
 def arrival(params: dict[str, str]) -> EnterRequest | None:
     """The ids in a study link (Prolific's PROLIFIC_PID, STUDY_ID, SESSION_ID, or a plain pid); None without one.
 
-    Raises 422 (in words) for an id that is too long."""
+    Raises 422 (in words) for an id that is too long or holds a NUL character."""
     given = {k: params[k].strip() for k in ID_PARAMS if params.get(k, "").strip()}
     if not (given.get("PROLIFIC_PID") or given.get("pid")):
         return None
     try:
         return EnterRequest(**given)
-    except ValidationError:
-        raise HTTPException(422, "the participant id in this link is too long (at most 128 characters)") from None
+    except ValidationError as e:
+        if any(err["type"] == "string_too_long" for err in e.errors()):
+            raise HTTPException(422, "the participant id in this link is too long (at most 128 characters)") from None
+        raise HTTPException(422, "the participant id in this link holds a character that is not allowed") from None
 
 
 def set_participant_cookie(response: Response, settings: Settings, participant_id: int) -> None:
