@@ -62,6 +62,7 @@ def study(slug: str, algo: str, a: argparse.Namespace) -> dict:
             "batch_size": 128,
             "eval_every": a.steps,
             "eval_episodes": 10,
+            "threads": 1,  # one core per worker: --workers N uses N cores
         },
     }
 

@@ -184,10 +184,11 @@ def test_smoke_protocol_sweep_killed_resumes_and_reports(tmp_path: Path) -> None
     )
     assert rep.returncode == 0, rep.stderr
     text = (out / "report.md").read_text()
-    assert "### window-open" in text
+    assert "### window-open" in text and "#### window-open: success" in text and "#### window-open: return" in text
     for name in ("| SAC | 1 |", "| PEBBLE | 1 |", "| SURF | 1 |", "| ADLoss | 1 |"):
         assert name in text
-    assert (out / "curves-window-open.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    for png in ("curves-window-open.png", "curves-window-open-return.png"):
+        assert (out / png).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     with (out / "summary.csv").open() as f:
         assert len(list(csv.DictReader(f))) == 4
 
