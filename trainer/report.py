@@ -39,6 +39,8 @@ class ReportOptions:
     """Directory for report.md, summary.csv and curves-<task>.png (default: RESULTS_DIR itself)."""
     dpi: int = 110
     """Resolution of the PNGs."""
+    include_unfinished: bool = False
+    """Put runs that have not reached their last step into the tables and curves (default: list them apart)."""
 
 
 @dataclass
@@ -218,6 +220,11 @@ def report_command(results_dir: str | Path, opts: ReportOptions) -> Path:
     out = Path(opts.out) if opts.out else results
     out.mkdir(parents=True, exist_ok=True)
     per_metric = {m: find_runs(results, m) for m in METRIC_TEXT}
+    unfinished = sorted(str(r.path.relative_to(results)) for r in per_metric["success_rate"] if not r.finished)
+    if not opts.include_unfinished:
+        per_metric = {m: [r for r in runs if r.finished] for m, runs in per_metric.items()}
+        if not per_metric["success_rate"]:
+            raise ValueError(f"{results}: no finished run yet (--include-unfinished shows the runs so far)")
     lines = [f"# Report: {results}", ""]
     meta_path = results / "sweep.json"
     if meta_path.is_file():
@@ -253,6 +260,9 @@ def report_command(results_dir: str | Path, opts: ReportOptions) -> Path:
             fig.savefig(png, format="png", dpi=opts.dpi)
             lines += [*table, f"![{task} learning curves: {METRIC_TEXT[metric][0]}]({png.name})", ""]
     write_summary_csv(out / "summary.csv", per_metric, sac_final)
+    if unfinished:
+        verb = "included above" if opts.include_unfinished else "left out of the tables and curves"
+        lines += [f"Runs not finished ({len(unfinished)}, {verb}): " + ", ".join(f"`{u}`" for u in unfinished), ""]
     lines += ["Per-run figures: `summary.csv`.", ""]
     report = out / "report.md"
     report.write_text("\n".join(lines))
