@@ -61,6 +61,12 @@ def store_clip(*, session: Session, clip_dir: Path, sha: str, body: bytes, max_b
                 f.flush()
                 os.fsync(f.fileno())
             os.replace(tmp, path)
+        except OSError as e:  # disk full, read-only volume: nothing is recorded, the worker retries the upload
+            Path(tmp).unlink(missing_ok=True)
+            raise HTTPException(
+                status.HTTP_507_INSUFFICIENT_STORAGE,
+                f"the server could not write the clip ({e.strerror or e}); nothing was stored, upload it again",
+            ) from None
         except BaseException:
             Path(tmp).unlink(missing_ok=True)
             raise

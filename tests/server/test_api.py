@@ -230,3 +230,43 @@ def test_admin_routes_need_the_admin_token(client):
         assert getattr(client, method)(path, headers={"Authorization": "Bearer wrong"}).status_code == 403
     assert client.get("/api/admin/studies", headers=ADMIN).status_code == 200
     assert client.get("/healthz").json() == {"status": "ok"}
+
+
+def test_a_failed_clip_write_leaves_no_half_made_query(client, app, settings, monkeypatch):
+    """The disk fills up while a clip is written: the upload is a 507 that records nothing and leaves no partial file,
+    a pair naming that clip is refused, and the retried upload (what the worker's client does on a 5xx) completes it."""
+    import errno
+    import os
+
+    import server.queries.service as service
+
+    assert client.post("/api/admin/studies", json=study_body(), headers=ADMIN).status_code == 201
+    enter(client, "p-disk")
+    run = claim(client)
+    h = {"Authorization": f"Bearer {run['token']}"}
+    rid = run["run_id"]
+    client.post(f"/api/trainer/runs/{rid}/sessions", json={"index": 0, "step": 1, "size": 1}, headers=h)
+    shas = []
+    for k in range(2):
+        sha, body = fake_mp4(900 + k)
+        shas.append(sha)
+        if k == 1:
+            real_fsync = os.fsync
+
+            def full(fd: int) -> None:
+                raise OSError(errno.ENOSPC, "No space left on device")
+
+            monkeypatch.setattr(service.os, "fsync", full)
+            r = client.put(f"/api/trainer/runs/{rid}/clips/{sha}", content=body, headers=h)
+            assert r.status_code == 507 and "No space left on device" in r.json()["detail"]
+            files = sorted(p.name for p in settings.clip_dir.rglob("*") if p.is_file())
+            assert len(files) == 1 and not any(f.endswith(".part") for f in files)  # only the first clip
+            assert counts(app)["clips"] == 1
+            pair = {"position": 0, "segment0": "a", "segment1": "b", "clip0": shas[0], "clip1": sha}
+            r = client.post(f"/api/trainer/runs/{rid}/sessions/0/pairs", json=pair, headers=h)
+            assert r.status_code == 422 and counts(app)["query_pairs"] == 0
+            monkeypatch.setattr(service.os, "fsync", real_fsync)
+        assert client.put(f"/api/trainer/runs/{rid}/clips/{sha}", content=body, headers=h).status_code == 204
+    pair = {"position": 0, "segment0": "a", "segment1": "b", "clip0": shas[0], "clip1": shas[1]}
+    assert client.post(f"/api/trainer/runs/{rid}/sessions/0/pairs", json=pair, headers=h).status_code == 204
+    assert counts(app)["clips"] == 2 and counts(app)["query_pairs"] == 1
