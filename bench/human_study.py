@@ -31,7 +31,7 @@ import httpx
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "bench"))
-from server_load import free_port  # noqa: E402
+from server_load import free_port, wait_healthy  # noqa: E402
 
 ADMIN = {"Authorization": "Bearer dev-admin-token"}
 CONSENT = (
@@ -103,17 +103,11 @@ def main() -> int:
     t0 = time.monotonic()
     try:
         server = start(["serve", "--port", str(port)], "server.log")
-        deadline = time.monotonic() + 60
-        while True:
-            try:
-                if httpx.get(f"{base}/healthz", timeout=1).status_code == 200:
-                    break
-            except httpx.TransportError:
-                pass
-            if server.poll() is not None or time.monotonic() > deadline:
-                print("the server did not start: see server.log", file=sys.stderr)
-                return 1
-            time.sleep(0.3)
+        try:
+            wait_healthy(base, server, 60)
+        except RuntimeError as e:
+            print(f"{e}: see {out / 'server.log'}", file=sys.stderr)
+            return 1
         for slug, algo in (("window-pebble", "pebble"), ("window-adloss", "adloss")):
             r = httpx.post(f"{base}/api/admin/studies", headers=ADMIN, json=study(slug, algo, a))
             r.raise_for_status()

@@ -209,6 +209,19 @@ async def participants(
     }
 
 
+def wait_healthy(base: str, server: subprocess.Popen, timeout_s: float) -> None:
+    """Until ``base``/healthz answers 200; RuntimeError if the server exits or ``timeout_s`` passes first."""
+    deadline = time.monotonic() + timeout_s
+    while True:
+        try:
+            if httpx.get(f"{base}/healthz", timeout=1).status_code == 200:
+                return
+        except httpx.TransportError:
+            time.sleep(0.1)
+        if server.poll() is not None or time.monotonic() > deadline:
+            raise RuntimeError(f"prefstudy serve did not start on {base}")
+
+
 @contextlib.contextmanager
 def serve(url: str) -> Iterator[tuple[str, subprocess.Popen]]:
     """`prefstudy serve` on ``url`` as a separate process, on a free loopback port; yields (base URL, process)."""
@@ -224,15 +237,7 @@ def serve(url: str) -> Iterator[tuple[str, subprocess.Popen]]:
     server = subprocess.Popen([sys.executable, "-m", "prefstudy", "serve", "--port", str(port)], env=env, cwd=ROOT)
     base = f"http://127.0.0.1:{port}"
     try:
-        deadline = time.monotonic() + 120
-        while True:
-            try:
-                if httpx.get(f"{base}/healthz", timeout=1).status_code == 200:
-                    break
-            except httpx.TransportError:
-                time.sleep(0.1)
-            if server.poll() is not None or time.monotonic() > deadline:
-                raise RuntimeError(f"prefstudy serve did not start on {base}")
+        wait_healthy(base, server, 120)
         yield base, server
     finally:
         server.terminate()

@@ -6,11 +6,11 @@ prints it, to paste into README.md's "## Operations" section.
 
 from __future__ import annotations
 
-import ast
 import re
 from pathlib import Path
 
 from server.core.settings import Settings
+from trainer.cli import field_docs
 
 ROOT = Path(__file__).resolve().parents[2]
 GENERATOR = "tests/server/test_settings_doc.py"
@@ -19,19 +19,7 @@ ROW = re.compile(r"^\| `(PREFSTUDY_[A-Z_]+)` \|")
 
 def docstrings() -> dict[str, str]:
     """Each field's docstring: the string literal right after its annotated assignment in the Settings class."""
-    tree = ast.parse((ROOT / "server" / "core" / "settings.py").read_text())
-    cls = next(n for n in tree.body if isinstance(n, ast.ClassDef) and n.name == "Settings")
-    out = {}
-    for field, doc in zip(cls.body, cls.body[1:], strict=False):
-        if (
-            isinstance(field, ast.AnnAssign)
-            and isinstance(field.target, ast.Name)
-            and isinstance(doc, ast.Expr)
-            and isinstance(doc.value, ast.Constant)
-            and isinstance(doc.value.value, str)
-        ):
-            out[field.target.id] = " ".join(doc.value.value.split())
-    return out
+    return field_docs(Settings)
 
 
 def cell(text: str) -> str:
