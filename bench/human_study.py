@@ -80,6 +80,7 @@ def main() -> int:
     p.add_argument("--every", type=int, default=2000)
     p.add_argument("--size", type=int, default=112, help="clip width and height in pixels")
     p.add_argument("--timeout-s", type=float, default=7200)
+    p.add_argument("--progress-every", type=float, default=60, help="seconds between progress lines")
     a = p.parse_args()
     out = Path(a.out).resolve()
     if (out / "server").exists():
@@ -100,6 +101,9 @@ def main() -> int:
         procs.append(proc)
         return proc
 
+    # started in the background, a shell leaves SIGINT ignored: take it back, and stop the same way on SIGTERM
+    signal.signal(signal.SIGINT, signal.default_int_handler)
+    signal.signal(signal.SIGTERM, lambda *_: sys.exit(1))
     t0 = time.monotonic()
     try:
         server = start(["serve", "--port", str(port)], "server.log")
@@ -139,8 +143,12 @@ def main() -> int:
             )
             for slug in ("window-pebble", "window-adloss")
         ]
+        last = 0.0
         while any(lab.poll() is None for lab in labellers):
             time.sleep(5)
+            if time.monotonic() - last < a.progress_every:
+                continue
+            last = time.monotonic()
             r = httpx.get(f"{base}/api/admin/runs", headers=ADMIN, timeout=30)
             if r.status_code == 200:
                 line = ", ".join(
@@ -163,7 +171,7 @@ def main() -> int:
     finally:
         for proc in reversed(procs):
             if proc.poll() is None:
-                proc.send_signal(signal.SIGINT)
+                proc.send_signal(signal.SIGTERM)  # server and workers stop cleanly on it; labellers keep no state
         for proc in procs:
             try:
                 proc.wait(timeout=20)

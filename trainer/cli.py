@@ -104,6 +104,7 @@ def worker_main(argv: list[str]) -> int:
     from trainer.worker import WorkerConfig, run_worker
 
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(message)s")
+    logging.getLogger("httpx").setLevel(logging.WARNING)  # not a line per heartbeat; failures still show
     cfg = config_from_args(WorkerConfig, argv, "prefstudy worker")
     try:
         return run_worker(cfg)

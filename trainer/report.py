@@ -13,7 +13,10 @@ The same table is given for the evaluation episodes' true return (the task's rew
 the preference runs): at CPU scale the success rate often stays at 0 while the return already tells the algorithms
 apart. Next to the tables: ``summary.csv`` (one row per run, both metrics) and ``curves-<task>.png`` /
 ``curves-<task>-return.png`` (success and return against env steps and against feedback, mean and standard deviation
-over seeds, like the paper's Figures 2 and 3). Any directory holding run
+over seeds, like the paper's Figures 2 and 3). Below each table, every preference-based variant is compared with
+PEBBLE (the backbone) seed by seed: runs with the same seed share their random start, so the per-seed difference
+(variant minus PEBBLE) of the final value and of the AUC is given as its mean with a 95% confidence interval
+(Student's t over the pairs) and how many seeds it is ahead in. Any directory holding run
 directories (``config.json`` + ``metrics.csv``) works; a sweep's ``run.json`` names each run's variant.
 """
 
@@ -76,18 +79,30 @@ def feedback_to_reach(r: RunResult, threshold: float) -> int | None:
 METRIC_TEXT = {"success_rate": ("success", "%"), "true_return": ("return", "")}
 
 
-def find_runs(results: Path, metric: str = "success_rate") -> list[RunResult]:
+def run_dirs(results: Path) -> list[tuple[Path, bool]]:
+    """Every run directory (config.json + metrics.csv) under results, and whether it reached its last step."""
     if not results.is_dir():
         raise ValueError(f"{results}: no such directory")
-    runs = []
+    out = []
     for cfg_path in sorted(results.rglob("config.json")):
         d = cfg_path.parent
         if not (d / "metrics.csv").is_file():
             continue
-        curve = load_run(d, metric)
         cfg = json.loads(cfg_path.read_text())
         summary = d / "summary.json"
-        finished = summary.is_file() and json.loads(summary.read_text()).get("step") == cfg.get("steps")
+        out.append((d, summary.is_file() and json.loads(summary.read_text()).get("step") == cfg.get("steps")))
+    return out
+
+
+def find_runs(results: Path, metric: str = "success_rate") -> list[RunResult]:
+    runs = []
+    for d, finished in run_dirs(results):
+        try:
+            curve = load_run(d, metric)
+        except ValueError:
+            if finished:
+                raise
+            continue  # started, no evaluation yet: listed with the unfinished runs
         runs.append(
             RunResult(
                 path=d,
@@ -176,6 +191,63 @@ def task_table(task: str, runs: list[RunResult], metric: str) -> tuple[list[str]
     return lines, by_variant
 
 
+@dataclass
+class Paired:
+    n: int
+    mean: float
+    low: float
+    high: float
+    ahead: int
+
+
+def paired_diff(variant: list[float], baseline: list[float]) -> Paired:
+    """Per-seed differences variant - baseline: mean, two-sided 95% t interval (nan with one pair), seeds ahead."""
+    from scipy.stats import t
+
+    d = np.asarray(variant, dtype=np.float64) - np.asarray(baseline, dtype=np.float64)
+    n = len(d)
+    m = float(d.mean())
+    if n < 2:
+        return Paired(n, m, math.nan, math.nan, int((d > 0).sum()))
+    half = float(t.ppf(0.975, n - 1) * d.std(ddof=1) / math.sqrt(n))
+    return Paired(n, m, m - half, m + half, int((d > 0).sum()))
+
+
+def fmt_paired(p: Paired) -> str:
+    ci = "" if math.isnan(p.low) else f" [{p.low:+.1f}, {p.high:+.1f}]"
+    return f"{p.mean:+.1f}{ci}"
+
+
+def paired_table(word: str, by_variant: dict[str, list[RunResult]]) -> list[str]:
+    """Each preference variant against PEBBLE on the seeds both have."""
+    base = {r.seed: r for r in by_variant.get("pebble", [])}
+    rows = []
+    for variant, rs in by_variant.items():
+        if variant in ("sac", "pebble"):
+            continue
+        pairs = [(r, base[r.seed]) for r in rs if r.seed in base]
+        if not pairs:
+            continue
+        fin = paired_diff([a.final for a, _ in pairs], [b.final for _, b in pairs])
+        auc = paired_diff([a.auc for a, _ in pairs], [b.auc for _, b in pairs])
+        seeds = ", ".join(str(a.seed) for a, _ in pairs)
+        rows.append(
+            f"| {name_of(variant)} | {fin.n} ({seeds}) | {fmt_paired(fin)} | {fin.ahead}/{fin.n} | "
+            f"{fmt_paired(auc)} | {auc.ahead}/{auc.n} |"
+        )
+    if not rows:
+        return []
+    return [
+        "Paired by seed against PEBBLE (variant minus PEBBLE, mean [95% t interval]; an interval that spans 0 "
+        "means these seeds cannot tell the two apart):",
+        "",
+        f"| variant | pairs (seeds) | Δ final {word} | ahead in final | Δ AUC | ahead in AUC |",
+        "| --- | --- | --- | --- | --- | --- |",
+        *rows,
+        "",
+    ]
+
+
 def reach_text(r: RunResult, sac_final: float, frac: float) -> str:
     if r.variant == "sac" or not sac_final > 0:
         return ""
@@ -220,7 +292,7 @@ def report_command(results_dir: str | Path, opts: ReportOptions) -> Path:
     out = Path(opts.out) if opts.out else results
     out.mkdir(parents=True, exist_ok=True)
     per_metric = {m: find_runs(results, m) for m in METRIC_TEXT}
-    unfinished = sorted(str(r.path.relative_to(results)) for r in per_metric["success_rate"] if not r.finished)
+    unfinished = sorted(str(d.relative_to(results)) for d, finished in run_dirs(results) if not finished)
     if not opts.include_unfinished:
         per_metric = {m: [r for r in runs if r.finished] for m, runs in per_metric.items()}
         if not per_metric["success_rate"]:
@@ -258,6 +330,7 @@ def report_command(results_dir: str | Path, opts: ReportOptions) -> Path:
             png = out / f"curves-{task}{suffix}.png"
             fig = plot_runs([r.path for r in task_runs], x="both", metric=metric)
             fig.savefig(png, format="png", dpi=opts.dpi)
+            table += paired_table(METRIC_TEXT[metric][0], by_variant)
             lines += [*table, f"![{task} learning curves: {METRIC_TEXT[metric][0]}]({png.name})", ""]
     write_summary_csv(out / "summary.csv", per_metric, sac_final)
     if unfinished:

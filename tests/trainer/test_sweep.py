@@ -15,7 +15,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from trainer.report import RunResult, auc_of, feedback_to_reach
+from trainer.report import ReportOptions, RunResult, auc_of, feedback_to_reach, paired_diff, report_command
 from trainer.sweep import load_spec, plan
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -118,6 +118,41 @@ def test_report_measures_by_hand() -> None:
     assert feedback_to_reach(r, 50.0) == 60  # first evaluation at or above 50% is step 3000, after 60 queries
     assert feedback_to_reach(r, 20.0) == 30
     assert feedback_to_reach(r, 61.0) is None
+
+
+def test_paired_difference_by_hand() -> None:
+    # differences 10-5, 20-25, 30-20 = 5, -5, 10: mean 10/3; sample sd sqrt(((5/3)^2 + (25/3)^2 + (20/3)^2) / 2)
+    # = sqrt(58.333) = 7.6376; se = 7.6376 / sqrt(3) = 4.4096; t(0.975, df=2) = 4.3027 -> half width 18.973
+    p = paired_diff([10.0, 20.0, 30.0], [5.0, 25.0, 20.0])
+    assert (p.n, p.ahead) == (3, 2)
+    assert p.mean == pytest.approx(10 / 3)
+    assert p.low == pytest.approx(10 / 3 - 18.973, abs=1e-3)
+    assert p.high == pytest.approx(10 / 3 + 18.973, abs=1e-3)
+    one = paired_diff([4.0], [1.0])  # one pair: no interval
+    assert (one.n, one.mean, one.ahead) == (1, 3.0, 1) and np.isnan(one.low)
+
+
+def fake_run(d: Path, algo: str, seed: int, rows: list[tuple[int, int, float, float]], steps: int = 4000) -> None:
+    d.mkdir(parents=True)
+    cfg = {"algo": algo, "env": "metaworld/window-open", "seed": seed, "steps": steps}
+    (d / "config.json").write_text(json.dumps(cfg))
+    lines = ["step,feedback_used,success_rate,true_return", *(f"{a},{b},{c},{e}" for a, b, c, e in rows)]
+    (d / "metrics.csv").write_text("\n".join(lines) + "\n")
+    if rows and rows[-1][0] == steps:
+        (d / "summary.json").write_text(json.dumps({"step": steps}))
+
+
+def test_report_pairs_seeds_and_lists_a_run_without_evaluations(tmp_path: Path) -> None:
+    res = tmp_path / "res"
+    for seed, (p_final, a_final) in enumerate([(100.0, 150.0), (200.0, 190.0), (50.0, 80.0)]):
+        fake_run(res / f"pebble/seed{seed}", "pebble", seed, [(2000, 20, 0.0, 0.0), (4000, 40, 0.0, p_final)])
+        fake_run(res / f"adloss/seed{seed}", "adloss", seed, [(2000, 20, 0.0, 0.0), (4000, 40, 0.0, a_final)])
+    fake_run(res / "adloss/seed3", "adloss", 3, [])  # started, no evaluation yet
+    text = report_command(res, ReportOptions(out=str(tmp_path / "rep"))).read_text()
+    # final-return differences 50, -10, 30: mean +23.3, 2 of 3 seeds ahead; the AUC halves them (trapezoid from 0)
+    row = next(line for line in text.splitlines() if line.startswith("| ADLoss | 3 (0, 1, 2) | +23.3 ["))
+    assert "| 2/3 | +11.7 [" in row
+    assert "Runs not finished (1, left out of the tables and curves): `adloss/seed3`" in text
 
 
 def sweep_cmd(out: Path) -> list[str]:
