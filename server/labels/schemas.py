@@ -3,14 +3,12 @@ from __future__ import annotations
 from datetime import datetime
 from typing import Literal
 
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import BaseModel, Field
 
-from server.core.params import INT_MAX
+from server.core.params import INT_MAX, Input
 
 
-class LabelIn(BaseModel):
-    model_config = ConfigDict(extra="forbid")
-
+class LabelIn(Input):
     query_id: int = Field(ge=0, le=INT_MAX)
     choice: Literal["left", "right", "equal", "cant_tell"]
     response_ms: int = Field(ge=0, le=3_600_000)

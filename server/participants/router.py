@@ -3,9 +3,9 @@ from __future__ import annotations
 from typing import Literal
 
 from fastapi import APIRouter, Response
-from pydantic import BaseModel, ConfigDict
 
 from server.core.db import SessionDep
+from server.core.params import Input
 from server.core.responses import EPARTICIPANT
 from server.core.security import COOKIE_NAME, CurrentParticipant, SettingsDep, participant_cookie
 from server.participants import service
@@ -62,8 +62,7 @@ def consent(data: ConsentRequest, participant: CurrentParticipant, session: Sess
     return service.state(session=session, participant=p, study=study)
 
 
-class FinishRequest(BaseModel):
-    model_config = ConfigDict(extra="forbid")
+class FinishRequest(Input):
     reason: Literal["complete", "stop"]
 
 

@@ -8,10 +8,9 @@ from typing import Annotated
 from fastapi import APIRouter, HTTPException, Query, Request, Response, status
 from fastapi.concurrency import run_in_threadpool
 from fastapi.responses import FileResponse
-from pydantic import BaseModel, ConfigDict
 
 from server.core.db import SessionDep
-from server.core.params import PathId
+from server.core.params import Input, PathId
 from server.core.responses import ERUN
 from server.core.security import CurrentParticipant, SettingsDep
 from server.participants.service import require_consent
@@ -137,8 +136,7 @@ def next_view(participant: CurrentParticipant, session: SessionDep) -> NextView:
     return service.next_for(session=session, participant=participant, study=study)
 
 
-class DecisionIn(BaseModel):
-    model_config = ConfigDict(extra="forbid")
+class DecisionIn(Input):
     decision: str
 
 

@@ -2,24 +2,20 @@ from __future__ import annotations
 
 from typing import Literal
 
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import BaseModel, Field
 
-from server.core.params import INT_MAX
+from server.core.params import INT_MAX, Input
 
 SHA_PATTERN = r"^[0-9a-f]{64}$"
 
 
-class SessionIn(BaseModel):
-    model_config = ConfigDict(extra="forbid")
-
+class SessionIn(Input):
     index: int = Field(ge=0, le=INT_MAX)
     step: int = Field(ge=0, le=INT_MAX)
     size: int = Field(gt=0, le=1000)
 
 
-class PairIn(BaseModel):
-    model_config = ConfigDict(extra="forbid")
-
+class PairIn(Input):
     position: int = Field(ge=0, le=INT_MAX)
     segment0: str = Field(max_length=64)
     segment1: str = Field(max_length=64)
@@ -29,9 +25,7 @@ class PairIn(BaseModel):
     true_return1: float | None = None
 
 
-class BehaviourIn(BaseModel):
-    model_config = ConfigDict(extra="forbid")
-
+class BehaviourIn(Input):
     clips: list[str] = Field(min_length=1, max_length=4)
     success: list[float | None] = Field(default_factory=list)
 

@@ -4,11 +4,10 @@ from typing import Any
 
 from pydantic import BaseModel, ConfigDict, Field
 
-from server.core.params import INT_MAX
+from server.core.params import INT_MAX, Input
 
 
-class ClaimRequest(BaseModel):
-    model_config = ConfigDict(extra="forbid")
+class ClaimRequest(Input):
     worker_id: str = Field(min_length=1, max_length=128)
 
 
@@ -23,8 +22,8 @@ class ClaimResponse(BaseModel):
     """`prefstudy train` options of the run (study settings plus the study's trainer options)."""
 
 
-class Progress(BaseModel):
-    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)  # stored as JSON, which has no NaN
+class Progress(Input):
+    model_config = ConfigDict(allow_inf_nan=False)  # stored as JSON, which has no NaN
 
     phase: str = Field("training", max_length=32)
     step: int = Field(0, ge=0, le=INT_MAX)
@@ -44,8 +43,8 @@ class HeartbeatResponse(BaseModel):
     lease_seconds: float
 
 
-class MetricIn(BaseModel):
-    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)  # stored as JSON, which has no NaN
+class MetricIn(Input):
+    model_config = ConfigDict(allow_inf_nan=False)  # stored as JSON, which has no NaN
 
     step: int = Field(ge=0, le=INT_MAX)
     feedback_used: int = Field(ge=0, le=INT_MAX)
@@ -53,8 +52,7 @@ class MetricIn(BaseModel):
     values: dict[str, float | int | str | None] = Field(default_factory=dict)
 
 
-class FinishIn(BaseModel):
-    model_config = ConfigDict(extra="forbid")
+class FinishIn(Input):
     reason: str = Field("budget", max_length=32)
     failed: bool = False
     step: int | None = Field(None, ge=0, le=INT_MAX)

@@ -5,16 +5,14 @@ from typing import Any
 
 from pydantic import BaseModel, ConfigDict, Field, field_validator
 
-from server.core.params import INT_MAX
+from server.core.params import INT_MAX, Input
 
 ANSWERS = ("left", "right", "equal", "cant_tell")
 SLUG_RE = re.compile(r"^[a-z0-9][a-z0-9-]{0,63}$")
 
 
-class StudyCreate(BaseModel):
+class StudyCreate(Input):
     """A study definition (the body of `prefstudy study create FILE`, TOML or YAML)."""
-
-    model_config = ConfigDict(extra="forbid")
 
     slug: str = Field(description="URL name: /study/<slug>")
     title: str = Field(max_length=200)

@@ -190,26 +190,32 @@ def test_nan_and_infinity_in_a_body_are_422_and_change_nothing(client, app):
 
 def test_nul_characters_are_never_a_server_error(client, app):
     """PostgreSQL's text columns cannot hold a NUL character: storing one, or even looking one up, failed in the
-    driver (a 500). Participant ids and study slugs are refused on both databases (a slug no study can have is not
-    looked up); anything else is a 422 that changes nothing on PostgreSQL, and SQLite stores it as it is."""
+    driver (a 500). Every request body refuses one, anywhere in it, with the same 422 on both databases
+    (``server.core.params.Input``), naming the field; a slug no study can have is not looked up (404); a NUL in
+    another path parameter is a 422 from PostgreSQL and a 404 from SQLite. None of them changes anything."""
     run, _ = setup_one(client)
     h = {"Authorization": f"Bearer {run['token']}"}
+    metric_k_nul = {"step": 1, "feedback_used": 0, "success_rate": 0.0, "values": {"k\x00": 1}}  # in a dict key
     requests = [  # (method, url, body, headers, answer on SQLite, answer on PostgreSQL)
         ("POST", "/api/studies/demo/enter", {"pid": "nul\x00"}, {}, 422, 422),
         ("GET", "/study/demo?PROLIFIC_PID=nul%00", None, {}, 422, 422),  # the page in words
         ("GET", "/api/studies/de%00mo", None, {}, 404, 404),
         ("GET", "/study/de%00mo", None, {}, 404, 404),
-        ("POST", f"/api/trainer/runs/{run['run_id']}/heartbeat", {"phase": "p\x00"}, h, 200, 422),
-        ("POST", f"/api/trainer/runs/{run['run_id']}/finish", {"reason": "r\x00"}, h, 204, 422),
+        ("POST", f"/api/trainer/runs/{run['run_id']}/heartbeat", {"phase": "p\x00"}, h, 422, 422),
+        ("POST", f"/api/trainer/runs/{run['run_id']}/metrics", metric_k_nul, h, 422, 422),
+        ("POST", f"/api/trainer/runs/{run['run_id']}/finish", {"reason": "r\x00"}, h, 422, 422),
         ("GET", "/api/admin/studies/demo/participants/a%00/behaviour", None, ADMIN, 404, 422),
         ("GET", "/api/admin/studies/de%00mo/export/labels", None, ADMIN, 404, 422),
-        ("POST", "/api/admin/studies", study_body(slug="nul", title="t\x00"), ADMIN, 201, 422),
+        ("POST", "/api/admin/studies", study_body(slug="nul", title="t\x00"), ADMIN, 422, 422),
+        ("POST", "/api/admin/studies", study_body(slug="nul", allowed_answers=["left", "ri\x00"]), ADMIN, 422, 422),
     ]
     for method, url, body, headers, sqlite_code, pg_code in requests:
         before = snapshot(app)
         r = client.request(method, url, json=body, headers=headers)
         code = pg_code if on_postgres(app) else sqlite_code
         assert r.status_code == code, (url, r.status_code, r.text[:200])
+        if body is not None:
+            assert "must not contain a NUL character" in r.text, r.text[:200]
         if url.startswith("/study/"):
             assert r.headers["content-type"].startswith("text/html")
         if code >= 400:
