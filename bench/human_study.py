@@ -122,27 +122,21 @@ def main() -> int:
                  "--poll-s", "1"],
                 f"worker{w}.log",
             )  # fmt: skip
-        labellers = [
-            start(
-                [
-                    "oracle-labeller",
-                    "--server",
-                    base,
-                    "--study",
-                    slug,
-                    "--participants",
-                    str(a.participants),
-                    "--pid-prefix",
-                    "participant",
-                    "--stop-rule",
-                    "both-succeed",
-                    "--timeout-s",
-                    str(a.timeout_s),
-                ],
-                f"labeller-{slug}.log",
-            )
-            for slug in ("window-pebble", "window-adloss")
-        ]
+        # one labeller per participant, PEBBLE and ADLoss in turn, each started once the previous one's run exists:
+        # workers claim runs oldest first, so the two algorithms get the cores alike even if the study is cut short
+        labellers = []
+        for n in range(1, a.participants + 1):
+            for slug in ("window-pebble", "window-adloss"):
+                args = ["oracle-labeller", "--server", base, "--study", slug, "--participants", "1", "--first",
+                        str(n), "--pid-prefix", "participant", "--stop-rule", "both-succeed", "--timeout-s",
+                        str(a.timeout_s)]  # fmt: skip
+                labellers.append(start(args, f"labeller-{slug}-{n}.log"))
+                want = len(labellers)
+                while len(httpx.get(f"{base}/api/admin/runs", headers=ADMIN, timeout=30).json()) < want:
+                    if labellers[-1].poll() is not None:
+                        print(f"labeller failed: see {out}/labeller-{slug}-{n}.log", file=sys.stderr)
+                        return 1
+                    time.sleep(0.5)
         last = 0.0
         while any(lab.poll() is None for lab in labellers):
             time.sleep(5)

@@ -41,6 +41,8 @@ class LabellerConfig:
     """Admin token for true returns (default: $PREFSTUDY_ADMIN_TOKEN, else the development token)."""
     pid_prefix: str = "oracle"
     """Participant ids are <prefix>-<n>."""
+    first: int = 1
+    """n of the first participant: --first 3 --participants 2 plays <prefix>-3 and <prefix>-4."""
     seed: int = 0
     """Seed of the teachers and of the simulated response times."""
     stop_rule: str = "budget"
@@ -119,6 +121,8 @@ def run_labeller(cfg: LabellerConfig) -> list[ParticipantResult]:
         raise ValueError(f"--teacher must be one of {', '.join(SUPPORTED)} (rules that need only segment returns)")
     if cfg.stop_rule not in ("budget", "both-succeed"):
         raise ValueError("--stop-rule must be budget or both-succeed")
+    if cfg.first < 1:
+        raise ValueError(f"--first must be at least 1, got {cfg.first}")
     token = cfg.admin_token or os.environ.get("PREFSTUDY_ADMIN_TOKEN", "dev-admin-token")
     admin = {"Authorization": f"Bearer {token}"}
     results: list[ParticipantResult | None] = [None] * cfg.participants
@@ -126,7 +130,7 @@ def run_labeller(cfg: LabellerConfig) -> list[ParticipantResult]:
 
     def go(i: int) -> None:
         try:
-            results[i] = play(cfg, i + 1, admin)
+            results[i] = play(cfg, cfg.first + i, admin)
         except BaseException as e:
             errors.append(e)
 

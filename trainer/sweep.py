@@ -21,7 +21,8 @@ Re-running a sweep skips runs whose ``summary.json`` says they finished and resu
 ``config.json`` differs from what the spec now asks for is refused rather than silently mixed. Runs go to Ray one task
 per run (``num_cpus=1``, a fresh worker process per run); a local Ray starts by default, ``--address`` joins an existing
 cluster, whose nodes then need this package installed and ``RESULTS`` on a shared file system. Progress (runs done,
-env steps per second over all running runs, ETA) is printed every ``--progress-every`` seconds.
+env steps per second over all running runs in the last 10 minutes, and the ETA at that rate) is printed every
+``--progress-every`` seconds.
 """
 
 from __future__ import annotations
@@ -36,6 +37,7 @@ import sys
 import time
 import tomllib
 import traceback
+from collections import deque
 from collections.abc import Iterator
 from contextlib import contextmanager
 from dataclasses import asdict, dataclass, fields
@@ -44,6 +46,9 @@ from pathlib import Path
 from typing import Any
 
 from trainer.pebble import TrainConfig, resolve
+
+RATE_WINDOW_S = 600.0
+"""The progress line's steps/s and ETA are over this many recent seconds."""
 
 RESERVED = {"out", "resume", "progress", "threads"}  # decided by the sweep, not the spec
 KNOWN = {f.name for f in fields(TrainConfig)}
@@ -318,7 +323,8 @@ def _drive(todo: list[PlannedRun], runs: list[PlannedRun], results: Path, opts: 
         remote.remote(r.config, {"run_id": r.run_id, "task": r.task, "variant": r.variant}, opts.threads): r.run_id
         for r in todo
     }
-    start_steps, t0 = sum(steps_done(r) for r in runs), time.monotonic()
+    t0 = time.monotonic()
+    samples: deque[tuple[float, int]] = deque([(t0, sum(steps_done(r) for r in runs))])
     failed: list[str] = []
     finished = len(runs) - len(todo)
     last_print = 0.0
@@ -346,7 +352,13 @@ def _drive(todo: list[PlannedRun], runs: list[PlannedRun], results: Path, opts: 
             if done or now - last_print >= opts.progress_every:
                 last_print = now
                 steps = sum(steps_done(r) for r in runs)
-                rate = (steps - start_steps) / (now - t0) if now > t0 else 0.0
+                # the rate over the last RATE_WINDOW_S, not since the start: it follows a machine that got busier
+                # and the tail of a sweep, when fewer runs than slots are left
+                samples.append((now, steps))
+                while len(samples) > 2 and samples[1][0] <= now - RATE_WINDOW_S:
+                    samples.popleft()
+                t_old, s_old = samples[0]
+                rate = (steps - s_old) / (now - t_old) if now > t_old else 0.0
                 eta = (total_steps - steps) / rate if rate > 0 else None
                 print(
                     f"sweep: {finished}/{len(runs)} runs done, {len(pending)} to go, {len(failed)} failed | "

@@ -140,6 +140,8 @@ def test_two_participants_label_through_the_platform(platform, db_url):
             "demo",
             "--participants",
             "2",
+            "--first",
+            "3",  # plays oracle-3 and oracle-4
             "--timeout-s",
             "400",
         ],
@@ -151,7 +153,8 @@ def test_two_participants_label_through_the_platform(platform, db_url):
     )
     logs = "\n".join((tmp / f).read_text() for f in ("worker0.log", "worker1.log") if (tmp / f).exists())
     assert out.returncode == 0, out.stdout + out.stderr + logs
-    assert "oracle-1: 4 labels over 2 sessions (finished)" in out.stdout
+    assert "oracle-3: 4 labels over 2 sessions (finished)" in out.stdout
+    assert "oracle-4: 4 labels over 2 sessions (finished)" in out.stdout
     engine = create_engine(db_url)
     with Session(engine) as s:
         runs = s.scalars(select(Run).order_by(Run.id)).all()
@@ -160,6 +163,7 @@ def test_two_participants_label_through_the_platform(platform, db_url):
             assert run.status == "finished" and run.phase == "budget" and run.feedback_used == 4
             p = s.get(Participant, run.participant_id)
             assert p.finish_reason == "budget" and p.consent_at is not None
+            assert p.external_id in ("oracle-3", "oracle-4")
             db_labels = {
                 (fs.index, qp.position, qp.segment0, qp.segment1): lab.y
                 for lab, qp, fs in s.execute(
