@@ -195,7 +195,7 @@ def main(argv: list[str]) -> int:
         "context; consent: one record per participant. Timestamps in UTC (ISO 8601). Without --study: all studies "
         "(counts grouped by env and algorithm).",
     )
-    ex.add_argument("kind", choices=("counts", "labels", "consent"))
+    ex.add_argument("kind", choices=("counts", "labels", "consent", "sessions"))  # server.admin.exports.KINDS
     ex.add_argument("--study", metavar="SLUG", help="one study (default: all studies)")
     ex.add_argument("--format", dest="fmt", choices=("csv", "json"), default="csv")
     ex.add_argument("--out", type=Path, metavar="FILE", help="write here instead of stdout")

@@ -1,6 +1,7 @@
-"""What a researcher exports: feedback counts in the shape of the paper's Table 6, every label with its context, and
-the consent records. Each kind is a :class:`Table` (column names and rows of plain values) that renders as CSV or
-JSON; the admin pages, the admin API and ``prefstudy export`` all call :func:`export`.
+"""What a researcher exports: feedback counts in the shape of the paper's Table 6, every label with its context, the
+consent records, and every feedback session with what ended it (the behaviour clips shown and the decision). Each
+kind is a :class:`Table` (column names and rows of plain values) that renders as CSV or JSON; the admin pages, the
+admin API and ``prefstudy export`` all call :func:`export`.
 
 Conventions:
 
@@ -23,16 +24,16 @@ from dataclasses import dataclass, field
 from datetime import datetime
 from typing import Any
 
-from sqlalchemy import func, select
+from sqlalchemy import case, func, select
 from sqlalchemy.orm import Session
 
 from server.labels.models import Label
 from server.participants.models import Participant
-from server.queries.models import FeedbackSession, QueryPair
+from server.queries.models import BehaviourClip, FeedbackSession, QueryPair
 from server.runs.models import Run
 from server.studies.models import Study
 
-KINDS = ("counts", "labels", "consent")
+KINDS = ("counts", "labels", "consent", "sessions")
 FORMATS = ("csv", "json")
 STD_CONVENTION = "sample standard deviation (ddof=1, divisor n-1), as in the paper's Table 6"
 FORMULA_START = ("=", "+", "-", "@", "\t", "\r")
@@ -247,6 +248,97 @@ def consent_table(*, session: Session, study: Study | None) -> Table:
     return Table(columns=list(CONSENT_COLUMNS), rows=rows)
 
 
+# ---- sessions
+
+
+SESSION_COLUMNS = [
+    "study",
+    "env",
+    "algo",
+    "participant",
+    "run_id",
+    "session_index",
+    "session_step",
+    "size",
+    "labels",
+    "labels_so_far",
+    "status",
+    "behaviour_clips",
+    "behaviour_reached_goal",
+    "decision",
+    "created_at",
+    "completed_at",
+]
+
+
+def sessions_table(*, session: Session, study: Study | None) -> Table:
+    """One row per feedback session, in order within each run: its env step, size, the labels given in it and the
+    participant's total so far, its status (open, labelled, decided), how many recent-behaviour clips the session's
+    end page showed and how many of those episodes reached the goal (the environment's success; never shown to the
+    participant, empty where the trainer did not say), and the participant's decision."""
+    n_labels = (
+        select(QueryPair.session_id, func.count(Label.id).label("n"))
+        .join(Label, Label.query_id == QueryPair.id)
+        .group_by(QueryPair.session_id)
+        .subquery()
+    )
+    behaviour = (
+        select(
+            BehaviourClip.session_id,
+            func.count(BehaviourClip.id).label("clips"),
+            func.count(BehaviourClip.success).label("known"),
+            func.sum(case((BehaviourClip.success > 0, 1), else_=0)).label("reached"),
+        )
+        .group_by(BehaviourClip.session_id)
+        .subquery()
+    )
+    q = (
+        select(
+            FeedbackSession,
+            Run.id,
+            Participant.external_id,
+            Study,
+            func.coalesce(n_labels.c.n, 0),
+            behaviour.c.clips,
+            behaviour.c.known,
+            behaviour.c.reached,
+        )
+        .join(Run, Run.id == FeedbackSession.run_id)
+        .join(Participant, Participant.id == Run.participant_id)
+        .join(Study, Study.id == Run.study_id)
+        .outerjoin(n_labels, n_labels.c.session_id == FeedbackSession.id)
+        .outerjoin(behaviour, behaviour.c.session_id == FeedbackSession.id)
+        .order_by(Study.id, Run.id, FeedbackSession.index)
+    )
+    if study is not None:
+        q = q.where(Study.id == study.id)
+    rows = []
+    so_far: dict[int, int] = {}
+    for fs, run_id, pid, st, labels, clips, known, reached in session.execute(q):
+        so_far[run_id] = so_far.get(run_id, 0) + int(labels)
+        rows.append(
+            [
+                st.slug,
+                st.env_id,
+                st.algo,
+                pid,
+                run_id,
+                fs.index,
+                fs.step,
+                fs.size,
+                int(labels),
+                so_far[run_id],
+                fs.status,
+                int(clips or 0),
+                int(reached) if clips and known == clips else None,
+                fs.decision,
+                fs.created_at,
+                fs.completed_at,
+            ]
+        )
+    return Table(columns=list(SESSION_COLUMNS), rows=rows)
+
+
 # ---- rendering
 
 
@@ -257,6 +349,8 @@ def export_table(*, session: Session, kind: str, study: Study | None) -> Table:
         return labels_table(session=session, study=study)
     if kind == "consent":
         return consent_table(session=session, study=study)
+    if kind == "sessions":
+        return sessions_table(session=session, study=study)
     raise ValueError(f"unknown export {kind!r}: one of {', '.join(KINDS)}")
 
 

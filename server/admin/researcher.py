@@ -24,14 +24,15 @@ router = APIRouter(tags=["admin"])
 
 # ---- researcher tools: exports and run curves (bearer token, or the admin area's cookie)
 
-ExportKind = Literal["counts", "labels", "consent"]
+ExportKind = Literal["counts", "labels", "consent", "sessions"]
 ExportFormat = Annotated[Literal["csv", "json"], Query(alias="format", description="csv or json")]
 MEDIA = {"csv": "text/csv; charset=utf-8", "json": "application/json"}
 EXPORT_DOC = (
     "counts: feedback counts in the shape of the paper's Table 6, one row per (env, algorithm), a column per "
     "participant (external id) with the labels they gave, then mean and the sample standard deviation (ddof=1); "
-    "labels: every label with its context; consent: one consent record per participant. Timestamps are ISO 8601 in "
-    "UTC with the zone. CSV: UTF-8, header row, CRLF line ends."
+    "labels: every label with its context; consent: one consent record per participant; sessions: every feedback "
+    "session with its labels, the behaviour clips shown at its end (how many reached the goal) and the decision. "
+    "Timestamps are ISO 8601 in UTC with the zone. CSV: UTF-8, header row, CRLF line ends."
 )
 
 

@@ -22,7 +22,7 @@ from server.core.all_models import Label, Participant
 from server.core.settings import Settings, get_settings
 from server.main import create_app
 from tests.server.conftest import ADMIN, study_body
-from tests.server.test_api import claim, enter, upload_session
+from tests.server.test_api import claim, enter, fake_mp4, upload_session
 
 ANSWERS = ["left", "right", "cant_tell"]
 
@@ -38,6 +38,19 @@ def label_next(pc: TestClient, choice: str, goal: str | None = None, ms: int = 7
     return nxt["query"]
 
 
+def show_behaviour(client, run: dict, index: int, success: list[float] | None, seed: int) -> None:
+    """The trainer's recent-behaviour clips for the end of session ``index`` (with whether each reached the goal)."""
+    h = {"Authorization": f"Bearer {run['token']}"}
+    shas = []
+    for k in range(len(success) if success else 1):
+        sha, body = fake_mp4(1000 + seed * 10 + k)
+        assert client.put(f"/api/trainer/runs/{run['run_id']}/clips/{sha}", content=body, headers=h).status_code == 204
+        shas.append(sha)
+    body = {"clips": shas} | ({"success": success} if success else {})
+    r = client.post(f"/api/trainer/runs/{run['run_id']}/sessions/{index}/behaviour", json=body, headers=h)
+    assert r.status_code in (200, 201, 204), r.text
+
+
 def make_study(client, app) -> dict[str, dict]:
     """Three participants who label through the participant API (alice 4, bob 1, carol 1), one who declines and one
     who never answers the consent form. Returns each labeller's claim (run id and run token)."""
@@ -49,10 +62,12 @@ def make_study(client, app) -> dict[str, dict]:
     run = claim(client, "w1")
     runs["alice"] = run
     upload_session(client, run, index=0, size=2, seed=1)
+    show_behaviour(client, run, 0, [0.0, 1.0], seed=1)  # one of the two recent episodes reached the goal
     label_next(alice, "right", ms=812)
     label_next(alice, "left", goal="far", ms=640)
     assert alice.post("/api/me/decision", json={"decision": "continue"}).json()["state"] == "waiting"
     upload_session(client, run, index=1, size=2, seed=2)
+    show_behaviour(client, run, 1, [1.0, 1.0], seed=2)  # both did
     label_next(alice, "right")
     label_next(alice, "right", goal="close")
     assert alice.post("/api/me/decision", json={"decision": "complete"}).json()["state"] == "finished"
@@ -72,6 +87,7 @@ def make_study(client, app) -> dict[str, dict]:
     run = claim(client, "w1")
     runs["carol"] = run
     upload_session(client, run, index=0, size=2, seed=4)
+    show_behaviour(client, run, 0, None, seed=4)  # a clip whose success the trainer did not report
     label_next(carol, "left")
     # dave declines; erin opens the link and stops there
     dave = TestClient(app)
@@ -174,6 +190,22 @@ def test_exports_of_a_study_labelled_through_the_participant_api(client, app):
     assert by["erin"]["consent_at"] == "" and by["dave"]["consent_at"] == ""
     consent_df = pd.read_csv(io.BytesIO(r.content))
     assert consent_df["declined"].tolist() == [False, False, False, True, False]
+
+    # ---- sessions: one row each, with the labels in it, the behaviour shown at its end and the decision
+    r = get_export(client, "sessions", "csv")
+    sdf = pd.read_csv(io.BytesIO(r.content), dtype={"behaviour_reached_goal": "Int64"})
+    assert sdf["participant"].tolist() == ["alice", "alice", "bob", "carol"]
+    assert sdf["run_id"].tolist() == [runs[p]["run_id"] for p in ("alice", "alice", "bob", "carol")]
+    assert sdf["session_index"].tolist() == [0, 1, 0, 0] and sdf["size"].tolist() == [2, 2, 2, 2]
+    assert sdf["labels"].tolist() == [2, 2, 1, 1] and sdf["labels_so_far"].tolist() == [2, 4, 1, 1]
+    assert sdf["status"].tolist() == ["decided", "decided", "open", "open"]
+    assert sdf["behaviour_clips"].tolist() == [2, 2, 0, 1]
+    assert sdf["behaviour_reached_goal"].tolist() == [1, 2, pd.NA, pd.NA]  # carol's one clip: success unknown
+    assert sdf["decision"].fillna("").tolist() == ["continue", "complete", "", ""]
+    assert sdf["labels"].sum() == n_labels  # every label in exactly one session
+    js = get_export(client, "sessions", "json").json()
+    assert js["columns"] == list(sdf.columns) and js["rows"][1]["behaviour_reached_goal"] == 2
+    assert js["rows"][3]["behaviour_reached_goal"] is None and js["rows"][0]["created_at"].endswith("+00:00")
 
 
 def test_counts_across_studies_group_by_env_and_algorithm(client, app):
