@@ -67,9 +67,52 @@ def study(slug: str, algo: str, a: argparse.Namespace) -> dict:
     }
 
 
+def plot_study(out: Path) -> Path:
+    """OUT/study.png from OUT/sessions.csv and OUT/consent.csv: each participant's labels against env steps, one
+    panel per algorithm, a dot where one of the session's behaviour clips reached the goal, a star where both did,
+    and how the participant ended (complete by the stop rule, or the run's step limit)."""
+    import csv
+
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    with (out / "sessions.csv").open(newline="") as f:
+        sessions = list(csv.DictReader(f))
+    with (out / "consent.csv").open(newline="") as f:
+        ended = {(r["study"], r["participant"]): r["finish_reason"] or "running" for r in csv.DictReader(f)}
+    algos = list(dict.fromkeys(r["algo"] for r in sessions))
+    fig, axes = plt.subplots(1, len(algos), figsize=(5.5 * len(algos), 3.8), sharey=True, squeeze=False)
+    for ax, algo in zip(axes[0], algos, strict=True):
+        rows = [r for r in sessions if r["algo"] == algo]
+        for pid in dict.fromkeys(r["participant"] for r in rows):
+            mine = [r for r in rows if r["participant"] == pid]
+            step = [int(r["session_step"]) for r in mine]
+            total = [int(r["labels_so_far"]) for r in mine]
+            how = ended.get((mine[0]["study"], pid), "?")
+            (line,) = ax.step(step, total, where="post", label=f"{pid}: {total[-1]} labels, {how}")
+            for r, x, y in zip(mine, step, total, strict=True):
+                hit = int(r["behaviour_reached_goal"] or 0)
+                if hit:
+                    ax.plot(x, y, "*" if hit >= 2 else "o", color=line.get_color(), ms=11 if hit >= 2 else 5)
+        ax.set_title(f"{mine[0]['env']} / {algo}")
+        ax.set_xlabel("environment steps")
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=8, loc="upper left")
+    axes[0][0].set_ylabel("labels given")
+    fig.suptitle("Simulated participants: labels until training ends (o: one behaviour clip reached the goal, *: both)")
+    fig.tight_layout()
+    png = out / "study.png"
+    fig.savefig(png, dpi=110)
+    plt.close(fig)
+    return png
+
+
 def main() -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--out", default="results/human-study")
+    p.add_argument("--plot-only", action="store_true", help="only redraw OUT/study.png from OUT's exports")
     p.add_argument("--participants", type=int, default=3)
     p.add_argument("--workers", type=int, default=2)
     p.add_argument("--steps", type=int, default=20000)
@@ -83,6 +126,9 @@ def main() -> int:
     p.add_argument("--progress-every", type=float, default=60, help="seconds between progress lines")
     a = p.parse_args()
     out = Path(a.out).resolve()
+    if a.plot_only:
+        print(plot_study(out))
+        return 0
     if (out / "server").exists():
         print(f"{out}/server exists: remove it to run the study again", file=sys.stderr)
         return 2
@@ -151,7 +197,7 @@ def main() -> int:
                 )
                 print(f"[{(time.monotonic() - t0) / 60:.1f} min] {line}", flush=True)
         codes = [lab.returncode for lab in labellers]
-        for kind in ("counts", "labels", "consent"):
+        for kind in ("counts", "labels", "consent", "sessions"):
             subprocess.run(
                 [sys.executable, "-m", "prefstudy", "export", kind, "--format", "csv", "--out",
                  str(out / f"{kind}.csv")],
@@ -160,6 +206,7 @@ def main() -> int:
         runs_json = httpx.get(f"{base}/api/admin/runs", headers=ADMIN, timeout=30).json()
         (out / "runs.json").write_text(json.dumps(runs_json, indent=2) + "\n")
         print((out / "counts.csv").read_text())
+        print(f"plot: {plot_study(out)}")
         print(f"wall time {(time.monotonic() - t0) / 60:.1f} min; labeller exit codes {codes}")
         return 0 if all(c == 0 for c in codes) else 1
     finally:
