@@ -175,6 +175,17 @@ class Heartbeat(threading.Thread):
 TRAIN_FIELDS = {f.name for f in dataclasses.fields(TrainConfig)}
 
 
+def end_reason(ended_by_participant: bool, tcfg: TrainConfig, feedback_used: int) -> str:
+    """Why a run ended, as the server records it: "participant ended" (the participant, or an admin, ended it);
+    "budget" (the feedback budget was spent); "steps" (the step limit came first, budget left). A study's counts
+    need the last two told apart: a count that ran out of steps is a lower bound."""
+    if ended_by_participant:
+        return "participant ended"
+    if tcfg.algo != "sac" and tcfg.feedback_budget is not None and feedback_used >= tcfg.feedback_budget:
+        return "budget"
+    return "steps"
+
+
 def run_one(client: TrainerClient, claim: dict[str, Any], cfg: WorkerConfig, pool: Any) -> str:
     """Train one claimed run to its end; returns how it ended."""
     run = client.run(claim["run_id"], claim["token"])
@@ -223,8 +234,8 @@ def run_one(client: TrainerClient, claim: dict[str, Any], cfg: WorkerConfig, poo
         log.warning("run %s: lost to another worker", claim["run_id"])
         return "lost"
     post_new_metrics(run, run_dir, metrics_seen)
-    reason = "participant ended" if (teacher.participant_finished or hb.stop.is_set()) else "budget"
     summary = json.loads((run_dir / "summary.json").read_text())
+    reason = end_reason(teacher.participant_finished or hb.stop.is_set(), tcfg, summary["feedback_used"])
     run.finish(reason, step=summary["step"], feedback_used=summary["feedback_used"])
     return reason
 
