@@ -71,9 +71,17 @@ class RemoteTeacher:
     def set_margin(self, mean_episode_return: float, segment_length: int, episode_length: int) -> None:
         return None  # people need no margin
 
-    def _render(self, session: QuerySession, env_id: str) -> Any:
+    def submit(self, session: QuerySession) -> None:
+        """Render and upload the session's pairs, the first first, and the recent-behaviour clips for its end page
+        just before the last pair: the session cannot be fully labelled before its last pair exists, so the end
+        page (and a simulated participant's stop rule) always finds the behaviour clips there."""
         from trainer.render import PairRequest
 
+        env_id, m = self.env_id, len(session.states)
+        self.run.create_session(session.index, session.step, m)
+        ids = session.segment_ids()
+        r0 = session.pairs.seg0.true_reward.sum(1)
+        r1 = session.pairs.seg1.true_reward.sum(1)
         reqs = [
             PairRequest(
                 env_id,
@@ -83,21 +91,30 @@ class RemoteTeacher:
                 session.states[i, 1],
                 f"s{session.index}-q{i}",
             )
-            for i in range(len(session.states))
+            for i in range(m)
         ]
-        return self.pool.iter_session(reqs, self.clip_dir)
-
-    def submit(self, session: QuerySession) -> None:
-        from trainer.render import PairRequest
-
-        env_id, m = self.env_id, len(session.states)
-        self.run.create_session(session.index, session.step, m)
-        ids = session.segment_ids()
-        r0 = session.pairs.seg0.true_reward.sum(1)
-        r1 = session.pairs.seg1.true_reward.sum(1)
-        for pos, rendered in enumerate(self._render(session, env_id)):
+        # the agent's recent behaviour for the end-of-session page: the last steps of the latest episodes
+        with_behaviour = len(session.behaviour_states) >= 2
+        if with_behaviour:
+            reqs.insert(
+                m - 1,
+                PairRequest(
+                    env_id,
+                    session.behaviour_contexts[-2],
+                    session.behaviour_states[-2],
+                    session.behaviour_contexts[-1],
+                    session.behaviour_states[-1],
+                    f"s{session.index}-b",
+                ),
+            )
+        for i, rendered in enumerate(self.pool.iter_session(reqs, self.clip_dir)):
             self.run.put_clip(rendered.clip0, rendered.sha256_0)
             self.run.put_clip(rendered.clip1, rendered.sha256_1)
+            if with_behaviour and i == m - 1:
+                success = [float(x) for x in session.behaviour_success[-2:]]
+                self.run.add_behaviour(session.index, [rendered.sha256_0, rendered.sha256_1], success)
+                continue
+            pos = i - 1 if with_behaviour and i > m - 1 else i
             self.run.add_pair(
                 session.index,
                 {
@@ -109,23 +126,6 @@ class RemoteTeacher:
                     "true_return0": float(r0[pos]),
                     "true_return1": float(r1[pos]),
                 },
-            )
-        # the agent's recent behaviour for the end-of-session page: the last steps of the latest episodes
-        b = len(session.behaviour_states)
-        if b >= 2:
-            req = PairRequest(
-                env_id,
-                session.behaviour_contexts[-2],
-                session.behaviour_states[-2],
-                session.behaviour_contexts[-1],
-                session.behaviour_states[-1],
-                f"s{session.index}-b",
-            )
-            (done,) = list(self.pool.iter_session([req], self.clip_dir))
-            self.run.put_clip(done.clip0, done.sha256_0)
-            self.run.put_clip(done.clip1, done.sha256_1)
-            self.run.add_behaviour(
-                session.index, [done.sha256_0, done.sha256_1], [float(x) for x in session.behaviour_success[-2:]]
             )
 
     def collect(self, session: QuerySession) -> TeacherAnswer:

@@ -16,7 +16,7 @@ import pytest
 from sqlalchemy import create_engine, select
 from sqlalchemy.orm import Session
 
-from server.core.all_models import FeedbackSession, Label, Participant, QueryPair, Run
+from server.core.all_models import BehaviourClip, Clip, FeedbackSession, Label, Participant, QueryPair, Run
 from tests.server.conftest import study_body
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -174,6 +174,16 @@ def test_two_participants_label_through_the_platform(platform, db_url):
                 )
             }
             assert len(db_labels) == 4
+            # the end page of every session had the agent's recent behaviour to show: the worker uploads those clips
+            # before the session's last pair, so they are there before the session can be fully labelled
+            for fs in s.scalars(select(FeedbackSession).where(FeedbackSession.run_id == run.id)):
+                shown = s.execute(
+                    select(BehaviourClip.success, Clip.created_at)
+                    .join(Clip, Clip.sha256 == BehaviourClip.clip)
+                    .where(BehaviourClip.session_id == fs.id)
+                ).all()
+                assert len(shown) == 2 and all(success in (0.0, 1.0) for success, _ in shown), shown
+                assert fs.completed_at is not None and all(t <= fs.completed_at for _, t in shown)
             # the labels the worker trained on, session by session, with the same segments
             with (tmp / "worker" / "runs" / f"run-{run.id}" / "queries.csv").open() as f:
                 trained = {
