@@ -8,6 +8,7 @@ import os
 import socket
 import subprocess
 import sys
+import threading
 import time
 from pathlib import Path
 
@@ -20,6 +21,7 @@ from server.core.all_models import BehaviourClip, Clip, FeedbackSession, Label, 
 from tests.server.conftest import study_body
 
 ROOT = Path(__file__).resolve().parents[2]
+DEV_WORKER = {"Authorization": "Bearer dev-worker-token"}  # the token a server started without secrets takes
 TINY = dict(
     threads=1,
     seed_steps=500,
@@ -256,3 +258,63 @@ def test_killed_worker_is_replaced_and_the_run_resumes_without_a_gap(db_url, tmp
                 p.wait(timeout=20)
             except subprocess.TimeoutExpired:
                 p.kill()
+
+
+def test_both_succeed_rule_ends_training_only_when_both_behaviour_clips_reach_the_goal(db_url, tmp_path):
+    """The simulated participant's stop rule, over real HTTP with this test as the worker: a session whose
+    end page shows one goal-reaching episode of two continues; the next one, where both reach it, completes
+    training. The labeller gives 2 + 2 labels and the participant ends with finish_reason 'complete'."""
+    if not db_url.startswith("sqlite"):
+        pytest.skip("the rule reads the admin API only; one database is enough")
+    from tests.server.conftest import fake_mp4
+    from trainer.labeller import LabellerConfig, run_labeller
+
+    server, base, _ = serve(db_url, tmp_path, lease_s=30)
+    try:
+        admin = {"Authorization": "Bearer dev-admin-token"}
+        body = study_body(feedback_budget=10, queries_per_session=2, feedback_every=500, segment_length=10, steps=9000)
+        assert httpx.post(f"{base}/api/admin/studies", headers=admin, json=body).status_code == 201
+        cfg = LabellerConfig(server=base, study="demo", stop_rule="both-succeed", timeout_s=120, poll_s=0.1)
+        done: list = []
+        labeller = threading.Thread(target=lambda: done.extend(run_labeller(cfg)))
+        labeller.start()
+        with httpx.Client(base_url=base, timeout=30) as w:
+            deadline = time.monotonic() + 60
+            while (r := w.post("/api/trainer/claim", json={"worker_id": "t"}, headers=DEV_WORKER)).status_code != 200:
+                assert time.monotonic() < deadline, r.text  # until the participant has consented
+                time.sleep(0.2)
+            claim = r.json()
+            h, rid = {"Authorization": f"Bearer {claim['token']}"}, claim["run_id"]
+            for index, success in enumerate(([1.0, 0.0], [1.0, 1.0])):
+                w.post(f"/api/trainer/runs/{rid}/sessions", json={"index": index, "step": 500 * (index + 1),
+                       "size": 2}, headers=h).raise_for_status()  # fmt: skip
+                clips = []
+                for k in range(6):
+                    sha, mp4 = fake_mp4(100 * index + k)
+                    w.put(f"/api/trainer/runs/{rid}/clips/{sha}", content=mp4, headers=h).raise_for_status()
+                    clips.append(sha)
+                # as the worker does: the behaviour clips before the session's last pair
+                w.post(f"/api/trainer/runs/{rid}/sessions/{index}/pairs", headers=h, json={"position": 0,
+                       "segment0": "a", "segment1": "b", "clip0": clips[0], "clip1": clips[1], "true_return0": 1.0,
+                       "true_return1": 2.0}).raise_for_status()  # fmt: skip
+                w.post(f"/api/trainer/runs/{rid}/sessions/{index}/behaviour", headers=h,
+                       json={"clips": clips[4:6], "success": success}).raise_for_status()  # fmt: skip
+                w.post(f"/api/trainer/runs/{rid}/sessions/{index}/pairs", headers=h, json={"position": 1,
+                       "segment0": "c", "segment1": "d", "clip0": clips[2], "clip1": clips[3], "true_return0": 3.0,
+                       "true_return1": 0.0}).raise_for_status()  # fmt: skip
+                labels = w.get(f"/api/trainer/runs/{rid}/sessions/{index}/labels", params={"wait": 20}, headers=h)
+                assert labels.json()["complete"], labels.text
+                deadline = time.monotonic() + 30  # the participant's decision at the session's end
+                while (got := w.get(f"/api/trainer/runs/{rid}/sessions/{index}/labels", headers=h).json())[
+                    "decision"
+                ] is None and not got["participant_finished"]:
+                    assert time.monotonic() < deadline, got
+                    time.sleep(0.1)
+                assert got["decision"] == ("continue" if index == 0 else "complete"), got
+        labeller.join(timeout=60)
+        assert [(r.labels, r.sessions, r.finish) for r in done] == [(4, 2, "finished")]
+        consent = httpx.get(f"{base}/api/admin/studies/demo/export/consent", params={"format": "json"}, headers=admin)
+        assert consent.json()["rows"][0]["finish_reason"] == "complete"
+    finally:
+        server.terminate()
+        server.wait(timeout=20)
