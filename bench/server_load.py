@@ -217,9 +217,10 @@ def wait_healthy(base: str, server: subprocess.Popen, timeout_s: float) -> None:
             if httpx.get(f"{base}/healthz", timeout=1).status_code == 200:
                 return
         except httpx.TransportError:
-            time.sleep(0.1)
+            pass
         if server.poll() is not None or time.monotonic() > deadline:
             raise RuntimeError(f"prefstudy serve did not start on {base}")
+        time.sleep(0.1)  # also after a non-200 answer, which returns at once
 
 
 @contextlib.contextmanager

@@ -189,10 +189,11 @@ def main(argv: list[str]) -> int:
     c.add_argument("file", type=Path)
     ex = sub.add_parser(
         "export",
-        help="export feedback counts (the paper's Table 6), labels or consent records as CSV or JSON",
+        help="export feedback counts (the paper's Table 6), labels, consent records or sessions as CSV or JSON",
         description="counts: one row per (env, algorithm), a column per participant with the labels they gave, then "
         "mean and the sample standard deviation (ddof=1, as in the paper's Table 6); labels: every label with its "
-        "context; consent: one record per participant. Timestamps in UTC (ISO 8601). Without --study: all studies "
+        "context; consent: one record per participant; sessions: one row per feedback session (labels, behaviour "
+        "clips that reached the goal, decision). Timestamps in UTC (ISO 8601). Without --study: all studies "
         "(counts grouped by env and algorithm).",
     )
     ex.add_argument("kind", choices=("counts", "labels", "consent", "sessions"))  # server.admin.exports.KINDS

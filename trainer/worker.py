@@ -93,9 +93,10 @@ class RemoteTeacher:
             )
             for i in range(m)
         ]
+        slots: list[int | None] = list(range(m))  # the pair position each request fills; None: the behaviour
         # the agent's recent behaviour for the end-of-session page: the last steps of the latest episodes
-        with_behaviour = len(session.behaviour_states) >= 2
-        if with_behaviour:
+        if len(session.behaviour_states) >= 2:
+            slots.insert(m - 1, None)
             reqs.insert(
                 m - 1,
                 PairRequest(
@@ -107,14 +108,13 @@ class RemoteTeacher:
                     f"s{session.index}-b",
                 ),
             )
-        for i, rendered in enumerate(self.pool.iter_session(reqs, self.clip_dir)):
+        for pos, rendered in zip(slots, self.pool.iter_session(reqs, self.clip_dir), strict=True):
             self.run.put_clip(rendered.clip0, rendered.sha256_0)
             self.run.put_clip(rendered.clip1, rendered.sha256_1)
-            if with_behaviour and i == m - 1:
+            if pos is None:
                 success = [float(x) for x in session.behaviour_success[-2:]]
                 self.run.add_behaviour(session.index, [rendered.sha256_0, rendered.sha256_1], success)
                 continue
-            pos = i - 1 if with_behaviour and i > m - 1 else i
             self.run.add_pair(
                 session.index,
                 {

@@ -138,14 +138,11 @@ def counts_table(*, session: Session, study: Study | None) -> Table:
 # ---- labels
 
 
+SESSION_CONTEXT = ["study", "env", "algo", "participant", "run_id", "session_index", "session_step"]
+"""The leading columns of the labels and sessions exports: where a label or a session belongs."""
+
 LABEL_COLUMNS = [
-    "study",
-    "env",
-    "algo",
-    "participant",
-    "run_id",
-    "session_index",
-    "session_step",
+    *SESSION_CONTEXT,
     "query_id",
     "position",
     "segment0",
@@ -252,13 +249,7 @@ def consent_table(*, session: Session, study: Study | None) -> Table:
 
 
 SESSION_COLUMNS = [
-    "study",
-    "env",
-    "algo",
-    "participant",
-    "run_id",
-    "session_index",
-    "session_step",
+    *SESSION_CONTEXT,
     "size",
     "labels",
     "labels_so_far",

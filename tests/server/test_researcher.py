@@ -451,3 +451,19 @@ def test_runs_show_live_status_and_a_success_curve(client, app):
     assert empty.status_code == 200 and empty.content[:4] == b"\x89PNG"
     assert client.get("/api/admin/runs/999/success.png", headers=ADMIN).status_code == 404
     assert client.get("/admin/static/admin.css").headers["content-type"].startswith("text/css")
+
+
+def test_every_export_kind_is_offered_by_the_api_and_the_cli(capsys):
+    import typing
+
+    from server.admin import exports
+    from server.admin.researcher import ExportKind
+    from server.cli import main
+
+    assert typing.get_args(ExportKind) == exports.KINDS
+    with pytest.raises(SystemExit) as e:  # argparse refuses a kind it does not offer and lists those it does
+        main(["export", "nope"])
+    assert e.value.code == 2
+    offered = re.search(r"choose from (.*)\)", capsys.readouterr().err)
+    assert offered is not None
+    assert tuple(k.strip(" '") for k in offered.group(1).split(",")) == exports.KINDS
