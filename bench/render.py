@@ -35,7 +35,9 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 import numpy as np
 
 from trainer.envs import ENV_IDS, make_env, parse_env_id
-from trainer.render import PairRequest, RenderedPair, RenderPool, RenderSettings, SegmentRenderer
+from trainer.render.pool import PairRequest, RenderedPair, RenderPool
+from trainer.render.renderer import SegmentRenderer
+from trainer.render.settings import RenderSettings
 
 
 def make_segments(env_id: str, n: int, steps: int, seed: int) -> list[tuple[np.ndarray, np.ndarray]]:

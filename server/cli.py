@@ -78,10 +78,24 @@ def serve(host: str, port: int) -> int:
     return 0
 
 
-def up(port: int, data_dir: Path, study_file: Path) -> int:
-    """Server + one worker + the demo study on SQLite, as separate processes; Ctrl-C stops both."""
+def wait_healthy(base: str, server: subprocess.Popen, timeout_s: float) -> None:
+    """Until ``base``/healthz answers 200; RuntimeError if the server process exits or ``timeout_s`` passes first."""
     import httpx
 
+    deadline = time.monotonic() + timeout_s
+    while True:
+        try:
+            if httpx.get(f"{base}/healthz", timeout=2).status_code == 200:
+                return
+        except httpx.TransportError:
+            pass
+        if server.poll() is not None or time.monotonic() > deadline:
+            raise RuntimeError(f"prefstudy serve did not start on {base}")
+        time.sleep(0.2)  # also after a non-200 answer, which returns at once
+
+
+def up(port: int, data_dir: Path, study_file: Path) -> int:
+    """Server + one worker + the demo study on SQLite, as separate processes; Ctrl-C stops both."""
     data_dir = data_dir.resolve()
     env = {**os.environ, "PREFSTUDY_DATA_DIR": str(data_dir / "server")}
     os.environ.update(env)
@@ -89,17 +103,11 @@ def up(port: int, data_dir: Path, study_file: Path) -> int:
     base = f"http://127.0.0.1:{port}"
     server = subprocess.Popen([sys.executable, "-m", "prefstudy", "serve", "--port", str(port)], env=env)
     try:
-        deadline = time.monotonic() + 60
-        while True:
-            try:
-                if httpx.get(f"{base}/healthz", timeout=2).status_code == 200:
-                    break
-            except httpx.TransportError:
-                pass
-            if server.poll() is not None or time.monotonic() > deadline:
-                print("prefstudy up: the server did not start", file=sys.stderr)
-                return 1
-            time.sleep(0.3)
+        try:
+            wait_healthy(base, server, timeout_s=60)
+        except RuntimeError:
+            print("prefstudy up: the server did not start", file=sys.stderr)
+            return 1
         worker = subprocess.Popen(
             [sys.executable, "-m", "prefstudy", "worker", "--server", base, "--data-dir", str(data_dir / "worker")],
             env=env,

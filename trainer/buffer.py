@@ -14,7 +14,15 @@ from typing import Any, NamedTuple
 import numpy as np
 import torch
 
-from trainer.sac import Batch
+
+class Batch(NamedTuple):
+    """A minibatch of transitions for a SAC update."""
+
+    obs: torch.Tensor
+    act: torch.Tensor
+    reward: torch.Tensor  # [B, 1]
+    next_obs: torch.Tensor
+    not_done: torch.Tensor  # [B, 1]
 
 
 class ReplayBuffer:
@@ -34,7 +42,7 @@ class ReplayBuffer:
         self.true_reward = np.zeros((capacity, 1), np.float32)
         self.reward = np.zeros((capacity, 1), np.float32)
         self.not_done = np.ones((capacity, 1), np.float32)
-        self._t = {k: torch.from_numpy(getattr(self, k)) for k in self._fields}
+        self._tensors = {k: torch.from_numpy(getattr(self, k)) for k in self._fields}
         self.size = 0
         self.n_labelled = 0
 
@@ -71,13 +79,18 @@ class ReplayBuffer:
         with torch.no_grad():
             for a in range(lo, hi, chunk):
                 b = min(a + chunk, hi)
-                self._t["reward"][a:b] = reward_fn(self._t["obs"][a:b], self._t["act"][a:b]).reshape(-1, 1)
+                t = self._tensors
+                t["reward"][a:b] = reward_fn(t["obs"][a:b], t["act"][a:b]).reshape(-1, 1)
+
+    def stored_obs(self) -> torch.Tensor:
+        """Every stored observation, a zero-copy [size, obs_dim] view (the k-NN state entropy's reference set)."""
+        return self._tensors["obs"][: self.size]
 
     def sample(self, batch_size: int, generator: torch.Generator) -> Batch:
         if self.n_labelled == 0:
             raise RuntimeError("no labelled transitions to sample")
         idx = torch.randint(0, self.n_labelled, (batch_size,), generator=generator)
-        t = self._t
+        t = self._tensors
         return Batch(t["obs"][idx], t["act"][idx], t["reward"][idx], t["next_obs"][idx], t["not_done"][idx])
 
     # ---- checkpointing: rows are appended to chunk files, so a checkpoint writes only what is new
@@ -131,7 +144,7 @@ class EpisodeWindow:
         self.context = np.zeros((capacity, context_dim), np.float64)
         self.episode_id = np.full(capacity, -1, np.int64)
         self.n_episodes = 0  # complete episodes ever written
-        self._t = 0
+        self._step_in_episode = 0
 
     _arrays = ("obs", "act", "true_reward", "success", "state", "context", "episode_id")
 
@@ -141,19 +154,19 @@ class EpisodeWindow:
 
     def begin_episode(self, context: np.ndarray) -> None:
         self.context[self._slot] = context
-        self._t = 0
+        self._step_in_episode = 0
 
     def add_step(self, obs, act, true_reward: float, success: float, state: np.ndarray) -> None:
-        s, t = self._slot, self._t
+        s, t = self._slot, self._step_in_episode
         if t >= self.T:
             raise RuntimeError(f"episode longer than the window's episode length {self.T}")
         self.obs[s, t], self.act[s, t], self.true_reward[s, t] = obs, act, true_reward
         self.success[s, t], self.state[s, t] = success, state
-        self._t = t + 1
+        self._step_in_episode = t + 1
 
     def end_episode(self) -> None:
-        if self._t != self.T:
-            raise RuntimeError(f"episode ended after {self._t} steps; the window needs {self.T}")
+        if self._step_in_episode != self.T:
+            raise RuntimeError(f"episode ended after {self._step_in_episode} steps; the window needs {self.T}")
         self.episode_id[self._slot] = self.n_episodes
         self.n_episodes += 1
 
@@ -206,4 +219,4 @@ class EpisodeWindow:
         for k in self._arrays:
             getattr(self, k)[...] = sd[k]
         self.n_episodes = int(sd["n_episodes"])
-        self._t = 0
+        self._step_in_episode = 0

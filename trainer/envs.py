@@ -133,7 +133,7 @@ class MetaWorldEnv(PrefEnv):
             low=obs_space.low.astype(np.float32), high=obs_space.high.astype(np.float32), dtype=np.float32
         )
         self.action_space = gym.spaces.Box(-1.0, 1.0, shape=self._env.action_space.shape, dtype=np.float32)
-        self._t = 0
+        self._steps = 0
         # A task must be set before the first physics_state() call (state_dim) is meaningful.
         self._env.set_task(self._tasks[0])
 
@@ -142,12 +142,12 @@ class MetaWorldEnv(PrefEnv):
             self._task_rng = np.random.default_rng(seed)
         self._env.set_task(self._tasks[int(self._task_rng.integers(len(self._tasks)))])
         obs, info = self._env.reset()
-        self._t = 0
+        self._steps = 0
         return obs.astype(np.float32), info
 
     def step(self, action: np.ndarray) -> tuple[np.ndarray, float, bool, bool, dict[str, Any]]:
         obs, reward, terminated, truncated, info = self._env.step(np.asarray(action, dtype=np.float64))
-        self._t += 1
+        self._steps += 1
         info["success"] = float(info.get("success", 0.0))
         return obs.astype(np.float32), float(reward), bool(terminated), bool(truncated), info
 
@@ -260,7 +260,7 @@ class DMCQuadrupedLiftEnv(PrefEnv):
         self.observation_space = gym.spaces.Box(-np.inf, np.inf, shape=(obs_dim,), dtype=np.float32)
         self.model = physics.model.ptr
         self.data = physics.data.ptr
-        self._t = 0
+        self._steps = 0
 
     @staticmethod
     def _flat(obs) -> np.ndarray:
@@ -275,13 +275,13 @@ class DMCQuadrupedLiftEnv(PrefEnv):
         if seed is not None:
             self._env.task._random = np.random.RandomState(seed)
         ts = self._env.reset()
-        self._t = 0
+        self._steps = 0
         return self._flat(ts.observation), self._info()
 
     def step(self, action: np.ndarray) -> tuple[np.ndarray, float, bool, bool, dict[str, Any]]:
         a = np.clip(np.asarray(action, dtype=np.float64), -1.0, 1.0)
         ts = self._env.step(self._act_lo + (a + 1.0) * 0.5 * (self._act_hi - self._act_lo))
-        self._t += 1
+        self._steps += 1
         truncated = ts.last()
         return self._flat(ts.observation), float(ts.reward or 0.0), False, bool(truncated), self._info()
 

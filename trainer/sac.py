@@ -15,6 +15,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from trainer.buffer import Batch
 from trainer.nets import EnsembleMLP, mlp
 
 
@@ -46,14 +47,6 @@ class SACConfig:
     """Upper bound of the policy's log standard deviation."""
     precision: str = "float32"
     """Matmul precision of the update: float32, or bfloat16 (autocast; weights, losses and optimiser stay float32)."""
-
-
-class Batch(NamedTuple):
-    obs: torch.Tensor
-    act: torch.Tensor
-    reward: torch.Tensor  # [B, 1]
-    next_obs: torch.Tensor
-    not_done: torch.Tensor  # [B, 1]
 
 
 class UpdateStats(NamedTuple):

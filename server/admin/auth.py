@@ -4,19 +4,18 @@ admin cookie that the login form sets.
 The cookie holds a fingerprint of the admin token, signed with ``settings.secret_key`` and stamped with its time:
 changing either the admin token or the secret key logs every browser out, and a cookie expires after
 :data:`COOKIE_MAX_AGE` seconds. It is ``SameSite=Strict`` (no cross-site request carries it), and the admin area
-changes nothing through it except the session itself (login, logout), so it needs no CSRF token.
+changes nothing through it except the session itself (login, logout), so it needs no CSRF token. The dependency that
+checks either (``AdminBrowserDep``) is in :mod:`server.core.deps`.
 """
 
 from __future__ import annotations
 
 import hashlib
 import hmac
-from typing import Annotated
 
-from fastapi import Depends, HTTPException, Request, Response, status
+from fastapi import Response
 from itsdangerous import BadSignature, URLSafeTimedSerializer
 
-from server.core.security import BearerDep, SettingsDep
 from server.core.settings import Settings
 
 ADMIN_COOKIE = "prefstudy_admin"
@@ -60,24 +59,3 @@ def cookie_is_valid(raw: str, settings: Settings) -> bool:
         return False
     fp = data.get("a") if isinstance(data, dict) else None
     return isinstance(fp, str) and hmac.compare_digest(fp, _fingerprint(settings.admin_token))
-
-
-def require_admin_browser(request: Request, creds: BearerDep, settings: SettingsDep) -> None:
-    """Admin access by bearer token or admin cookie. Nothing offered: 401; a wrong token or a bad cookie: 403.
-    A bearer header, when present, decides alone (a script's wrong token is not rescued by a browser cookie)."""
-    if creds is not None:  # HTTPBearer hands over only a Bearer header
-        if not token_matches(creds.credentials, settings):
-            raise HTTPException(status.HTTP_403_FORBIDDEN, "wrong admin token")
-        return
-    raw = request.cookies.get(ADMIN_COOKIE)
-    if not raw:
-        raise HTTPException(
-            status.HTTP_401_UNAUTHORIZED,
-            "admin token required (Authorization: Bearer ..., or log in at /admin/login)",
-            headers={"WWW-Authenticate": "Bearer"},
-        )
-    if not cookie_is_valid(raw, settings):
-        raise HTTPException(status.HTTP_403_FORBIDDEN, "invalid or expired admin session: log in again")
-
-
-AdminBrowserDep = Annotated[None, Depends(require_admin_browser)]

@@ -6,39 +6,19 @@ cookie) with the login form as its body."""
 from __future__ import annotations
 
 from collections.abc import Callable, Coroutine
-from datetime import datetime
-from pathlib import Path
 from typing import Any
 from urllib.parse import parse_qs
 
 from fastapi import APIRouter, HTTPException, Request, Response, status
 from fastapi.responses import FileResponse, HTMLResponse, RedirectResponse
 from fastapi.routing import APIRoute
-from fastapi.templating import Jinja2Templates
-from sqlalchemy import Select, func, select
-from sqlalchemy.orm import Session
 
-from server.admin import exports
-from server.admin.auth import (
-    ADMIN_COOKIE,
-    AdminBrowserDep,
-    clear_admin_cookie,
-    cookie_is_valid,
-    set_admin_cookie,
-    token_matches,
-)
-from server.core.db import SessionDep
+from server.admin import exports, service
+from server.admin.auth import ADMIN_COOKIE, clear_admin_cookie, cookie_is_valid, set_admin_cookie, token_matches
+from server.core.deps import AdminBrowserDep, SessionDep, SettingsDep
 from server.core.params import PathId
-from server.core.security import SettingsDep
-from server.labels.models import Label
-from server.participants.models import Participant
-from server.queries.models import FeedbackSession, QueryPair
-from server.runs.models import Run, RunMetric
-from server.studies.models import Study
+from server.core.templates import STATIC_DIR, templates
 
-ROOT = Path(__file__).resolve().parents[2]
-WEB = ROOT / "web"
-templates = Jinja2Templates(directory=WEB / "templates")
 REFRESH_S = 10
 """Seconds between reloads of the pages with live run status."""
 PAGE_HEADERS = {
@@ -47,19 +27,6 @@ PAGE_HEADERS = {
     "Referrer-Policy": "no-referrer",
     "X-Content-Type-Options": "nosniff",
 }
-
-
-def utc(value: datetime | None) -> str:
-    """A timestamp in UTC with its zone, to the second."""
-    return "" if value is None else value.isoformat(timespec="seconds")
-
-
-def number(value: float | None, digits: int = 2) -> str:
-    return "" if value is None else f"{value:.{digits}f}"
-
-
-templates.env.filters["utc"] = utc
-templates.env.filters["number"] = number
 
 
 def render(request: Request, name: str, context: dict[str, Any], status_code: int = 200) -> HTMLResponse:
@@ -134,148 +101,38 @@ def logout(settings: SettingsDep) -> Response:
 
 @router.get("/admin/static/admin.css")
 def stylesheet() -> FileResponse:
-    return FileResponse(WEB / "static" / "admin.css", media_type="text/css", headers={"Cache-Control": "max-age=300"})
+    return FileResponse(STATIC_DIR / "admin.css", media_type="text/css", headers={"Cache-Control": "max-age=300"})
 
 
 # ---- pages
 
 
-def end_read(session: Session) -> None:
-    """End the read transaction before rendering: on SQLite every transaction holds the write lock (BEGIN
-    IMMEDIATE). The loaded rows stay usable (the sessions do not expire them on commit)."""
-    session.commit()
-
-
-def count_by(session: Session, q: Select) -> dict[int, int]:
-    """{key: count} of a ``select(key, count(...))``, grouped by its key."""
-    return {k: int(n) for k, n in session.execute(q.group_by(q.selected_columns[0]))}
-
-
-def labels_by_participant(session: Session, study_id: int | None = None) -> dict[int, int]:
-    q = select(Label.participant_id, func.count(Label.id)).group_by(Label.participant_id)
-    if study_id is not None:
-        q = q.join(Participant, Participant.id == Label.participant_id).where(Participant.study_id == study_id)
-    return {pid: int(n) for pid, n in session.execute(q)}
-
-
-def run_rows(session: Session, study_id: int | None = None) -> list[dict[str, Any]]:
-    q = (
-        select(Run, Participant, Study)
-        .join(Participant, Participant.id == Run.participant_id)
-        .join(Study, Study.id == Run.study_id)
-        .order_by(Run.id)
-    )
-    if study_id is not None:
-        q = q.where(Run.study_id == study_id)
-    labels = labels_by_participant(session, study_id)
-    return [
-        {
-            "run": run,
-            "participant": p,
-            "study": st,
-            "labels": labels.get(p.id, 0),
-            "total_steps": (run.progress or {}).get("total_steps") or st.steps,
-        }
-        for run, p, st in session.execute(q)
-    ]
-
-
 @router.get("/admin", response_class=HTMLResponse)
 def studies_page(request: Request, session: SessionDep, _: AdminBrowserDep) -> HTMLResponse:
-    studies = list(session.scalars(select(Study).order_by(Study.id)))
-    people = count_by(session, select(Participant.study_id, func.count(Participant.id)))
-    consented = count_by(
-        session, select(Participant.study_id, func.count(Participant.id)).where(Participant.consent_at.is_not(None))
-    )
-    running = count_by(session, select(Run.study_id, func.count(Run.id)).where(Run.status == "running"))
-    labels = count_by(
-        session,
-        select(Participant.study_id, func.count(Label.id)).join(Participant, Participant.id == Label.participant_id),
-    )
-    rows = [
-        {
-            "study": s,
-            "participants": people.get(s.id, 0),
-            "consented": consented.get(s.id, 0),
-            "running": running.get(s.id, 0),
-            "labels": labels.get(s.id, 0),
-        }
-        for s in studies
-    ]
-    end_read(session)
+    rows = service.studies_overview(session=session)
     return render(request, "studies.html", {"rows": rows, "kinds": exports.KINDS})
 
 
 @router.get("/admin/runs", response_class=HTMLResponse)
 def runs_page(request: Request, session: SessionDep, _: AdminBrowserDep) -> HTMLResponse:
-    runs = run_rows(session)
-    end_read(session)
+    runs = service.runs_overview(session=session)
     return render(request, "runs.html", {"runs": runs, "refresh": REFRESH_S})
 
 
 @router.get("/admin/studies/{slug}", response_class=HTMLResponse)
 def study_page(slug: str, request: Request, session: SessionDep, _: AdminBrowserDep) -> HTMLResponse:
-    study = session.scalar(select(Study).where(Study.slug == slug))
-    if study is None:
-        raise HTTPException(status.HTTP_404_NOT_FOUND, f"no study {slug!r}")
-    participants = list(
-        session.scalars(select(Participant).where(Participant.study_id == study.id).order_by(Participant.id))
-    )
-    labels = labels_by_participant(session, study.id)
-    runs = run_rows(session, study.id)
-    run_of = {r["participant"].id: r["run"] for r in runs}
-    counts = exports.counts_table(session=session, study=study)
-    end_read(session)
-    return render(
-        request,
-        "study.html",
-        {
-            "study": study,
-            "participants": [
-                {"p": p, "status": exports.consent_status(p), "labels": labels.get(p.id, 0), "run": run_of.get(p.id)}
-                for p in participants
-            ],
-            "runs": runs,
-            "counts": counts,
-            "std_convention": exports.STD_CONVENTION,
-            "kinds": exports.KINDS,
-            "refresh": REFRESH_S,
-        },
-    )
+    study = service.get_study(session=session, slug=slug)
+    context = {
+        "study": study,
+        **service.study_detail(session=session, study=study),
+        "std_convention": exports.STD_CONVENTION,
+        "kinds": exports.KINDS,
+        "refresh": REFRESH_S,
+    }
+    return render(request, "study.html", context)
 
 
 @router.get("/admin/runs/{run_id}", response_class=HTMLResponse)
 def run_page(run_id: PathId, request: Request, session: SessionDep, _: AdminBrowserDep) -> HTMLResponse:
-    run = session.get(Run, run_id)
-    if run is None:
-        raise HTTPException(status.HTTP_404_NOT_FOUND, f"no run {run_id}")
-    participant = session.get(Participant, run.participant_id)
-    study = session.get(Study, run.study_id)
-    metrics = list(session.scalars(select(RunMetric).where(RunMetric.run_id == run.id).order_by(RunMetric.step)))
-    n_labels = (
-        select(QueryPair.session_id, func.count(Label.id).label("n"))
-        .join(Label, Label.query_id == QueryPair.id)
-        .where(QueryPair.run_id == run.id)
-        .group_by(QueryPair.session_id)
-        .subquery()
-    )
-    sessions = session.execute(
-        select(FeedbackSession, func.coalesce(n_labels.c.n, 0))
-        .outerjoin(n_labels, n_labels.c.session_id == FeedbackSession.id)
-        .where(FeedbackSession.run_id == run.id)
-        .order_by(FeedbackSession.index)
-    ).all()
-    end_read(session)
-    return render(
-        request,
-        "run.html",
-        {
-            "run": run,
-            "participant": participant,
-            "study": study,
-            "metrics": metrics,
-            "sessions": [{"s": s, "labels": int(n)} for s, n in sessions],
-            "total_steps": (run.progress or {}).get("total_steps") or (study.steps if study else None),
-            "refresh": REFRESH_S,
-        },
-    )
+    context = {**service.run_detail(session=session, run_id=run_id), "refresh": REFRESH_S}
+    return render(request, "run.html", context)

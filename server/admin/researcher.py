@@ -5,18 +5,14 @@ from __future__ import annotations
 
 from typing import Annotated, Literal
 
-from fastapi import APIRouter, HTTPException, Query, Response, status
-from sqlalchemy import select
+from fastapi import APIRouter, Query, Response
 from sqlalchemy.orm import Session
 
-from server.admin import exports
-from server.admin.auth import AdminBrowserDep
-from server.admin.pages import end_read
-from server.core.db import SessionDep
+from server.admin import exports, service
+from server.admin.plots import success_curve_png
+from server.core.deps import AdminBrowserDep, SessionDep
 from server.core.params import PathId
 from server.core.responses import EADMIN
-from server.participants.models import Participant
-from server.runs.models import Run, RunMetric
 from server.studies.models import Study
 
 router = APIRouter(tags=["admin"])
@@ -38,7 +34,7 @@ EXPORT_DOC = (
 
 def export_response(*, session: Session, kind: str, fmt: str, study: Study | None) -> Response:
     body = exports.export(session=session, kind=kind, fmt=fmt, study=study)
-    end_read(session)
+    service.end_read(session)
     disposition = f'attachment; filename="{exports.filename(kind, fmt, study)}"'
     return Response(
         body.encode("utf-8"),
@@ -60,9 +56,7 @@ def export_response(*, session: Session, kind: str, fmt: str, study: Study | Non
 def export_study(
     slug: str, kind: ExportKind, session: SessionDep, _: AdminBrowserDep, fmt: ExportFormat = "csv"
 ) -> Response:
-    study = session.scalar(select(Study).where(Study.slug == slug))
-    if study is None:
-        raise HTTPException(status.HTTP_404_NOT_FOUND, f"no study {slug!r}")
+    study = service.get_study(session=session, slug=slug)
     return export_response(session=session, kind=kind, fmt=fmt, study=study)
 
 
@@ -83,17 +77,5 @@ def export_all(kind: ExportKind, session: SessionDep, _: AdminBrowserDep, fmt: E
 )
 def run_success_png(run_id: PathId, session: SessionDep, _: AdminBrowserDep) -> Response:
     """The run's success rate over env steps (and the feedback used), from the evaluations its worker posted."""
-    from server.admin.plots import success_curve_png
-
-    run = session.get(Run, run_id)
-    if run is None:
-        raise HTTPException(status.HTTP_404_NOT_FOUND, f"no run {run_id}")
-    metrics = list(session.scalars(select(RunMetric).where(RunMetric.run_id == run.id).order_by(RunMetric.step)))
-    p = session.get(Participant, run.participant_id)
-    study = session.get(Study, run.study_id)
-    title = (
-        f"run {run.id}: {p.external_id if p else '?'}, {study.algo if study else '?'} on "
-        f"{study.env_id if study else '?'}"
-    )
-    end_read(session)  # before the (slow) drawing
+    metrics, title = service.run_curve(session=session, run_id=run_id)  # the read ends before the (slow) drawing
     return Response(success_curve_png(metrics, title), media_type="image/png", headers={"Cache-Control": "no-store"})

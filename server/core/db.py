@@ -1,15 +1,15 @@
-"""Database engine and sessions. SQLite gets WAL and foreign keys; PostgreSQL is selected by the URL."""
+"""Database engine and write transactions. SQLite gets WAL and foreign keys; PostgreSQL is selected by the URL. (A
+request's session is a dependency: :mod:`server.core.deps`.)"""
 
 from __future__ import annotations
 
 import functools
 import threading
-from collections.abc import AsyncIterator, Callable
-from typing import Annotated, ParamSpec, TypeVar
+from collections.abc import Callable
+from typing import ParamSpec, TypeVar
 
-from fastapi import Depends, Request
 from sqlalchemy import Engine, create_engine, event
-from sqlalchemy.orm import DeclarativeBase, Session, sessionmaker
+from sqlalchemy.orm import DeclarativeBase, Session
 
 P = ParamSpec("P")
 R = TypeVar("R")
@@ -95,20 +95,3 @@ def writes(fn: Callable[P, R]) -> Callable[P, R]:
         return out
 
     return wrapper
-
-
-async def get_session(request: Request) -> AsyncIterator[Session]:
-    """One session per request, closed as soon as the endpoint returns (``scope="function"``), in the event loop.
-
-    Closing must not wait for a worker thread: with SQLite a session that still holds the write lock would
-    otherwise wait for a thread while every thread waits for that lock.
-    """
-    factory: sessionmaker[Session] = request.app.state.sessionmaker
-    session = factory()
-    try:
-        yield session
-    finally:
-        session.close()
-
-
-SessionDep = Annotated[Session, Depends(get_session, scope="function")]

@@ -1,30 +1,22 @@
-"""Tokens, the participant cookie and the dependency aliases every router uses."""
+"""Tokens and the participant cookie: making and checking them, with no request plumbing (that is
+:mod:`server.core.deps`)."""
 
 from __future__ import annotations
 
 import hashlib
 import hmac
 import secrets
-from typing import Annotated
 
-from fastapi import Depends, HTTPException, Request, status
+from fastapi import HTTPException, Response, status
 from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
 from itsdangerous import BadSignature, URLSafeSerializer
 
-from server.core.db import SessionDep
 from server.core.settings import Settings
-from server.participants.models import Participant
 
 COOKIE_NAME = "prefstudy_participant"
+COOKIE_MAX_AGE = 60 * 60 * 24 * 30
+"""Seconds a participant's session cookie lasts."""
 bearer = HTTPBearer(auto_error=False)
-
-
-def get_app_settings(request: Request) -> Settings:
-    return request.app.state.settings
-
-
-SettingsDep = Annotated[Settings, Depends(get_app_settings)]
-BearerDep = Annotated[HTTPAuthorizationCredentials | None, Depends(bearer)]
 
 
 def new_token() -> str:
@@ -35,7 +27,8 @@ def hash_token(token: str) -> str:
     return hashlib.sha256(token.encode()).hexdigest()
 
 
-def _check_bearer(creds: HTTPAuthorizationCredentials | None, expected: str, what: str) -> None:
+def check_bearer(creds: HTTPAuthorizationCredentials | None, expected: str, what: str) -> None:
+    """401 without a bearer token, 403 for a wrong one."""
     if creds is None or creds.scheme.lower() != "bearer":
         raise HTTPException(
             status.HTTP_401_UNAUTHORIZED,
@@ -46,18 +39,6 @@ def _check_bearer(creds: HTTPAuthorizationCredentials | None, expected: str, wha
         raise HTTPException(status.HTTP_403_FORBIDDEN, f"wrong {what} token")
 
 
-def require_admin(creds: BearerDep, settings: SettingsDep) -> None:
-    _check_bearer(creds, settings.admin_token, "admin")
-
-
-def require_worker(creds: BearerDep, settings: SettingsDep) -> None:
-    _check_bearer(creds, settings.worker_token, "worker")
-
-
-AdminDep = Annotated[None, Depends(require_admin)]
-WorkerDep = Annotated[None, Depends(require_worker)]
-
-
 def cookie_serializer(settings: Settings) -> URLSafeSerializer:
     return URLSafeSerializer(settings.secret_key, salt="participant")
 
@@ -66,21 +47,24 @@ def participant_cookie(settings: Settings, participant_id: int) -> str:
     return cookie_serializer(settings).dumps({"p": participant_id})
 
 
-def current_participant(request: Request, session: SessionDep, settings: SettingsDep) -> Participant:
-    raw = request.cookies.get(COOKIE_NAME)
+def set_participant_cookie(response: Response, settings: Settings, participant_id: int) -> None:
+    """The participant's session cookie (set on entering a study, by the API or the study page)."""
+    response.set_cookie(
+        COOKIE_NAME,
+        participant_cookie(settings, participant_id),
+        httponly=True,
+        samesite="lax",
+        secure=settings.cookie_secure,
+        max_age=COOKIE_MAX_AGE,
+        path="/",
+    )
+
+
+def participant_id_from_cookie(raw: str | None, settings: Settings) -> int:
+    """The participant id a session cookie holds; 401 without one or for an invalid one."""
     if not raw:
         raise HTTPException(status.HTTP_401_UNAUTHORIZED, "no participant session: open the study link first")
     try:
-        pid = int(cookie_serializer(settings).loads(raw)["p"])
+        return int(cookie_serializer(settings).loads(raw)["p"])
     except (BadSignature, KeyError, TypeError, ValueError):
         raise HTTPException(status.HTTP_401_UNAUTHORIZED, "invalid participant session cookie") from None
-    participant = session.get(Participant, pid)
-    # end the read transaction here: on SQLite it holds the write lock (BEGIN IMMEDIATE), and the endpoint may wait
-    # for a worker thread before it runs
-    session.commit()
-    if participant is None:
-        raise HTTPException(status.HTTP_401_UNAUTHORIZED, "participant session refers to no participant")
-    return participant
-
-
-CurrentParticipant = Annotated[Participant, Depends(current_participant)]

@@ -10,7 +10,6 @@ from server.core.models_base import UTCDateTime, utcnow
 
 # choice -> y, the probability that the second (right) clip is preferred; can't-tell carries no label (y None)
 CHOICES: dict[str, float | None] = {"left": 0.0, "right": 1.0, "equal": 0.5, "cant_tell": None}
-GOAL_ANSWERS = ("close", "far")
 
 
 class Label(Base):

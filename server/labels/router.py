@@ -1,46 +1,13 @@
 from __future__ import annotations
 
-import math
-import threading
-import time
+from fastapi import APIRouter, Depends, Response, status
 
-from fastapi import APIRouter, Depends, HTTPException, Request, Response, status
-
-from server.core.db import SessionDep
-from server.core.security import CurrentParticipant, SettingsDep
+from server.core.deps import CurrentParticipant, CurrentStudy, SessionDep
 from server.labels import service
+from server.labels.ratelimit import rate_limit
 from server.labels.schemas import LabelAck, LabelIn
-from server.studies.models import Study
 
 router = APIRouter(tags=["labels"])
-
-
-class LabelRateLimit:
-    """A token bucket per participant (in this server process): ``burst`` labels at once, ``rate`` per second."""
-
-    def __init__(self) -> None:
-        self._buckets: dict[int, tuple[float, float]] = {}
-        self._lock = threading.Lock()
-
-    def allow(self, participant_id: int, rate: float, burst: int) -> float:
-        """0 if a label may be posted now, else the seconds until one may."""
-        now = time.monotonic()
-        with self._lock:
-            tokens, last = self._buckets.get(participant_id, (float(burst), now))
-            tokens = min(float(burst), tokens + (now - last) * rate)
-            if tokens >= 1.0:
-                self._buckets[participant_id] = (tokens - 1.0, now)
-                return 0.0
-            self._buckets[participant_id] = (tokens, now)
-            return (1.0 - tokens) / rate if rate > 0 else 60.0
-
-
-def rate_limit(request: Request, participant: CurrentParticipant, settings: SettingsDep) -> None:
-    limiter: LabelRateLimit = request.app.state.label_limit
-    wait = limiter.allow(participant.id, settings.label_rate_per_s, settings.label_burst)
-    if wait > 0:
-        raise HTTPException(status.HTTP_429_TOO_MANY_REQUESTS, "too many labels at once; slow down",
-                            headers={"Retry-After": str(max(1, math.ceil(wait)))})  # fmt: skip
 
 
 @router.post(
@@ -58,9 +25,9 @@ def rate_limit(request: Request, participant: CurrentParticipant, settings: Sett
     },
     dependencies=[Depends(rate_limit)],
 )
-def submit_label(data: LabelIn, participant: CurrentParticipant, session: SessionDep, response: Response) -> LabelAck:
-    study = session.get(Study, participant.study_id)
-    assert study is not None
+def submit_label(
+    data: LabelIn, participant: CurrentParticipant, study: CurrentStudy, session: SessionDep, response: Response
+) -> LabelAck:
     ack = service.submit(session=session, participant=participant, study=study, data=data)
     if ack.duplicate:
         response.status_code = status.HTTP_200_OK

@@ -29,6 +29,11 @@ class DecisionRequest(Input):
     """continue: train on; complete: the agent does what I want (training is complete); stop: I need to stop."""
 
 
+class FinishRequest(Input):
+    reason: Literal["complete", "stop"]
+    """complete: the agent is done; stop: I need to stop."""
+
+
 class ParticipantState(BaseModel):
     participant_id: int
     external_id: str

@@ -7,10 +7,23 @@ from sqlalchemy.orm import Session
 
 from server.core.db import writes
 from server.core.models_base import utcnow
+from server.core.security import participant_id_from_cookie
+from server.core.settings import Settings
 from server.participants.models import Participant
 from server.participants.schemas import EnterRequest, ParticipantState
 from server.runs.models import Run
 from server.studies.models import Study
+
+
+def authenticate(*, session: Session, cookie: str | None, settings: Settings) -> Participant:
+    """The participant a session cookie names; 401 without a valid cookie or for one naming no participant."""
+    participant = session.get(Participant, participant_id_from_cookie(cookie, settings))
+    # end the read transaction here: on SQLite it holds the write lock (BEGIN IMMEDIATE), and the endpoint may wait
+    # for a worker thread before it runs
+    session.commit()
+    if participant is None:
+        raise HTTPException(status.HTTP_401_UNAUTHORIZED, "participant session refers to no participant")
+    return participant
 
 
 @writes

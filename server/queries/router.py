@@ -9,16 +9,14 @@ from fastapi import APIRouter, HTTPException, Query, Request, Response, status
 from fastapi.concurrency import run_in_threadpool
 from fastapi.responses import FileResponse
 
-from server.core.db import SessionDep
-from server.core.params import Input, PathId
+from server.core.deps import CurrentParticipant, CurrentStudy, RunDep, SessionDep, SettingsDep
+from server.core.params import PathId
 from server.core.responses import ERUN
-from server.core.security import CurrentParticipant, SettingsDep
+from server.participants.schemas import DecisionRequest
 from server.participants.service import require_consent
 from server.queries import service
 from server.queries.schemas import BehaviourIn, NextView, PairIn, SessionIn, SessionLabels, SessionOut
-from server.runs.router import RunDep
 from server.runs.service import authenticate_run
-from server.studies.models import Study
 
 router = APIRouter()
 SHA_RE = re.compile(r"^[0-9a-f]{64}$")
@@ -39,25 +37,12 @@ SHA_RE = re.compile(r"^[0-9a-f]{64}$")
     },
 )
 async def put_clip(sha: str, request: Request, run: RunDep, session: SessionDep, settings: SettingsDep) -> None:
-    """Upload one mp4 (raw body) under its sha256. Idempotent."""
+    """Upload one mp4 (raw body) under its sha256. Idempotent. (Its size is bounded by the body limit,
+    :mod:`server.core.middleware`.)"""
     if not SHA_RE.match(sha):
         raise HTTPException(status.HTTP_422_UNPROCESSABLE_CONTENT, "clip name must be a lowercase hex sha256")
-    declared = int(request.headers.get("content-length") or 0)
-    if declared > settings.max_clip_bytes:
-        raise HTTPException(status.HTTP_413_CONTENT_TOO_LARGE, f"clip larger than {settings.max_clip_bytes} bytes")
-    body = b""
-    async for chunk in request.stream():
-        body += chunk
-        if len(body) > settings.max_clip_bytes:
-            raise HTTPException(status.HTTP_413_CONTENT_TOO_LARGE, f"clip larger than {settings.max_clip_bytes} bytes")
-    await run_in_threadpool(
-        service.store_clip,
-        session=session,
-        clip_dir=settings.clip_dir,
-        sha=sha,
-        body=body,
-        max_bytes=settings.max_clip_bytes,
-    )
+    body = await request.body()
+    await run_in_threadpool(service.store_clip, session=session, clip_dir=settings.clip_dir, sha=sha, body=body)
 
 
 @router.post("/api/trainer/runs/{run_id}/sessions", response_model=SessionOut, tags=["trainer"], responses=ERUN)
@@ -128,16 +113,10 @@ async def session_labels(
     tags=["participants"],
     responses={401: {"description": "no participant session"}, 403: {"description": "no consent"}},
 )
-def next_view(participant: CurrentParticipant, session: SessionDep) -> NextView:
+def next_view(participant: CurrentParticipant, study: CurrentStudy, session: SessionDep) -> NextView:
     """The next pair to label, the end-of-session choice, the waiting state with the run's progress, or the end."""
     require_consent(participant)
-    study = session.get(Study, participant.study_id)
-    assert study is not None
     return service.next_for(session=session, participant=participant, study=study)
-
-
-class DecisionIn(Input):
-    decision: str
 
 
 @router.post(
@@ -151,14 +130,12 @@ class DecisionIn(Input):
         422: {"description": "decision must be continue, complete or stop"},
     },
 )
-def decide(data: DecisionIn, participant: CurrentParticipant, session: SessionDep) -> NextView:
+def decide(
+    data: DecisionRequest, participant: CurrentParticipant, study: CurrentStudy, session: SessionDep
+) -> NextView:
     """At the end of a session: continue training, or training is complete, or I need to stop."""
     require_consent(participant)
-    if data.decision not in ("continue", "complete", "stop"):
-        raise HTTPException(status.HTTP_422_UNPROCESSABLE_CONTENT, "decision must be continue, complete or stop")
     service.decide(session=session, participant=participant, decision=data.decision)
-    study = session.get(Study, participant.study_id)
-    assert study is not None
     return service.next_for(session=session, participant=participant, study=study)
 
 

@@ -37,13 +37,11 @@ def clip_path(clip_dir: Path, sha: str) -> Path:
     return clip_dir / sha[:2] / f"{sha}.mp4"
 
 
-def store_clip(*, session: Session, clip_dir: Path, sha: str, body: bytes, max_bytes: int) -> bool:
-    """Write a clip under its content hash (atomically: temp file, fsync, rename), then record it. Idempotent."""
-    if len(body) == 0 or len(body) > max_bytes:
-        raise HTTPException(
-            status.HTTP_413_CONTENT_TOO_LARGE if body else status.HTTP_422_UNPROCESSABLE_CONTENT,
-            f"clip must be 1 to {max_bytes} bytes, got {len(body)}",
-        )
+def store_clip(*, session: Session, clip_dir: Path, sha: str, body: bytes) -> bool:
+    """Write a clip under its content hash (atomically: temp file, fsync, rename), then record it. Idempotent.
+    (The body's size limit is the middleware's: :mod:`server.core.middleware`.)"""
+    if not body:
+        raise HTTPException(status.HTTP_422_UNPROCESSABLE_CONTENT, "clip is empty")
     if hashlib.sha256(body).hexdigest() != sha:
         raise HTTPException(status.HTTP_422_UNPROCESSABLE_CONTENT, "clip bytes do not match their sha256")
     if body[4:8] != MP4_MAGIC:

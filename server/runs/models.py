@@ -9,9 +9,6 @@ from sqlalchemy.orm import Mapped, mapped_column
 from server.core.db import Base
 from server.core.models_base import UTCDateTime, utcnow
 
-# pending: waiting for a worker; running: claimed (lease); finished: budget spent or participant ended; failed
-RUN_STATUSES = ("pending", "running", "finished", "failed")
-
 
 class Run(Base):
     __tablename__ = "runs"
@@ -20,6 +17,7 @@ class Run(Base):
     id: Mapped[int] = mapped_column(Integer, primary_key=True)
     study_id: Mapped[int] = mapped_column(ForeignKey("studies.id", ondelete="CASCADE"), index=True)
     participant_id: Mapped[int] = mapped_column(ForeignKey("participants.id", ondelete="CASCADE"), index=True)
+    # pending: waiting for a worker; running: claimed (lease); finished: budget spent or participant ended; failed
     status: Mapped[str] = mapped_column(String(16), default="pending", index=True)
     phase: Mapped[str] = mapped_column(String(32), default="queued")
     step: Mapped[int] = mapped_column(Integer, default=0)

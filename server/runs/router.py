@@ -1,26 +1,14 @@
 from __future__ import annotations
 
-from typing import Annotated
+from fastapi import APIRouter, Response, status
 
-from fastapi import APIRouter, Depends, Response, status
-from sqlalchemy import select
-
-from server.core.db import SessionDep
-from server.core.params import PathId
+from server.core.deps import AdminDep, RunDep, SessionDep, SettingsDep, WorkerDep
 from server.core.responses import EADMIN, ERUN
-from server.core.security import AdminDep, BearerDep, SettingsDep, WorkerDep
 from server.runs import service
 from server.runs.models import Run
 from server.runs.schemas import ClaimRequest, ClaimResponse, FinishIn, HeartbeatResponse, MetricIn, Progress, RunAdmin
 
 router = APIRouter(tags=["trainer"])
-
-
-def current_run(run_id: PathId, creds: BearerDep, session: SessionDep) -> Run:
-    return service.authenticate_run(session=session, run_id=run_id, token=creds.credentials if creds else None)
-
-
-RunDep = Annotated[Run, Depends(current_run)]
 
 
 @router.post(
@@ -55,4 +43,4 @@ def finish(data: FinishIn, run: RunDep, session: SessionDep) -> None:
 
 @router.get("/api/admin/runs", response_model=list[RunAdmin], responses=EADMIN)
 def list_runs(session: SessionDep, _: AdminDep) -> list[Run]:
-    return list(session.scalars(select(Run).order_by(Run.id)))
+    return service.list_runs(session=session)

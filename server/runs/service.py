@@ -79,6 +79,10 @@ def claim(*, session: Session, worker_id: str, lease_seconds: float) -> ClaimRes
     return None
 
 
+def list_runs(*, session: Session) -> list[Run]:
+    return list(session.scalars(select(Run).order_by(Run.id)))
+
+
 def authenticate_run(*, session: Session, run_id: int, token: str | None) -> Run:
     if not token:
         raise HTTPException(

@@ -1,20 +1,17 @@
 from __future__ import annotations
 
 from fastapi import APIRouter, status
-from sqlalchemy import select
 
-from server.core.db import SessionDep
+from server.core.deps import AdminDep, SessionDep
 from server.core.responses import E404_STUDY, EADMIN
-from server.core.security import AdminDep
 from server.studies import service
 from server.studies.models import Study
 from server.studies.schemas import StudyAdmin, StudyCreate, StudyPublic
 
 router = APIRouter(tags=["studies"])
-E404 = E404_STUDY
 
 
-@router.get("/api/studies/{slug}", response_model=StudyPublic, responses=E404)
+@router.get("/api/studies/{slug}", response_model=StudyPublic, responses=E404_STUDY)
 def get_study(slug: str, session: SessionDep) -> Study:
     return service.get_study(session=session, slug=slug)
 
@@ -31,4 +28,4 @@ def create_study(data: StudyCreate, session: SessionDep, _: AdminDep) -> Study:
 
 @router.get("/api/admin/studies", response_model=list[StudyAdmin], responses=EADMIN)
 def list_studies(session: SessionDep, _: AdminDep) -> list[Study]:
-    return list(session.scalars(select(Study).order_by(Study.id)))
+    return service.list_studies(session=session)

@@ -33,6 +33,10 @@ def create_study(*, session: Session, data: StudyCreate) -> Study:
     return study
 
 
+def list_studies(*, session: Session) -> list[Study]:
+    return list(session.scalars(select(Study).order_by(Study.id)))
+
+
 def get_study(*, session: Session, slug: str) -> Study:
     # a slug no study can have is not looked up (PostgreSQL refuses some, e.g. one with a NUL character)
     study = session.scalar(select(Study).where(Study.slug == slug)) if SLUG_RE.match(slug) else None

@@ -267,7 +267,7 @@ def test_both_succeed_rule_ends_training_only_when_both_behaviour_clips_reach_th
     if not db_url.startswith("sqlite"):
         pytest.skip("the rule reads the admin API only; one database is enough")
     from tests.server.conftest import fake_mp4
-    from trainer.labeller import LabellerConfig, run_labeller
+    from trainer.study.labeller import LabellerConfig, run_labeller
 
     server, base, _ = serve(db_url, tmp_path, lease_s=30)
     try:

@@ -9,7 +9,7 @@ from pathlib import Path
 import yaml
 
 from server.core.settings import Settings
-from trainer.worker import WorkerConfig
+from trainer.study.worker import WorkerConfig
 
 ROOT = Path(__file__).resolve().parents[2]
 SECRET = re.compile(r"^\$\{[A-Z_]+:\?[^}]+\}$")

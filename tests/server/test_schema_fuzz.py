@@ -20,9 +20,10 @@ from schemathesis import GenerationMode
 from sqlalchemy import select
 
 from server.core.all_models import Run
+from server.core.middleware import MAX_BODY_BYTES
 from server.core.params import INT_MAX
 from server.core.security import COOKIE_NAME
-from server.main import MAX_BODY_BYTES, create_app
+from server.main import create_app
 from tests.server.conftest import ADMIN, WORKER, fake_mp4, study_body
 from tests.server.test_api import setup_one
 from tests.server.test_isolation import snapshot

@@ -10,7 +10,7 @@ import re
 from pathlib import Path
 
 from server.core.settings import Settings
-from trainer.cli import field_docs
+from trainer.options import field_docs
 
 ROOT = Path(__file__).resolve().parents[2]
 GENERATOR = "tests/server/test_settings_doc.py"

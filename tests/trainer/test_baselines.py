@@ -14,7 +14,18 @@ import torch
 import trainer.pebble as pebble
 from tests.trainer.test_pebble import rows
 from tests.trainer.test_pebble import tiny as pebble_tiny
-from trainer.aux_losses import (
+from trainer.aux_terms import (
+    BisimulationTerm,
+    ForwardDynamicsTerm,
+    L2EmbeddingTerm,
+    SemiSupervisedTerm,
+    TripletTerm,
+    temporal_crop_masks,
+    terms_for,
+)
+from trainer.buffer import EpisodeWindow
+from trainer.config import ALGOS, TrainConfig, resolve
+from trainer.losses import (
     action_distance_loss,
     bisimulation_loss,
     forward_dynamics_loss,
@@ -25,21 +36,10 @@ from trainer.aux_losses import (
     triplet_loss,
     triplet_pseudo_labels,
 )
-from trainer.buffer import EpisodeWindow
-from trainer.cli import config_from_args
-from trainer.pebble import ALGOS, TrainConfig, aux_terms, resolve, train
+from trainer.options import config_from_args
+from trainer.pebble import train
 from trainer.queries import select_queries, take
-from trainer.reward_model import (
-    BisimulationTerm,
-    ForwardDynamicsTerm,
-    L2EmbeddingTerm,
-    LabelledBatch,
-    PreferenceData,
-    RewardModel,
-    SemiSupervisedTerm,
-    TripletTerm,
-    temporal_crop_masks,
-)
+from trainer.reward_model import LabelledBatch, PreferenceData, RewardModel
 from trainer.teachers import PRESETS, make_teacher
 
 
@@ -316,23 +316,23 @@ def test_aux_terms_is_the_one_place_and_flags_reach_the_terms():
     assert set(TERMS) == set(ALGOS)
     w = make_window()
     for algo, names in TERMS.items():
-        assert [t.name for t in aux_terms(small_cfg(algo), w)] == names, algo
+        assert [t.name for t in terms_for(small_cfg(algo), w)] == names, algo
     # ablation flags of ADLoss: --lambda-ad, --ad-window, --ad-target, --ad-batch
-    (ad,) = aux_terms(small_cfg("adloss", lambda_ad=3.0, ad_window=2, ad_target="normalized", ad_batch=5), w)
+    (ad,) = terms_for(small_cfg("adloss", lambda_ad=3.0, ad_window=2, ad_target="normalized", ad_batch=5), w)
     assert ad.weight == 3.0 and ad.x.shape[0] == 2 and ad.batch_size == 5
     assert float(ad.target.max()) == 1.0  # (T-1) / (T-1)
-    (ad_raw,) = aux_terms(small_cfg("adloss"), w)
+    (ad_raw,) = terms_for(small_cfg("adloss"), w)
     assert float(ad_raw.target.max()) == 19.0  # |j - i| up to T - 1
     # baselines' weights and settings
-    assert aux_terms(small_cfg("rdynamics", lambda_aux=7.0), w)[0].weight == 7.0
-    assert aux_terms(small_cfg("bisim", bisim_gamma=0.5), w)[0].gamma == 0.5
-    surf = aux_terms(small_cfg("surf", surf_mu=2, surf_tau=0.9, surf_lambda=0.5, surf_crop=True), w)[0]
+    assert terms_for(small_cfg("rdynamics", lambda_aux=7.0), w)[0].weight == 7.0
+    assert terms_for(small_cfg("bisim", bisim_gamma=0.5), w)[0].gamma == 0.5
+    surf = terms_for(small_cfg("surf", surf_mu=2, surf_tau=0.9, surf_lambda=0.5, surf_crop=True), w)[0]
     assert (surf.mu, surf.tau, surf.weight, surf.crop, surf.stored) == (2, 0.9, 0.5, True, 18)
     assert surf.pool.n == 2 * 6  # --unlabelled-ratio x --queries-per-session
-    _, tl = aux_terms(small_cfg("adloss-tloss", tloss_margin=2.0, tloss_lambda=0.3, tloss_batch=32), w)
+    _, tl = terms_for(small_cfg("adloss-tloss", tloss_margin=2.0, tloss_lambda=0.3, tloss_batch=32), w)
     assert (tl.margin, tl.weight, tl.batch_size) == (2.0, 0.3, 32)
     # --segment-length sets the unlabelled segments' length
-    assert aux_terms(small_cfg("tloss", segment_length=5), w)[0].pool.length == 5
+    assert terms_for(small_cfg("tloss", segment_length=5), w)[0].pool.length == 5
 
 
 def test_cli_flags_and_refusals():
@@ -380,7 +380,7 @@ def test_every_algo_learns_from_every_teacher(algo, extra, teacher):
         keep = np.flatnonzero(answer.answered)
         data.add(take(pairs.seg0, keep), take(pairs.seg1, keep), answer.labels[keep])
         assert data.size > 0
-        stats = model.train(data, aux_terms(cfg, w), gen, max_epochs=2)
+        stats = model.fit(data, terms_for(cfg, w), gen, max_epochs=2)
         assert sorted(stats.aux) == sorted(TERMS[algo])
         assert math.isfinite(stats.ce) and all(math.isfinite(v) for v in stats.aux.values())
 
@@ -399,7 +399,7 @@ def tiny(algo: str, out: Path, **kw) -> TrainConfig:
 def spy(monkeypatch):
     """Record the terms ``train`` builds at each session and every loss they return."""
     seen: list[tuple[str, float]] = []
-    original = pebble.aux_terms
+    original = pebble.terms_for
 
     def recording(cfg, window):
         terms = original(cfg, window)
@@ -413,7 +413,7 @@ def spy(monkeypatch):
             t.loss = loss  # type: ignore[method-assign]
         return terms
 
-    monkeypatch.setattr(pebble, "aux_terms", recording)
+    monkeypatch.setattr(pebble, "terms_for", recording)
     return seen
 
 

@@ -4,9 +4,10 @@ import numpy as np
 import pytest
 import torch
 
+from trainer.aux_terms import ActionDistanceTerm
 from trainer.buffer import EpisodeWindow, ReplayBuffer
 from trainer.queries import disagreement_scores, entropy_scores, select_queries, select_top
-from trainer.reward_model import ActionDistanceTerm, PreferenceData, RewardModel
+from trainer.reward_model import PreferenceData, RewardModel
 from trainer.sac import SAC, SACConfig
 
 
@@ -78,7 +79,7 @@ def test_reward_model_learns_preferences_and_ad_term_goes_down():
     traj = np.concatenate([w.obs[w.recent_slots(2)], w.act[w.recent_slots(2)]], -1) / 40.0
     term = ActionDistanceTerm(traj, weight=1.0, batch_size=64, target="normalized")
     before = term.loss(model, torch.Generator().manual_seed(1)).sum().item()
-    stats = model.train(data, [term], gen, max_epochs=60)
+    stats = model.fit(data, [term], gen, max_epochs=60)
     after = term.loss(model, torch.Generator().manual_seed(1)).sum().item()
     assert stats.accuracy > 0.9
     assert after < before
@@ -104,7 +105,7 @@ def test_select_queries_shapes_and_unknown_method():
 def test_sac_update_moves_q_towards_target(precision):
     torch.manual_seed(0)
     agent = SAC(3, 2, SACConfig(hidden=32, batch_size=16, precision=precision))
-    from trainer.sac import Batch
+    from trainer.buffer import Batch
 
     b = Batch(
         torch.randn(16, 3),

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 import torch
 
-from trainer.aux_losses import (
+from trainer.losses import (
     action_distance_dataset,
     action_distance_loss,
     bradley_terry_cross_entropy,
@@ -55,7 +55,7 @@ def test_action_distance_loss_equation_7_by_hand():
 
 def test_reward_objective_equation_8():
     ce, ad = torch.tensor(0.5), torch.tensor(2.0)
-    assert reward_objective(ce, ad, lambda_ce=1.0, lambda_aux=20.0).item() == pytest.approx(0.5 + 40.0)
+    assert reward_objective(ce, [(20.0, ad)]).item() == pytest.approx(0.5 + 40.0)
     assert reward_objective(ce).item() == pytest.approx(0.5)
 
 

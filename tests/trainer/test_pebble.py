@@ -13,7 +13,8 @@ from pathlib import Path
 
 import pytest
 
-from trainer.pebble import TrainConfig, resolve, train
+from trainer.config import TrainConfig, resolve
+from trainer.pebble import train
 
 
 def tiny(algo: str, out: Path, **kw) -> TrainConfig:
@@ -73,9 +74,9 @@ def test_tiny_run_asks_for_and_uses_feedback(algo, tmp_path):
     assert int(m[-1]["feedback_used"]) == 13 and int(m[-1]["labels"]) == 13
     assert float(m[-1]["reward_accuracy"]) >= 0
     if algo == "adloss":
-        assert all(float(r["ad_loss"]) > 0 for r in fb)
+        assert all(json.loads(r["aux_losses"])["ad"] > 0 for r in fb)
     else:
-        assert all(r["ad_loss"] == "" for r in fb)
+        assert all("ad" not in json.loads(r["aux_losses"]) for r in fb)
 
 
 def test_same_seed_same_metrics(tmp_path):

@@ -13,8 +13,9 @@ import pytest
 
 from prefstudy.cli import main
 from tests.trainer.test_pebble import tiny
-from trainer.pebble import METRIC_COLUMNS, train
-from trainer.plot import count_lines, load_run, over_feedback, over_steps, plot_runs
+from trainer.lab.plot import count_lines, load_run, over_feedback, over_steps, plot_runs
+from trainer.pebble import train
+from trainer.rundir import METRIC_COLUMNS
 
 PNG = b"\x89PNG\r\n\x1a\n"
 

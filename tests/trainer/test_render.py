@@ -19,23 +19,14 @@ import imageio_ffmpeg
 import numpy as np
 import pytest
 
-from trainer.cli import field_docs
+from trainer.cli import main as cli_main
 from trainer.envs import make_env
-from trainer.render import (
-    MAX_SIZE,
-    PairRequest,
-    RenderCommand,
-    RenderPool,
-    RenderSettings,
-    SegmentRenderer,
-    clip_frame_count,
-    clip_sha256,
-    encode_mp4,
-    hold_frames,
-    main,
-    render_command,
-    rollout_states,
-)
+from trainer.lab.clip import RenderCommand, render_command, rollout_states
+from trainer.options import field_docs
+from trainer.render.encode import clip_sha256, encode_mp4
+from trainer.render.pool import PairRequest, RenderPool
+from trainer.render.renderer import SegmentRenderer
+from trainer.render.settings import MAX_SIZE, RenderSettings, clip_frame_count, hold_frames
 
 MW = "metaworld/door-open"
 DMC = "dmc/quadruped-lift-front-right-leg"
@@ -67,7 +58,7 @@ def ffmpeg_stream_info(path: Path) -> str:
 def test_cli_writes_h264_yuv420p_clip_with_held_last_frame(tmp_path, capsys):
     out = tmp_path / "clip.mp4"
     steps = 12
-    assert main(["--env", DMC, "--steps", str(steps), "--out", str(out), "--seed", "2"]) == 0
+    assert cli_main(["render", "--env", DMC, "--steps", str(steps), "--out", str(out), "--seed", "2"]) == 0
     assert str(out) in capsys.readouterr().out
 
     info = ffmpeg_stream_info(out)
@@ -258,7 +249,7 @@ def test_no_egl_errors_at_interpreter_exit():
     # mujoco imported first (before MUJOCO_GL is set by trainer) and the renderer never closed by hand.
     code = (
         "import mujoco, numpy as np\n"
-        "from trainer.render import SegmentRenderer, RenderSettings\n"
+        "from trainer.render.renderer import SegmentRenderer\nfrom trainer.render.settings import RenderSettings\n"
         f"r = SegmentRenderer(RenderSettings(width=32, height=32))\n"
         f"d, _ = r.shapes({DMC!r})\n"
         f"f = r.render_states({DMC!r}, np.zeros(0), r.env({DMC!r}).physics_state()[None])\n"

@@ -15,8 +15,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from trainer.report import ReportOptions, RunResult, auc_of, feedback_to_reach, paired_diff, report_command
-from trainer.sweep import load_spec, plan
+from trainer.lab.report import ReportOptions, RunResult, auc_of, feedback_to_reach, paired_diff, report_command
+from trainer.lab.sweep import load_spec, plan
 
 ROOT = Path(__file__).resolve().parents[2]
 SMOKE = ROOT / "bench" / "protocols" / "smoke.toml"

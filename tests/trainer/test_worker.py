@@ -3,8 +3,8 @@ finish_reason, and what a study's counts are read with)."""
 
 from __future__ import annotations
 
-from trainer.pebble import TrainConfig
-from trainer.worker import end_reason
+from trainer.config import TrainConfig
+from trainer.study.worker import end_reason
 
 
 def test_end_reason_tells_budget_from_steps() -> None:

@@ -1,18 +1,16 @@
 """What the participant pages need beyond the JSON API: who is arriving, which page their state calls for, and the
-study's texts rendered safely (escaped; paragraphs, lists and **bold** only)."""
+study's completion link. (A study's texts are rendered by the ``simple_text`` filter: :mod:`server.core.templates`.)"""
 
 from __future__ import annotations
 
-import re
 from typing import Literal
 from urllib.parse import parse_qsl, urlencode, urlsplit, urlunsplit
 
-from fastapi import HTTPException, Request, Response
-from markupsafe import Markup, escape
+from fastapi import HTTPException, Request
 from pydantic import ValidationError
 from sqlalchemy.orm import Session
 
-from server.core.security import COOKIE_NAME, current_participant, participant_cookie
+from server.core.security import COOKIE_NAME
 from server.core.settings import Settings
 from server.participants import service as participants
 from server.participants.models import Participant
@@ -21,8 +19,6 @@ from server.queries.service import next_for
 from server.studies.models import Study
 
 ID_PARAMS = ("PROLIFIC_PID", "STUDY_ID", "SESSION_ID", "pid")
-BOLD_RE = re.compile(r"\*\*(.+?)\*\*")
-BULLET_RE = re.compile(r"^\s*[-*]\s+")
 Page = Literal["consent", "declined", "study", "completion"]
 
 
@@ -41,25 +37,12 @@ def arrival(params: dict[str, str]) -> EnterRequest | None:
         raise HTTPException(422, "the participant id in this link holds a character that is not allowed") from None
 
 
-def set_participant_cookie(response: Response, settings: Settings, participant_id: int) -> None:
-    """The same session cookie as POST /api/studies/{slug}/enter sets."""
-    response.set_cookie(
-        COOKIE_NAME,
-        participant_cookie(settings, participant_id),
-        httponly=True,
-        samesite="lax",
-        secure=settings.cookie_secure,
-        max_age=60 * 60 * 24 * 30,
-        path="/",
-    )
-
-
 def participant_from_cookie(
     *, request: Request, session: Session, settings: Settings, study: Study
 ) -> Participant | None:
     """The participant of this study whose cookie the browser sent, or None (no, invalid, or another study's)."""
     try:
-        p = current_participant(request, session, settings)
+        p = participants.authenticate(session=session, cookie=request.cookies.get(COOKIE_NAME), settings=settings)
     except HTTPException:
         return None
     return p if p.study_id == study.id else None
@@ -94,28 +77,3 @@ def completion_info(*, session: Session, participant: Participant, study: Study)
         "run_failed": run is not None and run.status == "failed",
         "reason": participant.finish_reason,
     }
-
-
-def _inline(line: str) -> str:
-    return BOLD_RE.sub(r"<strong>\1</strong>", str(escape(line)))
-
-
-def simple_text(text: str | None) -> Markup:
-    """A study's consent or task text as safe HTML: everything escaped, then blank lines make paragraphs, lines
-    starting with '- ' make a list, '**bold**' is bold and single line breaks stay."""
-    out = []
-    for block in re.split(r"\n\s*\n", (text or "").replace("\r\n", "\n").strip()):
-        lines = [ln.rstrip() for ln in block.split("\n") if ln.strip()]
-        i = 0
-        while i < len(lines):  # runs of bullet lines become a list, runs of other lines a paragraph
-            bullet = bool(BULLET_RE.match(lines[i]))
-            j = i
-            while j < len(lines) and bool(BULLET_RE.match(lines[j])) == bullet:
-                j += 1
-            run = lines[i:j]
-            if bullet:
-                out.append("<ul>" + "".join(f"<li>{_inline(BULLET_RE.sub('', ln))}</li>" for ln in run) + "</ul>")
-            else:
-                out.append("<p>" + "<br>\n".join(_inline(ln.strip()) for ln in run) + "</p>")
-            i = j
-    return Markup("\n".join(out))

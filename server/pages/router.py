@@ -4,47 +4,32 @@ the JSON API), declined, or completion. Errors are pages in words, never JSON or
 
 from __future__ import annotations
 
-from pathlib import Path
 from typing import Any
 from urllib.parse import parse_qs
 
-import jinja2
 from fastapi import APIRouter, HTTPException, Request, status
 from fastapi.concurrency import run_in_threadpool
 from fastapi.responses import HTMLResponse, RedirectResponse
-from fastapi.templating import Jinja2Templates
 
-from server.core.db import SessionDep
-from server.core.security import SettingsDep
+from server.core.deps import SessionDep, SettingsDep
+from server.core.security import set_participant_cookie
+from server.core.templates import NO_STORE, error_page, templates
+from server.pages import service
 from server.participants import service as participants
 from server.participants.models import Participant
 from server.studies.models import Study
 from server.studies.service import get_study
-from server.web import service
-
-WEB_DIR = Path(__file__).resolve().parents[2] / "web"
-STATIC_DIR = WEB_DIR / "static"
-MAX_FORM_BYTES = 16_384
-_env = jinja2.Environment(loader=jinja2.FileSystemLoader(WEB_DIR / "templates"), autoescape=True)
-_env.filters["simple_text"] = service.simple_text
-# cache-busting for /static: changes whenever a static file changes
-_env.globals["static_v"] = format(int(max((f.stat().st_mtime for f in STATIC_DIR.iterdir()), default=0)), "x")
-templates = Jinja2Templates(env=_env)
 
 router = APIRouter(tags=["pages"], include_in_schema=False)
 
 
 def _page(request: Request, name: str, status_code: int = 200, **context: Any) -> HTMLResponse:
     # never cached: Back or a reload asks the server again, which shows where the participant is now
-    return templates.TemplateResponse(
-        request, name, context, status_code=status_code, headers={"Cache-Control": "no-store"}
-    )
+    return templates.TemplateResponse(request, name, context, status_code=status_code, headers=NO_STORE)
 
 
 def _error(request: Request, exc: HTTPException, study: Study | None = None) -> HTMLResponse:
-    msg = str(exc.detail) or "unknown problem"
-    msg = msg[:1].upper() + msg[1:] + ("" if msg.endswith((".", "!", "?")) else ".")
-    return _page(request, "error.html", exc.status_code, study=study, code=exc.status_code, message=msg)
+    return error_page(request, exc.status_code, str(exc.detail), study)
 
 
 def _show(request: Request, session: SessionDep, participant: Participant, study: Study) -> HTMLResponse:
@@ -61,6 +46,18 @@ def _show(request: Request, session: SessionDep, participant: Participant, study
             "feedback_budget": study.feedback_budget,
         }
     return _page(request, f"{page}.html", **ctx)
+
+
+def _returning(
+    slug: str, request: Request, session: SessionDep, settings: SettingsDep
+) -> tuple[Study, Participant | None] | HTMLResponse:
+    """The study of ``slug`` and its participant whose cookie the browser sent (None: no, an invalid, or another
+    study's cookie); the error page for an unknown study."""
+    try:
+        study = get_study(session=session, slug=slug)
+    except HTTPException as e:
+        return _error(request, e)
+    return study, service.participant_from_cookie(request=request, session=session, settings=settings, study=study)
 
 
 @router.get("/", response_class=HTMLResponse)
@@ -87,7 +84,7 @@ def study_page(slug: str, request: Request, session: SessionDep, settings: Setti
     except HTTPException as e:
         return _error(request, e, study)
     response = _show(request, session, p, study)
-    service.set_participant_cookie(response, settings, p.id)
+    set_participant_cookie(response, settings, p.id)
     return response
 
 
@@ -95,12 +92,12 @@ def study_page(slug: str, request: Request, session: SessionDep, settings: Setti
 async def consent_form(
     slug: str, request: Request, session: SessionDep, settings: SettingsDep
 ) -> HTMLResponse | RedirectResponse:
-    """The consent page's form: ``answer`` = agree or decline, ``consent_version`` as shown."""
-    raw = b""
-    async for chunk in request.stream():
-        raw += chunk
-        if len(raw) > MAX_FORM_BYTES:
-            return _error(request, HTTPException(status.HTTP_413_CONTENT_TOO_LARGE, "the form sent was too large"))
+    """The consent page's form: ``answer`` = agree or decline, ``consent_version`` as shown. (Its size is bounded by
+    the body limit, :mod:`server.core.middleware`, answered here as a page while the body streams in.)"""
+    try:
+        raw = await request.body()
+    except HTTPException as e:
+        return _error(request, e)
     form = {k: v[0] for k, v in parse_qs(raw.decode("utf-8", "replace")).items()}
     return await run_in_threadpool(_consent, slug, form, request, session, settings)
 
@@ -108,11 +105,10 @@ async def consent_form(
 def _consent(
     slug: str, form: dict[str, str], request: Request, session: SessionDep, settings: SettingsDep
 ) -> HTMLResponse | RedirectResponse:
-    try:
-        study = get_study(session=session, slug=slug)
-    except HTTPException as e:
-        return _error(request, e)
-    p = service.participant_from_cookie(request=request, session=session, settings=settings, study=study)
+    found = _returning(slug, request, session, settings)
+    if isinstance(found, HTMLResponse):
+        return found
+    study, p = found
     if p is None:
         return _page(request, "ask_id.html", status.HTTP_401_UNAUTHORIZED, study=study, expired=True)
     answer = form.get("answer")
@@ -137,11 +133,10 @@ def task_page(
     slug: str, request: Request, session: SessionDep, settings: SettingsDep
 ) -> HTMLResponse | RedirectResponse:
     """The task and how to answer; shown after consent and at any time from the study page."""
-    try:
-        study = get_study(session=session, slug=slug)
-    except HTTPException as e:
-        return _error(request, e)
-    p = service.participant_from_cookie(request=request, session=session, settings=settings, study=study)
+    found = _returning(slug, request, session, settings)
+    if isinstance(found, HTMLResponse):
+        return found
+    study, p = found
     if p is None or p.consent_at is None:
         return RedirectResponse(f"/study/{slug}", status.HTTP_303_SEE_OTHER)
     return _page(request, "task.html", study=study, participant=p)

@@ -45,7 +45,7 @@ from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any
 
-from trainer.pebble import TrainConfig, resolve
+from trainer.config import TrainConfig, resolve
 
 RATE_WINDOW_S = 600.0
 """The progress line's steps/s and ETA are over this many recent seconds."""

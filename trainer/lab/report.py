@@ -30,7 +30,7 @@ from pathlib import Path
 
 import numpy as np
 
-from trainer.plot import load_run, name_of, plot_runs
+from trainer.lab.plot import load_run, name_of, plot_runs
 
 
 @dataclass

@@ -23,9 +23,10 @@ from typing import Any
 
 import numpy as np
 
-from trainer.client import ApiError, RunClient, RunLost, TrainerClient
-from trainer.pebble import TrainConfig, resolve, train
+from trainer.config import TrainConfig, resolve
+from trainer.pebble import train
 from trainer.queries import QuerySession
+from trainer.study.client import ApiError, RunClient, RunLost, TrainerClient
 from trainer.teachers import TeacherAnswer
 
 log = logging.getLogger("prefstudy.worker")
@@ -75,7 +76,7 @@ class RemoteTeacher:
         """Render and upload the session's pairs, the first first, and the recent-behaviour clips for its end page
         just before the last pair: the session cannot be fully labelled before its last pair exists, so the end
         page (and a simulated participant's stop rule) always finds the behaviour clips there."""
-        from trainer.render import PairRequest
+        from trainer.render.pool import PairRequest
 
         env_id, m = self.env_id, len(session.states)
         self.run.create_session(session.index, session.step, m)
@@ -241,7 +242,7 @@ def run_one(client: TrainerClient, claim: dict[str, Any], cfg: WorkerConfig, poo
 
 
 def post_new_metrics(run: RunClient, run_dir: Path, seen: int) -> int:
-    from trainer.pebble import read_csv
+    from trainer.rundir import read_csv
 
     rows = read_csv(run_dir / "metrics.csv")
     for row in rows[seen:]:
@@ -257,7 +258,8 @@ def post_new_metrics(run: RunClient, run_dir: Path, seen: int) -> int:
 
 def run_worker(cfg: WorkerConfig) -> int:
     """Claim and train runs until stopped (or one run with ``once``)."""
-    from trainer.render import RenderPool, RenderSettings
+    from trainer.render.pool import RenderPool
+    from trainer.render.settings import RenderSettings
 
     # SIGTERM (docker stop, a supervisor) unwinds like Ctrl-C: the render pool and its processes are closed
     signal.signal(signal.SIGTERM, lambda *_: sys.exit(0))

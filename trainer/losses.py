@@ -7,6 +7,7 @@ Label convention (trainer/teachers.py): ``y`` is the probability that the SECOND
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from typing import NamedTuple
 
 import numpy as np
@@ -146,12 +147,13 @@ def triplet_loss(anchor: torch.Tensor, mu_g: torch.Tensor, mu_b: torch.Tensor, m
     return F.relu(d_pos - d_neg + margin).mean(-1)
 
 
-def reward_objective(
-    ce: torch.Tensor, aux: torch.Tensor | None = None, lambda_ce: float = 1.0, lambda_aux: float = 20.0
-) -> torch.Tensor:
-    """Eq. 8: L_reward = lambda_CE L_CE(D_h) + lambda_ad L_ad(D_ad) (lambda_ad = 20, Table 5). Every baseline combines
-    its auxiliary term with the cross-entropy the same way (RewardModel.train adds each term's weight x loss)."""
-    return lambda_ce * ce if aux is None else lambda_ce * ce + lambda_aux * aux
+def reward_objective(ce: torch.Tensor, weighted_aux: Sequence[tuple[float, torch.Tensor]] = ()) -> torch.Tensor:
+    """Eq. 8: L_reward = lambda_CE L_CE(D_h) + sum of lambda_aux L_aux, with lambda_CE = 1 and each auxiliary term's
+    weight (ADLoss: lambda_ad = 20, Table 5). Every baseline combines its term with the cross-entropy this way."""
+    total = ce
+    for weight, loss in weighted_aux:
+        total = total + weight * loss
+    return total
 
 
 class ActionDistancePairs(NamedTuple):

@@ -1,0 +1,107 @@
+"""The app's two middlewares (plain ASGI): the request-body size limit, the one place where request sizes are
+bounded, and the refusal of cross-site writes."""
+
+from __future__ import annotations
+
+import re
+from dataclasses import dataclass
+from urllib.parse import urlsplit
+
+from fastapi import HTTPException, Request, status
+from fastapi.responses import JSONResponse
+from starlette.datastructures import Headers
+from starlette.responses import Response
+from starlette.types import ASGIApp, Message, Receive, Scope, Send
+
+from server.core.settings import Settings
+from server.core.templates import error_page
+
+CLIP_UPLOAD = re.compile(r"^/api/trainer/runs/[^/]+/clips/[^/]+$")
+CONSENT_FORM = re.compile(r"^/study/[^/]+/consent$")
+MAX_BODY_BYTES = 1_000_000
+"""Largest accepted request body other than a clip upload (JSON, forms); the largest a client sends is a few KB."""
+MAX_FORM_BYTES = 16_384
+"""Largest accepted consent form (the study page's): two short fields."""
+WRITE_METHODS = ("POST", "PUT", "PATCH", "DELETE")
+
+
+@dataclass(frozen=True)
+class Limit:
+    size: int
+    """Bytes."""
+    detail: str
+    """What the 413 says."""
+    page: bool = False
+    """Answered with the participant error page instead of JSON."""
+
+
+def limit_for(method: str, path: str, settings: Settings) -> Limit:
+    """How large the body of a request may be: ``max_clip_bytes`` for a clip upload, :data:`MAX_FORM_BYTES` for the
+    consent form, :data:`MAX_BODY_BYTES` for anything else."""
+    if method == "PUT" and CLIP_UPLOAD.match(path):
+        return Limit(settings.max_clip_bytes, f"clip larger than {settings.max_clip_bytes} bytes")
+    if method == "POST" and CONSENT_FORM.match(path):
+        return Limit(MAX_FORM_BYTES, "the form sent was too large", page=True)
+    return Limit(MAX_BODY_BYTES, f"request body larger than {MAX_BODY_BYTES} bytes")
+
+
+class BodyLimit:
+    """Refuse a request body over its :func:`limit_for` with a 413 before an endpoint sees it: at once by its
+    Content-Length, or as soon as a body sent without one (chunked) grows past the limit, so that nothing is parsed
+    or stored. The second is an ``HTTPException`` raised while the endpoint reads the body, so it must sit outside
+    the app's exception handling (any ``add_middleware``)."""
+
+    def __init__(self, app: ASGIApp, settings: Settings) -> None:
+        self.app = app
+        self.settings = settings
+
+    async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
+        if scope["type"] != "http":
+            await self.app(scope, receive, send)
+            return
+        limit = limit_for(scope["method"], scope["path"], self.settings)
+        declared = Headers(scope=scope).get("content-length", "")
+        if declared.isdigit() and int(declared) > limit.size:
+            response: Response
+            if limit.page:
+                response = error_page(Request(scope), status.HTTP_413_CONTENT_TOO_LARGE, limit.detail)
+            else:
+                response = JSONResponse({"detail": limit.detail}, status.HTTP_413_CONTENT_TOO_LARGE)
+            await response(scope, receive, send)
+            return
+        received = 0
+
+        async def limited() -> Message:
+            nonlocal received
+            message = await receive()
+            if message["type"] == "http.request":
+                received += len(message.get("body", b""))
+                if received > limit.size:
+                    raise HTTPException(status.HTTP_413_CONTENT_TOO_LARGE, limit.detail)
+            return message
+
+        await self.app(scope, limited, send)
+
+
+class SameOriginWrites:
+    """Refuse state-changing requests a browser sends from another site (cross-site request forgery) with a 403: the
+    participant and admin cookies are SameSite, and this checks Origin / Sec-Fetch-Site as well. Workers and
+    scripts send neither header and pass."""
+
+    def __init__(self, app: ASGIApp) -> None:
+        self.app = app
+
+    async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
+        if scope["type"] == "http" and scope["method"] in WRITE_METHODS and cross_site(Headers(scope=scope)):
+            await JSONResponse({"detail": "cross-site request refused"}, status_code=403)(scope, receive, send)
+            return
+        await self.app(scope, receive, send)
+
+
+def cross_site(headers: Headers) -> bool:
+    """Whether a browser says the request comes from another site (Sec-Fetch-Site), or its Origin is not this host."""
+    origin = headers.get("origin")
+    host = headers.get("x-forwarded-host") or headers.get("host")
+    if headers.get("sec-fetch-site") == "cross-site":
+        return True
+    return origin is not None and (origin == "null" or urlsplit(origin).netloc != host)
