@@ -30,6 +30,8 @@ services:
       PREFSTUDY_ADMIN_TOKEN: ${PREFSTUDY_ADMIN_TOKEN:?set PREFSTUDY_ADMIN_TOKEN}
       PREFSTUDY_WORKER_TOKEN: ${PREFSTUDY_WORKER_TOKEN:?set PREFSTUDY_WORKER_TOKEN}
       PREFSTUDY_COOKIE_SECURE: "true"
+      # the https://host[:port] participants open (the proxy's address): browser writes from elsewhere are refused
+      PREFSTUDY_PUBLIC_ORIGIN: ${PREFSTUDY_PUBLIC_ORIGIN:-}
     volumes:
       - clips:/data/server
     ports:

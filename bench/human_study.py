@@ -29,9 +29,11 @@ from pathlib import Path
 
 import httpx
 
+from server.cli import wait_healthy
+
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "bench"))
-from server_load import free_port, wait_healthy  # noqa: E402
+from server_load import free_port  # noqa: E402
 
 ADMIN = {"Authorization": "Bearer dev-admin-token"}
 CONSENT = (

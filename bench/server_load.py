@@ -29,6 +29,8 @@ from pathlib import Path
 
 import httpx
 
+from server.cli import wait_healthy
+
 ROOT = Path(__file__).resolve().parents[1]
 ADMIN = {"Authorization": "Bearer bench-admin"}
 WORKER = {"Authorization": "Bearer bench-worker"}
@@ -105,6 +107,8 @@ async def setup(base: str, n: int, pairs: int, size: int | None = None) -> list[
                 "feedback_budget": size,
                 "queries_per_session": size,
                 "allowed_answers": ["left", "right"],
+                "require_signed_links": False,  # plain ?pid= entries
+                "max_pending_runs": 1_000_000,
             },
         )
         r.raise_for_status()
@@ -209,20 +213,6 @@ async def participants(
     }
 
 
-def wait_healthy(base: str, server: subprocess.Popen, timeout_s: float) -> None:
-    """Until ``base``/healthz answers 200; RuntimeError if the server exits or ``timeout_s`` passes first."""
-    deadline = time.monotonic() + timeout_s
-    while True:
-        try:
-            if httpx.get(f"{base}/healthz", timeout=1).status_code == 200:
-                return
-        except httpx.TransportError:
-            pass
-        if server.poll() is not None or time.monotonic() > deadline:
-            raise RuntimeError(f"prefstudy serve did not start on {base}")
-        time.sleep(0.1)  # also after a non-200 answer, which returns at once
-
-
 @contextlib.contextmanager
 def serve(url: str) -> Iterator[tuple[str, subprocess.Popen]]:
     """`prefstudy serve` on ``url`` as a separate process, on a free loopback port; yields (base URL, process)."""
@@ -234,6 +224,7 @@ def serve(url: str) -> Iterator[tuple[str, subprocess.Popen]]:
         "PREFSTUDY_DATA_DIR": str(data),
         "PREFSTUDY_ADMIN_TOKEN": "bench-admin",
         "PREFSTUDY_WORKER_TOKEN": "bench-worker",
+        "PREFSTUDY_ENTRY_BURST": "1000000",  # every simulated participant enters from this one address
     }
     server = subprocess.Popen([sys.executable, "-m", "prefstudy", "serve", "--port", str(port)], env=env, cwd=ROOT)
     base = f"http://127.0.0.1:{port}"

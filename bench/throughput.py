@@ -11,6 +11,7 @@ each and the ratio. Needs the ``bench`` extra (``pip install -e '.[bench]'``).
 from __future__ import annotations
 
 import argparse
+import importlib.util
 import json
 import statistics
 import subprocess
@@ -107,6 +108,11 @@ def main() -> None:
         print(json.dumps({"steps_per_s": v}))
         return
 
+    if importlib.util.find_spec("stable_baselines3") is None:
+        sys.exit(
+            "bench/throughput.py compares against stable-baselines3, which is not installed: "
+            "pip install -e '.[bench]' (the bench extra), then run it again"
+        )
     sides = ["ours", "sb3"] + (["ours-bf16"] if args.bf16 else [])
     results: dict[str, list[float]] = {s: [] for s in sides}
     for r in range(args.rounds):

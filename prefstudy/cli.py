@@ -18,6 +18,7 @@ HELP = """usage: prefstudy COMMAND ...
   serve            run the study server
   up               server + worker + demo study on SQLite (the embedded default)
   study create     create a study from a TOML or YAML file
+  study link       print a participant's signed study link (--study SLUG --pid ID)
   export           feedback counts (Table 6), labels or consent records as CSV or JSON
 
 prefstudy COMMAND --help shows a command's options."""

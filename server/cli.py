@@ -9,6 +9,7 @@ import subprocess
 import sys
 import time
 import tomllib
+from collections.abc import Callable
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -66,13 +67,31 @@ def create_study_from_file(path: Path, exist_ok: bool = False) -> str:
     return data.slug
 
 
+def study_link(slug: str, pid: str, base: str) -> str:
+    """A participant's signed study link: ``pid`` and the HMAC of the study and the id under the server's secret key
+    (PREFSTUDY_SECRET_KEY, so run it with the server's settings). Needs no database."""
+    from urllib.parse import urlencode
+
+    from server.core.security import link_signature
+    from server.core.settings import get_settings
+    from server.studies.schemas import SLUG_RE
+
+    pid = pid.strip()
+    if not SLUG_RE.match(slug):
+        raise ValueError(f"{slug!r} is not a study slug")
+    if not pid or len(pid) > 128 or "\x00" in pid:
+        raise ValueError("a participant id is 1 to 128 characters, with no NUL character")
+    query = urlencode({"pid": pid, "sig": link_signature(get_settings(), slug, pid)})
+    return f"{base.rstrip('/')}/study/{slug}?{query}"
+
+
 def serve(host: str, port: int) -> int:
     import uvicorn
 
     from server.core.settings import get_settings
     from server.main import create_app
 
-    settings = get_settings()
+    settings = get_settings().for_listening(host)  # refuses the default secrets on a reachable address
     migrate(settings.resolved_database_url)
     uvicorn.run(create_app(settings), host=host, port=port, log_level="warning", timeout_graceful_shutdown=5)
     return 0
@@ -94,15 +113,51 @@ def wait_healthy(base: str, server: subprocess.Popen, timeout_s: float) -> None:
         time.sleep(0.2)  # also after a non-200 answer, which returns at once
 
 
+class Stop(Exception):
+    """SIGTERM or SIGHUP reached ``prefstudy up``: stop like Ctrl-C."""
+
+
+def _raise_stop(signum: int, _frame: object) -> None:
+    raise Stop(signal.Signals(signum).name)
+
+
+def die_with_parent() -> Callable[[], None]:
+    """A ``preexec_fn`` that makes the child get SIGTERM when this process dies, even by SIGKILL (Linux:
+    ``prctl(PR_SET_PDEATHSIG)``; elsewhere it does nothing)."""
+    parent = os.getpid()
+
+    def preexec() -> None:
+        if not sys.platform.startswith("linux"):
+            return
+        import ctypes
+
+        libc = ctypes.CDLL(None, use_errno=True)
+        libc.prctl(PR_SET_PDEATHSIG, signal.SIGTERM, 0, 0, 0)
+        if os.getppid() != parent:  # the parent died before prctl took effect
+            os.kill(os.getpid(), signal.SIGTERM)
+
+    return preexec
+
+
+PR_SET_PDEATHSIG = 1
+
+
 def up(port: int, data_dir: Path, study_file: Path) -> int:
-    """Server + one worker + the demo study on SQLite, as separate processes; Ctrl-C stops both."""
+    """Server + one worker + the demo study on SQLite, as separate processes. Ctrl-C, SIGTERM and SIGHUP stop both
+    (and wait for them); if ``up`` itself is killed, they get SIGTERM from the kernel."""
     data_dir = data_dir.resolve()
     env = {**os.environ, "PREFSTUDY_DATA_DIR": str(data_dir / "server")}
     os.environ.update(env)
-    slug = create_study_from_file(study_file, exist_ok=True)
-    base = f"http://127.0.0.1:{port}"
-    server = subprocess.Popen([sys.executable, "-m", "prefstudy", "serve", "--port", str(port)], env=env)
+    for sig in (signal.SIGTERM, signal.SIGHUP):
+        signal.signal(sig, _raise_stop)
+    procs: list[subprocess.Popen] = []
     try:
+        slug = create_study_from_file(study_file, exist_ok=True)
+        base = f"http://127.0.0.1:{port}"
+        server = subprocess.Popen(
+            [sys.executable, "-m", "prefstudy", "serve", "--port", str(port)], env=env, preexec_fn=die_with_parent()
+        )
+        procs.append(server)
         try:
             wait_healthy(base, server, timeout_s=60)
         except RuntimeError:
@@ -111,7 +166,9 @@ def up(port: int, data_dir: Path, study_file: Path) -> int:
         worker = subprocess.Popen(
             [sys.executable, "-m", "prefstudy", "worker", "--server", base, "--data-dir", str(data_dir / "worker")],
             env=env,
+            preexec_fn=die_with_parent(),
         )
+        procs.insert(0, worker)
         print(
             f"\nprefstudy is up: server {base} (SQLite in {data_dir / 'server'}), one worker.\n"
             f"A participant opens:  {base}/study/{slug}?pid=YOUR-NAME\n"
@@ -122,18 +179,21 @@ def up(port: int, data_dir: Path, study_file: Path) -> int:
         while server.poll() is None and worker.poll() is None:
             time.sleep(0.5)
         return 1
-    except KeyboardInterrupt:
+    except (KeyboardInterrupt, Stop):
         return 0
     finally:
-        for proc in (locals().get("worker"), server):
-            if proc is not None and proc.poll() is None:
+        # a second signal while stopping must not cut the wait short and leave children behind
+        for sig in (signal.SIGINT, signal.SIGTERM, signal.SIGHUP):
+            signal.signal(sig, signal.SIG_IGN)
+        for proc in procs:
+            if proc.poll() is None:
                 proc.send_signal(signal.SIGINT)
-        for proc in (locals().get("worker"), server):
-            if proc is not None:
-                try:
-                    proc.wait(timeout=15)
-                except subprocess.TimeoutExpired:
-                    proc.kill()
+        for proc in procs:
+            try:
+                proc.wait(timeout=15)
+            except subprocess.TimeoutExpired:
+                proc.kill()
+                proc.wait()
 
 
 def export(kind: str, study_slug: str | None, fmt: str, out: Path | None) -> int:
@@ -195,6 +255,15 @@ def main(argv: list[str]) -> int:
     st_sub = st.add_subparsers(dest="study_cmd", required=True)
     c = st_sub.add_parser("create", help="create a study from a TOML or YAML file")
     c.add_argument("file", type=Path)
+    lk = st_sub.add_parser(
+        "link",
+        help="print a participant's signed study link (for studies with require_signed_links)",
+        description="A pid link signed with the server's secret key (PREFSTUDY_SECRET_KEY): only such a link "
+        "enters a study that requires signed links, and it lets its participant come back from another browser.",
+    )
+    lk.add_argument("--study", required=True, metavar="SLUG")
+    lk.add_argument("--pid", required=True, metavar="ID")
+    lk.add_argument("--base", default="http://127.0.0.1:8000", help="the server's public URL")
     ex = sub.add_parser(
         "export",
         help="export feedback counts (the paper's Table 6), labels, consent records or sessions as CSV or JSON",
@@ -216,6 +285,9 @@ def main(argv: list[str]) -> int:
             return serve(args.host, args.port)
         if args.cmd == "up":
             return up(args.port, args.data_dir, args.study)
+        if args.study_cmd == "link":
+            print(study_link(args.study, args.pid, args.base))
+            return 0
         slug = create_study_from_file(args.file)
         print(f"created study {slug!r}")
         return 0

@@ -18,6 +18,7 @@ from server.core.templates import STATIC_DIR
 from server.labels.ratelimit import LabelRateLimit
 from server.labels.router import router as labels_router
 from server.pages.router import router as pages_router
+from server.participants.ratelimit import ClientRateLimit
 from server.participants.router import router as participants_router
 from server.queries.router import router as queries_router
 from server.runs.router import router as runs_router
@@ -45,13 +46,14 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     app.state.engine = engine
     app.state.sessionmaker = sessionmaker(engine, expire_on_commit=False)
     app.state.label_limit = LabelRateLimit()
+    app.state.entry_limit = ClientRateLimit()
     for r in (studies_router, participants_router, queries_router, labels_router, runs_router, admin_router):
         app.include_router(r)
     app.include_router(pages_router)
     app.mount("/static", StaticFiles(directory=STATIC_DIR), name="static")
     # the last added is the outermost: a cross-site write is refused before its size is looked at
     app.add_middleware(BodyLimit, settings=settings)
-    app.add_middleware(SameOriginWrites)
+    app.add_middleware(SameOriginWrites, settings=settings)
     add_error_handlers(app)
 
     @app.get("/healthz", tags=["ops"])

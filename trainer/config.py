@@ -6,10 +6,14 @@ from __future__ import annotations
 from dataclasses import asdict, dataclass
 from typing import Any
 
+import torch
+
 from trainer.envs import parse_env_id
 from trainer.queries import SAMPLINGS
 from trainer.teachers import PRESETS
 
+LOOPS = ("synchronous", "pipelined")
+DEVICES = ("auto", "cpu", "cuda")
 SURF_CROP = 5
 """SURF's temporal crop: unlabelled segments are stored this many steps longer on each side (Table 4)."""
 
@@ -92,6 +96,17 @@ class TrainConfig:
     """Show a progress bar."""
     precision: str = "float32"
     """SAC update matmul precision: float32, or bfloat16 (faster on CPUs with AMX; learning parity not yet shown)."""
+    device: str = "auto"
+    """Where networks, optimiser state and sampled batches live: auto (cuda when available, else cpu), cpu or
+    cuda. The replay buffer stays in host memory."""
+    loop: str = "synchronous"
+    """With people in the loop: synchronous (the paper's: the agent stops while a session is labelled) or pipelined
+    (the agent keeps training with the current reward model while people label; the reward model is updated as
+    soon as a session's last label arrives). Scripted teachers answer at once, so both loops are the same for
+    them. Studies choose pipelined by default."""
+    max_steps_ahead: int | None = None
+    """pipelined: env steps the agent may run past the step at which a still unanswered session was asked before
+    it waits for the labels (default: --feedback-every, one session interval)."""
     stop_at_budget: bool = False
     """End the run once the feedback budget is spent and learned from (human studies)."""
     lambda_aux: float = 20.0
@@ -147,6 +162,8 @@ def resolve(cfg: TrainConfig) -> TrainConfig:
     for k, v in FAMILY_DEFAULTS[fam].items():
         if values[k] is None:
             values[k] = v
+    if values["max_steps_ahead"] is None:
+        values["max_steps_ahead"] = values["feedback_every"]
     if values["out"] is None:
         values["out"] = f"runs/{cfg.algo}-{cfg.env.replace('/', '-')}-s{cfg.seed}"
     c = TrainConfig(**values)
@@ -157,6 +174,19 @@ def resolve(cfg: TrainConfig) -> TrainConfig:
         problems.append(f"--teacher must be one of {', '.join(PRESETS)}, got {c.teacher!r}")
     if c.sampling not in SAMPLINGS:
         problems.append(f"--sampling must be one of {', '.join(SAMPLINGS)}, got {c.sampling!r}")
+    if c.loop not in LOOPS:
+        problems.append(f"--loop must be one of {', '.join(LOOPS)}, got {c.loop!r}")
+    if c.device not in DEVICES:
+        problems.append(f"--device must be one of {', '.join(DEVICES)}, got {c.device!r}")
+    elif c.device == "cuda" and not torch.cuda.is_available():
+        problems.append("--device cuda: no CUDA device is available here (torch.cuda.is_available() is False)")
+    if c.max_steps_ahead is not None and c.max_steps_ahead < 0:
+        problems.append(f"--max-steps-ahead must be >= 0, got {c.max_steps_ahead}")
+    if c.algo != "sac" and c.feedback_budget == 0:
+        problems.append(
+            "--feedback-budget 0 with a preference algorithm would never ask for a label (and train on the "
+            "pre-training reward forever): give a budget, or use --algo sac for the true reward"
+        )
     if c.precision not in ("float32", "bfloat16"):
         problems.append(f"--precision must be float32 or bfloat16, got {c.precision!r}")
     if c.ad_target not in ("raw", "normalized"):
@@ -208,3 +238,10 @@ def resolve(cfg: TrainConfig) -> TrainConfig:
     if problems:
         raise ValueError("; ".join(problems))
     return c
+
+
+def torch_device(name: str) -> torch.device:
+    """The torch device of ``--device`` (resolved: auto is cuda when available)."""
+    if name == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    return torch.device(name)

@@ -161,7 +161,7 @@ class MetaWorldEnv(PrefEnv):
         return np.asarray(rv, dtype=np.float64).copy()
 
     def restore(self, context: np.ndarray, state: np.ndarray) -> None:
-        # (qpos, qvel) alone is not enough: objects are placed from the task's random vector (facts.md).
+        # (qpos, qvel) alone is not enough: objects are placed from the task's random vector (docs/rendering.md).
         self._env._last_rand_vec = np.asarray(context, dtype=np.float64).copy()
         self._env._freeze_rand_vec = True
         self._env.reset()

@@ -9,6 +9,7 @@ through the study server, ``trainer/study/worker.py``).
 
 from __future__ import annotations
 
+import threading
 from collections.abc import Callable
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -19,11 +20,11 @@ import torch
 
 from trainer.aux_terms import terms_for
 from trainer.buffer import EpisodeWindow, ReplayBuffer
-from trainer.config import TrainConfig, resolve
+from trainer.config import TrainConfig, resolve, torch_device
 from trainer.entropy import RunningStd, state_entropy_reward
 from trainer.envs import PrefEnv, make_env
 from trainer.perf import tune_process
-from trainer.queries import QuerySession, select_queries, take
+from trainer.queries import QueryPairs, QuerySession, select_queries, take
 from trainer.reward_model import PreferenceData, RewardModel
 from trainer.rundir import (
     FEEDBACK_COLUMNS,
@@ -42,7 +43,7 @@ from trainer.rundir import (
     write_json,
 )
 from trainer.sac import SAC, SACConfig
-from trainer.teachers import AsyncTeacher, Teacher, make_teacher
+from trainer.teachers import AsyncTeacher, Teacher, TeacherAnswer, make_teacher
 
 ProgressFn = Callable[[dict], None]
 
@@ -61,6 +62,9 @@ class Run:
     bar: ProgressBar
     on_progress: ProgressFn | None
     pending: QuerySession | None = None
+    """The session asked of people and not yet learned from (saved in every checkpoint until it is)."""
+    asking: Asking | None = None
+    """pipelined: the background upload of ``pending`` and the wait for its labels."""
     env_rng_at_reset: dict[str, Any] | None = None
     """The env's generator just before the current episode's reset (what a checkpoint restores)."""
 
@@ -68,19 +72,29 @@ class Run:
     def preference(self) -> bool:
         return self.cfg.algo != "sac"
 
+    @property
+    def pipelined(self) -> bool:
+        """The agent trains on while people label (only people answer later; a scripted teacher answers at once)."""
+        return self.cfg.loop == "pipelined" and isinstance(self.learner.teacher, AsyncTeacher)
+
+    def asked_feedback(self) -> int:
+        """Queries asked so far: those learned from plus the pending session's."""
+        pending = len(self.pending.pairs.seg0.start) if self.pending is not None else 0
+        return self.state.feedback_used + pending
+
     def reward_fn(self):
         """What new rows of the buffer are labelled with: the reward model once it has learned, else the true
         reward (SAC, and PEBBLE before its first session, when rows are relabelled anyway)."""
         return self.learner.model.predict if self.preference and self.state.rounds > 0 else None
 
-    def checkpoint(self, pending: QuerySession | None = None) -> None:
+    def checkpoint(self) -> None:
         st = self.state
         st.metrics_rows, st.feedback_rows, st.query_rows = (
             self.metrics.rows,
             self.feedback_log.rows,
             self.query_log.rows,
         )
-        save_checkpoint(self.run_dir, self.cfg, st, self.learner, pending, self.env_rng_at_reset or {})
+        save_checkpoint(self.run_dir, self.cfg, st, self.learner, self.pending, self.env_rng_at_reset or {})
 
 
 def train(
@@ -101,6 +115,7 @@ def train(
     learner, st = run.learner, run.state
     agent, buffer, window, env = learner.agent, learner.buffer, learner.window, learner.env
     learn_start = cfg.seed_steps + (cfg.pretrain_steps if run.preference else 0)  # first session, critic reset
+    budget = cfg.feedback_budget or 0
 
     # =========================================================================================================
     # The loop
@@ -109,6 +124,10 @@ def train(
     window.begin_episode(env.episode_context())
     episode_return = 0.0
     last_ckpt = st.step
+    at_episode_start = True
+    if run.pipelined and run.pending is not None:  # resumed while people were labelling: wait for them again
+        assert isinstance(learner.teacher, AsyncTeacher)
+        run.asking = Asking(learner.teacher, run.pending, st)
     while st.step < cfg.steps:
         if stop is not None and stop():
             break
@@ -117,16 +136,18 @@ def train(
             evaluate_and_log(run)
 
         # ---- reward learning: the first session ends pre-training, then one every K steps within the budget
-        if run.preference and st.feedback_used < (cfg.feedback_budget or 0):
+        if run.pipelined:
+            if pipelined_feedback(run, learn_start, at_episode_start, stop):
+                break
+        elif run.preference and st.feedback_used < (cfg.feedback_budget or 0):
             if st.step == learn_start:
                 feedback_session(run, first=True)
-                agent.reset_critic()
-                for _ in range(cfg.reset_updates):
-                    agent.update(buffer.sample(agent.cfg.batch_size, learner.sample_gen))
+                end_pretraining(run)
             elif st.step > learn_start and st.step - st.last_feedback_step >= (cfg.feedback_every or 0):
                 feedback_session(run, first=False)
-        if cfg.stop_at_budget and run.preference and st.feedback_used >= (cfg.feedback_budget or 0):
+        if cfg.stop_at_budget and run.preference and run.pending is None and st.feedback_used >= budget:
             break
+        at_episode_start = False
 
         # ---- act
         if st.step < cfg.seed_steps:
@@ -143,7 +164,7 @@ def train(
         # ---- policy update: state-entropy reward while pre-training, the (learned) reward after
         if st.step >= cfg.seed_steps and buffer.n_labelled > 0:
             batch = buffer.sample(agent.cfg.batch_size, learner.sample_gen)
-            if st.step < learn_start:
+            if run.preference and st.rounds == 0:  # pre-training (pipelined: until the first labels are learned)
                 batch = batch._replace(reward=state_entropy_reward(batch, buffer, cfg.knn_k, learner.entropy_stats))
             st.last_update = agent.update(batch)._asdict()
         st.step += 1
@@ -162,10 +183,17 @@ def train(
                 last_ckpt = st.step
             obs, _ = env.reset()
             window.begin_episode(env.episode_context())
+            at_episode_start = True
 
+    if run.asking is not None:
+        run.asking.cancel()
     if st.last_eval_step < st.step:
         evaluate_and_log(run)
-    summary = {k: getattr(st, k) for k in ("step", "episode", "feedback_used", "labels", "rounds", "last_success")}
+    summary: dict[str, Any] = {
+        k: getattr(st, k) for k in ("step", "episode", "feedback_used", "labels", "rounds", "last_success")
+    }
+    summary["loop"] = "pipelined" if run.pipelined else "synchronous"
+    summary["device"] = str(learner.agent.device)
     write_json(run.run_dir / "summary.json", summary)
     run.bar.close()
     env.close()
@@ -179,44 +207,159 @@ def train(
 
 
 def feedback_session(run: Run, first: bool) -> None:
-    """One session: M queries (the last session cut to the budget), their labels, a reward update and a full
-    relabel of the buffer. With people (an :class:`AsyncTeacher`) the pairs are submitted and the run checkpointed
-    before waiting, so a run killed while they answer resumes waiting for the same pairs."""
+    """The synchronous session (the paper's): M queries (the last session cut to the budget), their labels, a reward
+    update and a full relabel of the buffer, while the agent waits. With people (an :class:`AsyncTeacher`) the pairs
+    are submitted and the run checkpointed before waiting, so a run killed while they answer resumes waiting for
+    the same pairs (uploading any the killed worker had not)."""
+    learner = run.learner
+    if run.pending is None:
+        pairs = ask(run, first)
+        if not isinstance(learner.teacher, AsyncTeacher):
+            answer = learner.teacher.label(pairs.seg0.true_reward, pairs.seg1.true_reward)
+            learn_from(run, pairs, answer, "uniform" if first else run.cfg.sampling)
+            return
+    assert run.pending is not None and isinstance(learner.teacher, AsyncTeacher)
+    session = run.pending
+    if session.resumed:
+        learner.teacher.submit(session)
+    answer = learner.teacher.collect(session)
+    run.bar.set_phase("training", run.on_progress)
+    learn_from(run, session.pairs, answer, session.sampling, session=session)
+
+
+def pipelined_feedback(run: Run, learn_start: int, at_episode_start: bool, stop: Callable[[], bool] | None) -> bool:
+    """The pipelined session schedule, called every step; returns True when the run should end (stop_at_budget).
+
+    A session is asked when it is due (at ``learn_start``, then ``feedback_every`` steps after the last was asked)
+    at an episode start, and only when none is pending: its pairs are uploaded and its labels awaited in a
+    background thread while the agent trains on with the current reward model. When the labels are in, the reward
+    model learns from them and the buffer is relabelled at once. The agent waits for them only when it has run
+    ``max_steps_ahead`` steps past the pending session's step."""
+    cfg, st = run.cfg, run.state
+    budget = cfg.feedback_budget or 0
+    if run.pending is not None and run.asking is not None:
+        ahead = st.step - run.pending.step
+        must_wait = ahead >= (cfg.max_steps_ahead or 0) or (cfg.stop_at_budget and run.asked_feedback() >= budget)
+        if not run.asking.done.is_set() and must_wait:
+            run.bar.set_phase("waiting for labels", run.on_progress)
+            while not run.asking.done.wait(0.5):
+                if stop is not None and stop():
+                    return True
+        if run.asking.done.is_set():
+            session, answer = run.pending, run.asking.result()
+            first = session.index == 0
+            run.asking = None
+            learn_from(run, session.pairs, answer, session.sampling, session=session)
+            if first:
+                end_pretraining(run)
+            run.bar.set_phase("training", run.on_progress)
+    if run.pending is None:
+        if cfg.stop_at_budget and st.feedback_used >= budget:
+            return True
+        due = st.step == learn_start or (
+            st.step > learn_start and st.rounds > 0 and st.step - st.last_feedback_step >= (cfg.feedback_every or 0)
+        )
+        if at_episode_start and due and st.feedback_used < budget and st.step >= learn_start:
+            first = st.rounds == 0
+            ask(run, first, background=True)
+    return False
+
+
+def ask(run: Run, first: bool, background: bool = False) -> QueryPairs:
+    """Select a session's pairs with the current reward model; with people, submit them (in a background thread
+    when ``background``: the pipelined loop) and checkpoint with the session pending."""
     cfg, learner, st = run.cfg, run.learner, run.state
     method = "uniform" if first else cfg.sampling
-    T = learner.env.max_episode_steps
-    if run.pending is None:
-        n = min(int(cfg.queries_per_session or 0), int(cfg.feedback_budget or 0) - st.feedback_used)
-        pairs = select_queries(method, learner.window, n, cfg.segment_length, learner.rng, learner.model)
-        returns = st.recent_returns[-10:] or [0.0]
-        learner.teacher.set_margin(float(np.mean(returns)), cfg.segment_length, T)
-        if isinstance(learner.teacher, AsyncTeacher):
-            run.pending = QuerySession.of(st.rounds, st.step, method, pairs, learner.window)
+    n = min(int(cfg.queries_per_session or 0), int(cfg.feedback_budget or 0) - st.feedback_used)
+    pairs = select_queries(method, learner.window, n, cfg.segment_length, learner.rng, learner.model)
+    returns = st.recent_returns[-10:] or [0.0]
+    learner.teacher.set_margin(float(np.mean(returns)), cfg.segment_length, learner.env.max_episode_steps)
+    st.last_feedback_step = st.step
+    if isinstance(learner.teacher, AsyncTeacher):
+        run.pending = QuerySession.of(st.rounds, st.step, method, pairs, learner.window)
+        if background:
+            run.asking = Asking(learner.teacher, run.pending, st)
+        else:
             run.bar.set_phase("asking", run.on_progress)
             learner.teacher.submit(run.pending)
-            run.checkpoint(run.pending)
-    if run.pending is not None:
-        assert isinstance(learner.teacher, AsyncTeacher)
-        pairs, n = run.pending.pairs, len(run.pending.pairs.seg0.start)
-        answer = learner.teacher.collect(run.pending)
-        run.pending = None
-        run.bar.set_phase("training", run.on_progress)
-    else:
-        assert not isinstance(learner.teacher, AsyncTeacher)
-        answer = learner.teacher.label(pairs.seg0.true_reward, pairs.seg1.true_reward)
+        run.checkpoint()
+    return pairs
+
+
+def learn_from(
+    run: Run, pairs: QueryPairs, answer: TeacherAnswer, method: str, session: QuerySession | None = None
+) -> None:
+    """A session's labels into D_h, then a reward update (Eq. 8 with the algorithm's auxiliary terms) and a full
+    relabel of the buffer. A session counts in full against the budget, skipped queries included."""
+    cfg, learner, st = run.cfg, run.learner, run.state
+    n = len(pairs.seg0.start)
+    asked_step = session.step if session is not None else st.step
+    answered_step = session.answered_step if session is not None and session.answered_step is not None else st.step
     keep = np.flatnonzero(answer.answered)
     learner.data.add(take(pairs.seg0, keep), take(pairs.seg1, keep), answer.labels[keep])
     log_queries(run.query_log, st.rounds, pairs, answer.labels)
-    st.feedback_used += n  # a session counts in full against the budget, skipped queries included
+    run.pending = None
+    st.feedback_used += n
     st.labels += len(keep)
     st.rounds += 1
-    st.last_feedback_step = st.step
     if learner.data.size > 0:
         terms = terms_for(cfg, learner.window)
         stats = learner.model.fit(learner.data, terms, learner.reward_gen, cfg.reward_epochs)
         st.last_reward = {"accuracy": stats.accuracy, "ce": stats.ce, **stats.aux, "epochs": stats.epochs}
-        log_feedback(run.feedback_log, st, method, n, len(keep), stats)
+        steps = {"asked_step": asked_step, "answered_step": answered_step, "trained_step": st.step}
+        log_feedback(run.feedback_log, st, method, n, len(keep), stats, loop=loop_name(run), steps=steps)
+        if session is not None and isinstance(learner.teacher, AsyncTeacher):
+            learner.teacher.trained(session, loop=loop_name(run), **steps)
     learner.buffer.relabel(learner.model.predict)
+
+
+def loop_name(run: Run) -> str:
+    return "pipelined" if run.pipelined else "synchronous"
+
+
+def end_pretraining(run: Run) -> None:
+    """After the first session's reward update: fresh critics (PEBBLE), then a few updates on the learned reward."""
+    agent, learner = run.learner.agent, run.learner
+    agent.reset_critic()
+    for _ in range(run.cfg.reset_updates):
+        agent.update(learner.buffer.sample(agent.cfg.batch_size, learner.sample_gen))
+
+
+class Asking(threading.Thread):
+    """pipelined: uploads a session's pairs (any not yet on the server) and waits for its labels, off the training
+    thread. ``done`` is set when the answer (or an error, re-raised by :meth:`result`) is in; the env step at which
+    the labels arrived is kept on the session."""
+
+    def __init__(self, teacher: AsyncTeacher, session: QuerySession, state: RunState) -> None:
+        super().__init__(daemon=True, name=f"asking-{session.index}")
+        self.teacher, self.session, self.state = teacher, session, state
+        self.done = threading.Event()
+        self._answer: TeacherAnswer | None = None
+        self._error: BaseException | None = None
+        self.start()
+
+    def run(self) -> None:
+        try:
+            self.teacher.submit(self.session)
+            self._answer = self.teacher.collect(self.session)
+            self.session.answered_step = self.state.step
+        except BaseException as e:  # handed to the training thread by result()
+            self._error = e
+        finally:
+            self.done.set()
+
+    def result(self) -> TeacherAnswer:
+        self.done.wait()
+        if self._error is not None:
+            raise self._error
+        assert self._answer is not None
+        return self._answer
+
+    def cancel(self) -> None:
+        """The run ends with this session unanswered: stop waiting for it (the thread is a daemon)."""
+        cancel = getattr(self.teacher, "cancel", None)
+        if cancel is not None:
+            cancel()
 
 
 @dataclass
@@ -273,7 +416,12 @@ def open_run(cfg: TrainConfig, teacher: Teacher | AsyncTeacher | None, on_progre
         )
     assert cfg.hidden and cfg.depth and cfg.batch_size and cfg.lr and cfg.feedback_budget is not None  # resolve()
     sac_cfg = SACConfig(
-        hidden=cfg.hidden, depth=cfg.depth, batch_size=cfg.batch_size, lr=cfg.lr, precision=cfg.precision
+        hidden=cfg.hidden,
+        depth=cfg.depth,
+        batch_size=cfg.batch_size,
+        lr=cfg.lr,
+        precision=cfg.precision,
+        device=str(torch_device(cfg.device)),
     )
     learner = Learner(
         agent=SAC(env.obs_dim, env.act_dim, sac_cfg),
@@ -296,6 +444,8 @@ def open_run(cfg: TrainConfig, teacher: Teacher | AsyncTeacher | None, on_progre
     run_dir.mkdir(parents=True, exist_ok=True)
     if cfg.resume and (run_dir / "checkpoint.pt").exists():
         st, pending = load_checkpoint(run_dir, learner)
+        if pending is not None:
+            pending.resumed = True  # the killed worker may not have uploaded all its pairs
         truncate_rows(run_dir / "metrics.csv", METRIC_COLUMNS, st.metrics_rows)
         truncate_rows(run_dir / "feedback.csv", FEEDBACK_COLUMNS, st.feedback_rows)
         truncate_rows(run_dir / "queries.csv", QUERY_COLUMNS, st.query_rows)

@@ -81,6 +81,10 @@ class QuerySession:
     behaviour_contexts: np.ndarray  # [B, context_dim] recent episodes shown at the end of the session
     behaviour_states: np.ndarray  # [B, H, state_dim]: the last H steps of each
     behaviour_success: np.ndarray  # [B] 1.0 where that episode reached success at any step
+    resumed: bool = False
+    """Restored from a checkpoint: the worker that asked may have died before uploading every pair."""
+    answered_step: int | None = None
+    """The env step at which its last label arrived (pipelined loop; the asked step in the synchronous one)."""
 
     @staticmethod
     def segment_id(episode: int, start: int) -> str:

@@ -114,6 +114,10 @@ FEEDBACK_COLUMNS = [
     "reward_accuracy",
     "ce_loss",
     "aux_losses",
+    "loop",
+    "asked_step",
+    "answered_step",
+    "trained_step",
 ]
 
 
@@ -140,7 +144,17 @@ def log_queries(log: CsvLog, round_: int, pairs: QueryPairs, labels: np.ndarray)
         )
 
 
-def log_feedback(log: CsvLog, state: RunState, method: str, n: int, answered: int, stats: RewardStats) -> None:
+def log_feedback(
+    log: CsvLog,
+    state: RunState,
+    method: str,
+    n: int,
+    answered: int,
+    stats: RewardStats,
+    loop: str,
+    steps: dict[str, int],
+) -> None:
+    """One row per feedback session; ``steps``: the env steps at which it was asked, answered and trained on."""
     log.write(
         {
             "step": state.step,
@@ -154,6 +168,8 @@ def log_feedback(log: CsvLog, state: RunState, method: str, n: int, answered: in
             "reward_accuracy": stats.accuracy,
             "ce_loss": stats.ce,
             "aux_losses": aux_json(stats.aux),
+            "loop": loop,
+            **steps,
         }
     )
 

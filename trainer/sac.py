@@ -47,6 +47,9 @@ class SACConfig:
     """Upper bound of the policy's log standard deviation."""
     precision: str = "float32"
     """Matmul precision of the update: float32, or bfloat16 (autocast; weights, losses and optimiser stay float32)."""
+    device: str = "cpu"
+    """Where the networks, optimiser state and each update's batch live (cpu or cuda); batches come from the
+    host-memory replay buffer and are moved here in :meth:`SAC.update`."""
 
 
 class UpdateStats(NamedTuple):
@@ -91,9 +94,10 @@ class SAC:
         self.cfg = cfg or SACConfig()
         self.obs_dim, self.act_dim = obs_dim, act_dim
         self.target_entropy = -float(act_dim)
-        self.actor = Actor(obs_dim, act_dim, self.cfg)
+        self.device = torch.device(self.cfg.device)
+        self.actor = Actor(obs_dim, act_dim, self.cfg).to(self.device)
         self.actor_opt = torch.optim.Adam(self.actor.parameters(), lr=self.cfg.lr, betas=(0.9, 0.999), fused=True)
-        self.log_alpha = torch.tensor(math.log(self.cfg.init_temperature), requires_grad=True)
+        self.log_alpha = torch.tensor(math.log(self.cfg.init_temperature), device=self.device, requires_grad=True)
         self.alpha_opt = torch.optim.Adam([self.log_alpha], lr=self.cfg.alpha_lr, betas=(0.9, 0.999), fused=True)
         self.reset_critic()
         self.updates = 0
@@ -101,8 +105,8 @@ class SAC:
     def reset_critic(self) -> None:
         """Fresh critics, target and critic optimiser (PEBBLE does this after pre-training; the actor is kept)."""
         c = self.cfg
-        self.critic = EnsembleMLP(2, self.obs_dim + self.act_dim, 1, c.hidden, c.depth)
-        self.critic_target = EnsembleMLP(2, self.obs_dim + self.act_dim, 1, c.hidden, c.depth)
+        self.critic = EnsembleMLP(2, self.obs_dim + self.act_dim, 1, c.hidden, c.depth).to(self.device)
+        self.critic_target = EnsembleMLP(2, self.obs_dim + self.act_dim, 1, c.hidden, c.depth).to(self.device)
         self.critic_target.load_state_dict(self.critic.state_dict())
         self.critic_target.requires_grad_(False)
         self.critic_opt = torch.optim.Adam(self.critic.parameters(), lr=c.lr, betas=(0.9, 0.999), fused=True)
@@ -116,23 +120,26 @@ class SAC:
     @torch.no_grad()
     def act(self, obs, deterministic: bool = False):
         """One action for one observation (numpy in, numpy out)."""
-        o = torch.as_tensor(obs, dtype=torch.float32).unsqueeze(0)
+        o = torch.as_tensor(obs, dtype=torch.float32, device=self.device).unsqueeze(0)
         a = self.actor.mean_action(o) if deterministic else self.actor.sample(o)[0]
-        return a[0].numpy()
+        return a[0].cpu().numpy()
 
     def update(self, batch: Batch) -> UpdateStats:
         """One critic step, one actor step, one temperature step; target EMA every ``target_update_every``."""
         cfg = self.cfg
+        if batch.obs.device != self.device:
+            batch = Batch(*(t.to(self.device, non_blocking=True) for t in batch))
         alpha = self.alpha.detach()
         low = cfg.precision == "bfloat16"
+        dev = self.device.type
 
         # ---- critic: y = r + gamma * not_done * (min_k Q'_k(s', a') - alpha log pi(a'|s'))
-        with torch.no_grad(), torch.autocast("cpu", dtype=torch.bfloat16, enabled=low):
+        with torch.no_grad(), torch.autocast(dev, dtype=torch.bfloat16, enabled=low):
             next_a, next_logp = self.actor.sample(batch.next_obs)
             q_next, _ = self.critic_target(torch.cat([batch.next_obs, next_a.to(batch.obs.dtype)], -1))
             v_next = q_next.float().min(0).values - alpha * next_logp.float()
             y = batch.reward + cfg.discount * batch.not_done * v_next
-        with torch.autocast("cpu", dtype=torch.bfloat16, enabled=low):
+        with torch.autocast(dev, dtype=torch.bfloat16, enabled=low):
             q, _ = self.critic(torch.cat([batch.obs, batch.act], -1))  # [2, B, 1]
         critic_loss = (q.float() - y).pow(2).mean(dim=(1, 2)).sum()
         self.critic_opt.zero_grad(set_to_none=True)
@@ -140,7 +147,7 @@ class SAC:
         self.critic_opt.step()
 
         # ---- actor: E[alpha log pi(a|s) - min_k Q_k(s, a)], critic parameters detached (no weight grads)
-        with torch.autocast("cpu", dtype=torch.bfloat16, enabled=low):
+        with torch.autocast(dev, dtype=torch.bfloat16, enabled=low):
             a, logp = self.actor.sample(batch.obs)
             q_pi, _ = self.critic(torch.cat([batch.obs, a.to(batch.obs.dtype)], -1), detach_params=True)
         logp = logp.float()

@@ -280,10 +280,12 @@ class ScriptedTeacher:
 
 @runtime_checkable
 class AsyncTeacher(Protocol):
-    """A teacher that answers later: people, through the study server (trainer/worker.py's RemoteTeacher).
+    """A teacher that answers later: people, through the study server (trainer/study/worker.py's RemoteTeacher).
 
-    The loop calls ``submit`` with a session's pairs (and what it takes to render them), checkpoints, then calls
-    ``collect``, which blocks until the answers are in. The session type is trainer.queries.QuerySession.
+    The loop calls ``submit`` with a session's pairs (and what it takes to render them; a resumed session may have
+    some pairs on the server already), checkpoints, then calls ``collect``, which blocks until the answers are in,
+    and ``trained`` once it has learned from them. The pipelined loop calls ``submit`` and ``collect`` from a
+    background thread. The session type is trainer.queries.QuerySession.
     """
 
     def set_margin(self, mean_episode_return: float, segment_length: int, episode_length: int) -> None: ...
@@ -291,3 +293,6 @@ class AsyncTeacher(Protocol):
     def submit(self, session: Any) -> None: ...
 
     def collect(self, session: Any) -> TeacherAnswer: ...
+
+    def trained(self, session: Any, *, loop: str, asked_step: int, answered_step: int, trained_step: int) -> None:
+        """The session's labels have been learned from (recorded with the study's data)."""

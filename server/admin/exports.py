@@ -259,6 +259,9 @@ SESSION_COLUMNS = [
     "decision",
     "created_at",
     "completed_at",
+    "loop",
+    "answered_step",
+    "trained_step",
 ]
 
 
@@ -266,7 +269,9 @@ def sessions_table(*, session: Session, study: Study | None) -> Table:
     """One row per feedback session, in order within each run: its env step, size, the labels given in it and the
     participant's total so far, its status (open, labelled, decided), how many recent-behaviour clips the session's
     end page showed and how many of those episodes reached the goal (the environment's success; never shown to the
-    participant, empty where the trainer did not say), and the participant's decision."""
+    participant, empty where the trainer did not say), the participant's decision, and the trainer's loop with the env
+    steps at which the session's labels reached it and were trained on (``session_step`` is the step it was asked at;
+    in the synchronous loop all three are equal)."""
     n_labels = (
         select(QueryPair.session_id, func.count(Label.id).label("n"))
         .join(Label, Label.query_id == QueryPair.id)
@@ -325,6 +330,9 @@ def sessions_table(*, session: Session, study: Study | None) -> Table:
                 fs.decision,
                 fs.created_at,
                 fs.completed_at,
+                fs.loop,
+                fs.answered_step,
+                fs.trained_step,
             ]
         )
     return Table(columns=list(SESSION_COLUMNS), rows=rows)

@@ -24,7 +24,9 @@ REFRESH_S = 10
 PAGE_HEADERS = {
     "Cache-Control": "no-store",
     "X-Frame-Options": "DENY",
-    "Referrer-Policy": "no-referrer",
+    # not no-referrer: with it Chromium posts the login and logout forms with `Origin: null`; same-origin still sends
+    # no referrer to other sites
+    "Referrer-Policy": "same-origin",
     "X-Content-Type-Options": "nosniff",
 }
 

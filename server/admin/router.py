@@ -5,9 +5,9 @@ from __future__ import annotations
 
 from fastapi import APIRouter
 
-from server.admin import pages, researcher, service
-from server.admin.schemas import BehaviourTruth, QueryTruth
-from server.core.deps import AdminDep, SessionDep
+from server.admin import moderation, pages, researcher, service
+from server.admin.schemas import BehaviourTruth, QueryTruth, StudyLink
+from server.core.deps import AdminDep, SessionDep, SettingsDep
 from server.core.params import PathId
 from server.core.responses import EADMIN
 
@@ -34,5 +34,18 @@ def behaviour_truth(slug: str, pid: str, session: SessionDep, _: AdminDep) -> Be
     return service.behaviour_truth(session=session, slug=slug, pid=pid)
 
 
+@router.get(
+    "/api/admin/studies/{slug}/links/{pid}",
+    response_model=StudyLink,
+    responses={**EADMIN, 404: {"description": "no such study"}, 422: {"description": "not a participant id"}},
+)
+def study_link(slug: str, pid: str, session: SessionDep, settings: SettingsDep, _: AdminDep) -> StudyLink:
+    """A signed link for participant ``pid`` of study ``slug`` (for scripts that recruit, and simulated
+    participants); the same signature ``prefstudy study link`` prints."""
+    return service.study_link(session=session, settings=settings, slug=slug, pid=pid)
+
+
 router.include_router(researcher.router)
+router.include_router(moderation.router)
+router.include_router(moderation.forms)
 router.include_router(pages.router)

@@ -13,3 +13,12 @@ class QueryTruth(BaseModel):
 class BehaviourTruth(BaseModel):
     session_index: int | None
     success: list[float | None]
+
+
+class StudyLink(BaseModel):
+    """A participant's signed study link (what ``prefstudy study link`` prints)."""
+
+    pid: str
+    sig: str
+    path: str
+    """``/study/<slug>?pid=...&sig=...``, relative to the server's public origin."""

@@ -11,9 +11,13 @@ from sqlalchemy import Select, func, select
 from sqlalchemy.orm import Session
 
 from server.admin import exports
-from server.admin.schemas import BehaviourTruth, QueryTruth
+from server.admin.schemas import BehaviourTruth, QueryTruth, StudyLink
+from server.core.db import writes
+from server.core.models_base import utcnow
+from server.core.security import link_signature
+from server.core.settings import Settings
 from server.labels.models import Label
-from server.participants.models import Participant
+from server.participants.models import Participant, new_session_nonce
 from server.queries.models import BehaviourClip, FeedbackSession, QueryPair
 from server.runs.models import Run, RunMetric
 from server.studies.models import Study
@@ -210,3 +214,39 @@ def behaviour_truth(*, session: Session, slug: str, pid: str) -> BehaviourTruth:
         select(BehaviourClip).where(BehaviourClip.session_id == fs.id).order_by(BehaviourClip.position)
     )
     return BehaviourTruth(session_index=fs.index, success=[c.success for c in clips])
+
+
+@writes
+def cancel_run(*, session: Session, run_id: int) -> Run:
+    """End a run that has not finished (its worker is told to stop by its next heartbeat) and the participant's
+    part in the study (their pages show the end, reason ``cancelled``). A finished run stays as it was."""
+    run = get_run(session=session, run_id=run_id)
+    now = utcnow()
+    if run.status in ("pending", "running"):
+        run.status, run.phase, run.finished_at = "finished", "cancelled by the researcher", now
+        participant = session.get(Participant, run.participant_id)
+        if participant is not None and participant.finished_at is None:
+            participant.finished_at, participant.finish_reason = now, "cancelled"
+    session.commit()
+    return run
+
+
+@writes
+def revoke_participant(*, session: Session, participant_id: int) -> None:
+    """End every session of a participant: their cookies stop working (they enter again with their proof)."""
+    participant = session.get(Participant, participant_id)
+    if participant is None:
+        raise HTTPException(status.HTTP_404_NOT_FOUND, f"no participant {participant_id}")
+    participant.session_nonce = new_session_nonce()
+    session.commit()
+
+
+def study_link(*, session: Session, settings: Settings, slug: str, pid: str) -> StudyLink:
+    """The signed link of ``pid`` for study ``slug`` (404 for no such study, 422 for an id no one can have)."""
+    from urllib.parse import urlencode
+
+    study = get_study(session=session, slug=slug)
+    if not pid.strip() or len(pid) > 128 or "\x00" in pid:
+        raise HTTPException(status.HTTP_422_UNPROCESSABLE_CONTENT, "a participant id is 1 to 128 characters")
+    sig = link_signature(settings, study.slug, pid)
+    return StudyLink(pid=pid, sig=sig, path=f"/study/{study.slug}?{urlencode({'pid': pid, 'sig': sig})}")

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import functools
 import threading
+import weakref
 from collections.abc import Callable
 from typing import ParamSpec, TypeVar
 
@@ -17,6 +18,28 @@ R = TypeVar("R")
 # At least as many connections as request threads (anyio's default of 40): a sync dependency holds its connection
 # while the endpoint waits for a thread, so a smaller pool can deadlock under load until the pool times out.
 POOL_SIZE = 48
+
+
+SQLITE_SYNCHRONOUS = "FULL"
+"""SQLite's ``synchronous`` level: FULL, with WAL, makes every committed (so acknowledged) write survive a power
+loss, at the cost of one fsync per commit."""
+
+
+class WriterLock:
+    """The lock a process's SQLite writers queue on (an object, so that tests can watch it)."""
+
+    def __init__(self) -> None:
+        self._lock = threading.Lock()
+
+    def acquire(self) -> None:
+        self._lock.acquire()
+
+    def release(self) -> None:
+        self._lock.release()
+
+
+engine_writer_locks: weakref.WeakKeyDictionary[Engine, WriterLock] = weakref.WeakKeyDictionary()
+"""Each SQLite engine's writer lock."""
 
 
 class Base(DeclarativeBase):
@@ -35,13 +58,16 @@ def make_engine(url: str) -> Engine:
             cur = dbapi_conn.cursor()
             cur.execute("PRAGMA journal_mode=WAL")
             cur.execute("PRAGMA foreign_keys=ON")
-            cur.execute("PRAGMA synchronous=NORMAL")
+            # FULL, not NORMAL: under WAL, NORMAL does not fsync at COMMIT, so a label acknowledged just before a
+            # power loss could vanish; FULL fsyncs the WAL at every commit (docs: README, Operations, Durability)
+            cur.execute(f"PRAGMA synchronous={SQLITE_SYNCHRONOUS}")
             cur.execute("PRAGMA busy_timeout=30000")
             cur.close()
 
         # Writers of this process queue on a lock before BEGIN IMMEDIATE: a waiting thread wakes the moment the
         # writer before it ends, where SQLite's own busy handler would poll with sleeps of up to 100 ms.
-        writer = threading.Lock()
+        writer = WriterLock()
+        engine_writer_locks[engine] = writer
 
         @event.listens_for(engine, "begin")
         def _sqlite_begin(conn):
@@ -59,10 +85,27 @@ def make_engine(url: str) -> Engine:
             conn.info["prefstudy_writer"] = True
 
         @event.listens_for(engine, "commit")
-        @event.listens_for(engine, "rollback")
-        def _sqlite_end(conn):
+        def _sqlite_commit(conn):
+            # the event comes before the driver's commit: COMMIT here, so that the lock is released only once the
+            # transaction is durable and SQLite's own lock is free (the driver's commit that follows finds no open
+            # transaction and does nothing)
             if conn.info.pop("prefstudy_writer", False):
-                writer.release()
+                try:
+                    dbapi_conn = conn.connection.dbapi_connection
+                    if dbapi_conn.in_transaction:
+                        dbapi_conn.execute("COMMIT")
+                finally:
+                    writer.release()
+
+        @event.listens_for(engine, "rollback")
+        def _sqlite_rollback(conn):
+            if conn.info.pop("prefstudy_writer", False):
+                try:
+                    dbapi_conn = conn.connection.dbapi_connection
+                    if dbapi_conn.in_transaction:
+                        dbapi_conn.execute("ROLLBACK")
+                finally:
+                    writer.release()
 
         return engine
     return create_engine(url, pool_size=POOL_SIZE, max_overflow=0, pool_pre_ping=True)

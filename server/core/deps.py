@@ -16,6 +16,7 @@ from server.core.params import PathId
 from server.core.security import COOKIE_NAME, bearer, check_bearer
 from server.core.settings import Settings
 from server.participants.models import Participant
+from server.participants.ratelimit import check_entry_rate
 from server.participants.service import authenticate as authenticate_participant
 from server.runs.models import Run
 from server.runs.service import authenticate_run
@@ -103,6 +104,25 @@ def current_participant(request: Request, session: SessionDep, settings: Setting
 
 CurrentParticipant = Annotated[Participant, Depends(current_participant)]
 """The participant whose session cookie the request carries; 401 without a valid one."""
+
+
+def cookie_participant(request: Request, session: SessionDep, settings: SettingsDep) -> Participant | None:
+    try:
+        return current_participant(request, session, settings)
+    except HTTPException:
+        return None
+
+
+CookieParticipant = Annotated[Participant | None, Depends(cookie_participant)]
+"""The participant whose session cookie the request carries, or None (no cookie, or an invalid one)."""
+
+
+def limit_entry(request: Request, settings: SettingsDep) -> None:
+    check_entry_rate(request, settings)
+
+
+EntryRateLimit = Annotated[None, Depends(limit_entry)]
+"""Entering a study or consenting: one token of the client's bucket (429 when it is empty)."""
 
 
 def current_study(participant: CurrentParticipant, session: SessionDep) -> Study:

@@ -13,7 +13,7 @@ from starlette.datastructures import Headers
 from starlette.responses import Response
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
-from server.core.settings import Settings
+from server.core.settings import Settings, normalise_origin
 from server.core.templates import error_page
 
 CLIP_UPLOAD = re.compile(r"^/api/trainer/runs/[^/]+/clips/[^/]+$")
@@ -85,23 +85,44 @@ class BodyLimit:
 
 class SameOriginWrites:
     """Refuse state-changing requests a browser sends from another site (cross-site request forgery) with a 403: the
-    participant and admin cookies are SameSite, and this checks Origin / Sec-Fetch-Site as well. Workers and
+    participant and admin cookies are SameSite, and this checks Sec-Fetch-Site and Origin as well. Workers and
     scripts send neither header and pass."""
 
-    def __init__(self, app: ASGIApp) -> None:
+    def __init__(self, app: ASGIApp, settings: Settings) -> None:
         self.app = app
+        self.settings = settings
 
     async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
-        if scope["type"] == "http" and scope["method"] in WRITE_METHODS and cross_site(Headers(scope=scope)):
+        if (
+            scope["type"] == "http"
+            and scope["method"] in WRITE_METHODS
+            and cross_site(Headers(scope=scope), self.settings.public_origin)
+        ):
             await JSONResponse({"detail": "cross-site request refused"}, status_code=403)(scope, receive, send)
             return
         await self.app(scope, receive, send)
 
 
-def cross_site(headers: Headers) -> bool:
-    """Whether a browser says the request comes from another site (Sec-Fetch-Site), or its Origin is not this host."""
+def cross_site(headers: Headers, public_origin: str = "") -> bool:
+    """Whether a browser's write comes from another origin.
+
+    A browser that sends Sec-Fetch-Site (every current one; scripts cannot forge it in a browser) is believed:
+    only ``same-origin`` (a page of this server) and ``none`` (the user's own action) pass. This matters because a
+    page with ``Referrer-Policy: no-referrer`` makes Chromium post its forms with ``Origin: null``. Without that
+    header the Origin decides: it must be ``public_origin`` when one is configured (behind a proxy), else the
+    request's Host; ``X-Forwarded-Host`` is never trusted (any client can send it). ``Origin: null`` is refused.
+    """
+    fetch_site = headers.get("sec-fetch-site")
+    if fetch_site is not None:
+        return fetch_site not in ("same-origin", "none")
     origin = headers.get("origin")
-    host = headers.get("x-forwarded-host") or headers.get("host")
-    if headers.get("sec-fetch-site") == "cross-site":
+    if origin is None:
+        return False
+    if origin == "null":
         return True
-    return origin is not None and (origin == "null" or urlsplit(origin).netloc != host)
+    if public_origin:
+        try:
+            return normalise_origin(origin) != public_origin
+        except ValueError:
+            return True
+    return urlsplit(origin).netloc != headers.get("host")

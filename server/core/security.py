@@ -9,13 +9,11 @@ import secrets
 
 from fastapi import HTTPException, Response, status
 from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
-from itsdangerous import BadSignature, URLSafeSerializer
+from itsdangerous import BadSignature, SignatureExpired, URLSafeTimedSerializer
 
 from server.core.settings import Settings
 
 COOKIE_NAME = "prefstudy_participant"
-COOKIE_MAX_AGE = 60 * 60 * 24 * 30
-"""Seconds a participant's session cookie lasts."""
 bearer = HTTPBearer(auto_error=False)
 
 
@@ -39,32 +37,49 @@ def check_bearer(creds: HTTPAuthorizationCredentials | None, expected: str, what
         raise HTTPException(status.HTTP_403_FORBIDDEN, f"wrong {what} token")
 
 
-def cookie_serializer(settings: Settings) -> URLSafeSerializer:
-    return URLSafeSerializer(settings.secret_key, salt="participant")
+def cookie_serializer(settings: Settings) -> URLSafeTimedSerializer:
+    return URLSafeTimedSerializer(settings.secret_key, salt="participant")
 
 
-def participant_cookie(settings: Settings, participant_id: int) -> str:
-    return cookie_serializer(settings).dumps({"p": participant_id})
+def participant_cookie(settings: Settings, participant_id: int, nonce: str) -> str:
+    """Signed: the participant's id and session nonce, and (by the timed serializer) when it was issued."""
+    return cookie_serializer(settings).dumps({"p": participant_id, "n": nonce})
 
 
-def set_participant_cookie(response: Response, settings: Settings, participant_id: int) -> None:
+def set_participant_cookie(response: Response, settings: Settings, participant_id: int, nonce: str) -> None:
     """The participant's session cookie (set on entering a study, by the API or the study page)."""
     response.set_cookie(
         COOKIE_NAME,
-        participant_cookie(settings, participant_id),
+        participant_cookie(settings, participant_id, nonce),
         httponly=True,
         samesite="lax",
         secure=settings.cookie_secure,
-        max_age=COOKIE_MAX_AGE,
+        max_age=settings.participant_session_seconds,
         path="/",
     )
 
 
-def participant_id_from_cookie(raw: str | None, settings: Settings) -> int:
-    """The participant id a session cookie holds; 401 without one or for an invalid one."""
+def participant_session_from_cookie(raw: str | None, settings: Settings) -> tuple[int, str]:
+    """The participant id and session nonce a session cookie holds; 401 without one, for an invalid one, and for
+    one issued more than ``participant_session_seconds`` ago (whatever the browser's own expiry says)."""
     if not raw:
         raise HTTPException(status.HTTP_401_UNAUTHORIZED, "no participant session: open the study link first")
     try:
-        return int(cookie_serializer(settings).loads(raw)["p"])
+        data = cookie_serializer(settings).loads(raw, max_age=settings.participant_session_seconds)
+        return int(data["p"]), str(data["n"])
+    except SignatureExpired:
+        raise HTTPException(
+            status.HTTP_401_UNAUTHORIZED, "participant session expired: open the study link again"
+        ) from None
     except (BadSignature, KeyError, TypeError, ValueError):
         raise HTTPException(status.HTTP_401_UNAUTHORIZED, "invalid participant session cookie") from None
+
+
+def link_signature(settings: Settings, slug: str, pid: str) -> str:
+    """The ``sig`` of a signed participant link (``prefstudy study link``): an HMAC of the study and the id."""
+    msg = f"prefstudy-link\0{slug}\0{pid}".encode()
+    return hmac.new(settings.secret_key.encode(), msg, hashlib.sha256).hexdigest()[:32]
+
+
+def link_signature_ok(settings: Settings, slug: str, pid: str, sig: str | None) -> bool:
+    return bool(sig) and hmac.compare_digest(link_signature(settings, slug, pid).encode(), (sig or "").encode())

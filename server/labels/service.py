@@ -42,6 +42,11 @@ def submit(*, session: Session, participant: Participant, study: Study, data: La
             status.HTTP_422_UNPROCESSABLE_CONTENT,
             f"choice {data.choice!r} is not allowed in this study ({', '.join(study.allowed_answers)})",
         )
+    # the session's row is locked (PostgreSQL; SQLite's writer lock serializes anyway) before the label is added:
+    # of two last labels sent at once, the second waits here and then counts the first's, so one of them completes
+    # the session (under READ COMMITTED each would otherwise count only its own and the session never completes)
+    fs = session.get(FeedbackSession, pair.session_id, with_for_update=True, populate_existing=True)
+    assert fs is not None
     existing = session.scalar(select(Label).where(Label.query_id == pair.id))
     if existing is not None:
         if existing.choice != data.choice:
@@ -68,8 +73,6 @@ def submit(*, session: Session, participant: Participant, study: Study, data: La
                 status.HTTP_409_CONFLICT, f"query {pair.id} is already labelled {existing.choice!r}"
             ) from None
         return _ack(existing, duplicate=True)
-    fs = session.get(FeedbackSession, pair.session_id)
-    assert fs is not None
     n = (
         session.scalar(
             select(func.count())

@@ -17,6 +17,8 @@ from server.core.templates import NO_STORE, error_page, templates
 from server.pages import service
 from server.participants import service as participants
 from server.participants.models import Participant
+from server.participants.ratelimit import check_entry_rate
+from server.participants.schemas import EnterRequest
 from server.studies.models import Study
 from server.studies.service import get_study
 
@@ -67,24 +69,80 @@ def home(request: Request) -> HTMLResponse:
 
 @router.get("/study/{slug}", response_class=HTMLResponse)
 def study_page(slug: str, request: Request, session: SessionDep, settings: SettingsDep) -> HTMLResponse:
-    """Arrive (``?PROLIFIC_PID=..&STUDY_ID=..&SESSION_ID=..`` or ``?pid=..``; the same as POST
-    /api/studies/{slug}/enter, and it sets the same cookie) or come back (the cookie), then see where you are."""
+    """Arrive (``?PROLIFIC_PID=..&STUDY_ID=..&SESSION_ID=..`` or ``?pid=..&sig=..``; the same as POST
+    /api/studies/{slug}/enter, and it sets the same cookie) or come back (the cookie), then see where you are.
+
+    A link naming someone else than the participant whose cookie the browser holds changes nothing: it asks first
+    (``switch.html``, whose form posts to :func:`switch_form`)."""
     try:
         study = get_study(session=session, slug=slug)
         data = service.arrival(dict(request.query_params))
     except HTTPException as e:
         return _error(request, e)
+    current = service.participant_from_cookie(request=request, session=session, settings=settings, study=study)
     if data is None:
-        p = service.participant_from_cookie(request=request, session=session, settings=settings, study=study)
-        if p is None:
+        if current is None:
             return _page(request, "ask_id.html", study=study)
-        return _show(request, session, p, study)
+        return _show(request, session, current, study)
+    if service.is_someone_else(current, data):
+        params = service.arrival_params(data)
+        return _page(request, "switch.html", study=study, participant=current, params=params)
+    p = _enter(request, session, settings, study, data, current)
+    if isinstance(p, HTMLResponse):
+        return p
+    response = _show(request, session, p, study)
+    set_participant_cookie(response, settings, p.id, p.session_nonce)
+    return response
+
+
+def _enter(
+    request: Request,
+    session: SessionDep,
+    settings: SettingsDep,
+    study: Study,
+    data: EnterRequest,
+    current: Participant | None,
+) -> Participant | HTMLResponse:
+    """The participant a link enters (rate-limited per client), or the error page."""
     try:
-        p = participants.enter(session=session, study=study, data=data)
+        check_entry_rate(request, settings)
+        return participants.enter(session=session, study=study, data=data, current=current, settings=settings)
     except HTTPException as e:
         return _error(request, e, study)
-    response = _show(request, session, p, study)
-    set_participant_cookie(response, settings, p.id)
+
+
+@router.post("/study/{slug}/enter", response_model=None)
+async def switch_form(
+    slug: str, request: Request, session: SessionDep, settings: SettingsDep
+) -> HTMLResponse | RedirectResponse:
+    """The confirmation page's form (``switch.html``): enter as the participant the link named (its ids as hidden
+    fields), replacing this browser's session."""
+    try:
+        raw = await request.body()
+    except HTTPException as e:
+        return _error(request, e)
+    form = {k: v[0] for k, v in parse_qs(raw.decode("utf-8", "replace")).items()}
+    return await run_in_threadpool(_switch, slug, form, request, session, settings)
+
+
+def _switch(
+    slug: str, form: dict[str, str], request: Request, session: SessionDep, settings: SettingsDep
+) -> HTMLResponse | RedirectResponse:
+    found = _returning(slug, request, session, settings)
+    if isinstance(found, HTMLResponse):
+        return found
+    study, current = found
+    try:
+        data = service.arrival(form)
+    except HTTPException as e:
+        return _error(request, e, study)
+    if data is None:
+        return _error(request, HTTPException(422, "this form does not say which participant to continue as"), study)
+    p = _enter(request, session, settings, study, data, current)
+    if isinstance(p, HTMLResponse):
+        return p
+    response = RedirectResponse(f"/study/{slug}", status.HTTP_303_SEE_OTHER)
+    set_participant_cookie(response, settings, p.id, p.session_nonce)
     return response
 
 
@@ -115,6 +173,7 @@ def _consent(
     if answer not in ("agree", "decline"):
         return _error(request, HTTPException(422, "choose 'I agree' or 'I do not agree'"), study)
     try:
+        check_entry_rate(request, settings)
         participants.consent(
             session=session,
             participant=p,

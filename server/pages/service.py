@@ -18,12 +18,13 @@ from server.participants.schemas import EnterRequest
 from server.queries.service import next_for
 from server.studies.models import Study
 
-ID_PARAMS = ("PROLIFIC_PID", "STUDY_ID", "SESSION_ID", "pid")
+ID_PARAMS = ("PROLIFIC_PID", "STUDY_ID", "SESSION_ID", "pid", "sig")
 Page = Literal["consent", "declined", "study", "completion"]
 
 
 def arrival(params: dict[str, str]) -> EnterRequest | None:
-    """The ids in a study link (Prolific's PROLIFIC_PID, STUDY_ID, SESSION_ID, or a plain pid); None without one.
+    """The ids in a study link (Prolific's PROLIFIC_PID, STUDY_ID, SESSION_ID, or a plain pid and its link's sig);
+    None without one.
 
     Raises 422 (in words) for an id that is too long or holds a NUL character."""
     given = {k: params[k].strip() for k in ID_PARAMS if params.get(k, "").strip()}
@@ -46,6 +47,16 @@ def participant_from_cookie(
     except HTTPException:
         return None
     return p if p.study_id == study.id else None
+
+
+def arrival_params(data: EnterRequest) -> dict[str, str]:
+    """The link's ids as the hidden fields of the confirmation form (``switch.html``)."""
+    return {k: v for k, v in data.model_dump().items() if k in ID_PARAMS and v}
+
+
+def is_someone_else(current: Participant | None, data: EnterRequest) -> bool:
+    """Whether a study link names another participant than the one whose cookie the browser holds."""
+    return current is not None and current.external_id != (data.PROLIFIC_PID or data.pid or "").strip()
 
 
 def page_for(*, session: Session, participant: Participant, study: Study) -> Page:

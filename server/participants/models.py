@@ -1,5 +1,6 @@
 from __future__ import annotations
 
+import secrets
 from datetime import datetime
 
 from sqlalchemy import ForeignKey, Integer, String, UniqueConstraint
@@ -7,6 +8,10 @@ from sqlalchemy.orm import Mapped, mapped_column
 
 from server.core.db import Base
 from server.core.models_base import UTCDateTime, utcnow
+
+
+def new_session_nonce() -> str:
+    return secrets.token_urlsafe(16)
 
 
 class Participant(Base):
@@ -23,4 +28,6 @@ class Participant(Base):
     declined_at: Mapped[datetime | None] = mapped_column(UTCDateTime, nullable=True)
     finished_at: Mapped[datetime | None] = mapped_column(UTCDateTime, nullable=True)
     finish_reason: Mapped[str | None] = mapped_column(String(32), nullable=True)
+    session_nonce: Mapped[str] = mapped_column(String(64), default=new_session_nonce, server_default="")
+    """In every session cookie of this participant; a new one (an admin's revoke) ends all their sessions."""
     created_at: Mapped[datetime] = mapped_column(UTCDateTime, default=utcnow)

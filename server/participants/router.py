@@ -2,7 +2,14 @@ from __future__ import annotations
 
 from fastapi import APIRouter, Response
 
-from server.core.deps import CurrentParticipant, CurrentStudy, SessionDep, SettingsDep
+from server.core.deps import (
+    CookieParticipant,
+    CurrentParticipant,
+    CurrentStudy,
+    EntryRateLimit,
+    SessionDep,
+    SettingsDep,
+)
 from server.core.responses import EPARTICIPANT
 from server.core.security import set_participant_cookie
 from server.participants import service
@@ -15,15 +22,28 @@ router = APIRouter(tags=["participants"])
 @router.post(
     "/api/studies/{slug}/enter",
     response_model=ParticipantState,
-    responses={404: {"description": "no such study"}, 422: {"description": "no participant id"}},
+    responses={
+        403: {"description": "an unsigned pid link where one is required, or re-entry without proof"},
+        404: {"description": "no such study"},
+        422: {"description": "no participant id"},
+        429: {"description": "too many entries from this client"},
+    },
 )
 def enter(
-    slug: str, data: EnterRequest, response: Response, session: SessionDep, settings: SettingsDep
+    slug: str,
+    data: EnterRequest,
+    response: Response,
+    session: SessionDep,
+    settings: SettingsDep,
+    current: CookieParticipant,
+    _: EntryRateLimit,
 ) -> ParticipantState:
-    """Arrive at a study (with PROLIFIC_PID or pid); sets the participant's session cookie. Idempotent."""
+    """Arrive at a study (with PROLIFIC_PID, STUDY_ID, SESSION_ID, or pid and the signed link's sig); sets the
+    participant's session cookie. Idempotent. An existing participant other than the cookie's is entered only with
+    the SESSION_ID (and STUDY_ID) of their first entry, or a signed link."""
     study = get_study(session=session, slug=slug)
-    p = service.enter(session=session, study=study, data=data)
-    set_participant_cookie(response, settings, p.id)
+    p = service.enter(session=session, study=study, data=data, current=current, settings=settings)
+    set_participant_cookie(response, settings, p.id, p.session_nonce)
     return service.state(session=session, participant=p, study=study)
 
 
@@ -35,10 +55,19 @@ def me(participant: CurrentParticipant, study: CurrentStudy, session: SessionDep
 @router.post(
     "/api/me/consent",
     response_model=ParticipantState,
-    responses={**EPARTICIPANT, 409: {"description": "wrong consent version, or already declined/consented"}},
+    responses={
+        **EPARTICIPANT,
+        409: {"description": "wrong consent version, or already declined/consented"},
+        429: {"description": "too many entries from this client"},
+        503: {"description": "the study has max_pending_runs runs waiting for a worker: try again later"},
+    },
 )
 def consent(
-    data: ConsentRequest, participant: CurrentParticipant, study: CurrentStudy, session: SessionDep
+    data: ConsentRequest,
+    participant: CurrentParticipant,
+    study: CurrentStudy,
+    session: SessionDep,
+    _: EntryRateLimit,
 ) -> ParticipantState:
     """Agree (creates the participant's run, once) or decline (no run)."""
     p = service.consent(

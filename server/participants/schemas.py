@@ -17,6 +17,8 @@ class EnterRequest(Input):
     STUDY_ID: str | None = Field(None, max_length=128)
     SESSION_ID: str | None = Field(None, max_length=128)
     pid: str | None = Field(None, max_length=128)
+    sig: str | None = Field(None, max_length=128)
+    """The signature of a signed participant link (``prefstudy study link``), for ``pid``."""
 
 
 class ConsentRequest(Input):

@@ -1,13 +1,15 @@
 from __future__ import annotations
 
+import hmac
+
 from fastapi import HTTPException, status
-from sqlalchemy import select
+from sqlalchemy import func, select
 from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session
 
 from server.core.db import writes
 from server.core.models_base import utcnow
-from server.core.security import participant_id_from_cookie
+from server.core.security import link_signature_ok, participant_session_from_cookie
 from server.core.settings import Settings
 from server.participants.models import Participant
 from server.participants.schemas import EnterRequest, ParticipantState
@@ -16,26 +18,68 @@ from server.studies.models import Study
 
 
 def authenticate(*, session: Session, cookie: str | None, settings: Settings) -> Participant:
-    """The participant a session cookie names; 401 without a valid cookie or for one naming no participant."""
-    participant = session.get(Participant, participant_id_from_cookie(cookie, settings))
+    """The participant a session cookie names; 401 without a valid, unexpired cookie, for one naming no participant,
+    and for one whose session nonce is not the participant's (revoked)."""
+    participant_id, nonce = participant_session_from_cookie(cookie, settings)
+    participant = session.get(Participant, participant_id)
     # end the read transaction here: on SQLite it holds the write lock (BEGIN IMMEDIATE), and the endpoint may wait
     # for a worker thread before it runs
     session.commit()
     if participant is None:
         raise HTTPException(status.HTTP_401_UNAUTHORIZED, "participant session refers to no participant")
+    if not participant.session_nonce or not hmac.compare_digest(participant.session_nonce.encode(), nonce.encode()):
+        raise HTTPException(status.HTTP_401_UNAUTHORIZED, "participant session was ended: open the study link again")
     return participant
 
 
+def _same(recorded: str | None, given: str | None) -> bool:
+    return recorded is not None and given is not None and hmac.compare_digest(recorded.encode(), given.encode())
+
+
+def check_reentry(*, participant: Participant, data: EnterRequest, signed: bool) -> None:
+    """A participant who exists already is entered again only with proof beyond their id: Prolific's SESSION_ID
+    (and STUDY_ID) as recorded at their first entry, or a signed link. 403 otherwise (nothing changes)."""
+    if data.PROLIFIC_PID:
+        study_ok = participant.prolific_study_id is None or _same(participant.prolific_study_id, data.STUDY_ID)
+        if _same(participant.prolific_session_id, data.SESSION_ID) and study_ok:
+            return
+        raise HTTPException(
+            status.HTTP_403_FORBIDDEN,
+            "this Prolific ID has already entered this study from another Prolific session: please continue in the "
+            "browser where you started, or open the study from Prolific again",
+        )
+    if not signed:
+        raise HTTPException(
+            status.HTTP_403_FORBIDDEN,
+            "this participant ID is already taking part: please continue in the browser where you started, or open "
+            "the personal study link you were given",
+        )
+
+
 @writes
-def enter(*, session: Session, study: Study, data: EnterRequest) -> Participant:
-    """Find or create the participant of ``study`` with this external id (a returning participant resumes)."""
+def enter(
+    *, session: Session, study: Study, data: EnterRequest, current: Participant | None, settings: Settings
+) -> Participant:
+    """Find or create the participant of ``study`` with this external id (a returning participant resumes).
+
+    ``current`` is the participant whose valid cookie the browser sent: they re-enter as themselves freely. Anyone
+    else re-entering an existing participant needs the proof of :func:`check_reentry`; a ``pid`` entry to a study
+    with ``require_signed_links`` needs the link's signature (403 without)."""
     external = data.PROLIFIC_PID or data.pid
     if not external or not external.strip():
         raise HTTPException(status.HTTP_422_UNPROCESSABLE_CONTENT, "a participant id is required: PROLIFIC_PID or pid")
     external = external.strip()
+    signed = not data.PROLIFIC_PID and link_signature_ok(settings, study.slug, external, data.sig)
+    if not data.PROLIFIC_PID and study.require_signed_links and not signed:
+        raise HTTPException(
+            status.HTTP_403_FORBIDDEN,
+            "this study link is not valid: it must be the personal link you were given, exactly as it was sent",
+        )
     q = select(Participant).where(Participant.study_id == study.id, Participant.external_id == external)
     found = session.scalar(q)
     if found is not None:
+        if current is None or current.id != found.id:
+            check_reentry(participant=found, data=data, signed=signed)
         return found
     p = Participant(
         study_id=study.id, external_id=external, prolific_study_id=data.STUDY_ID, prolific_session_id=data.SESSION_ID
@@ -47,6 +91,7 @@ def enter(*, session: Session, study: Study, data: EnterRequest) -> Participant:
         session.rollback()
         found = session.scalar(q)
         assert found is not None
+        check_reentry(participant=found, data=data, signed=signed)
         return found
     session.refresh(p)
     return p
@@ -78,6 +123,17 @@ def consent(*, session: Session, participant: Participant, study: Study, agree: 
         participant.consent_at = utcnow()
         participant.consent_version = version
     if run_of(session=session, participant=participant) is None:
+        # one consent at a time per study counts the waiting runs (PostgreSQL: the study row's lock; SQLite: the
+        # write transaction)
+        session.execute(select(Study.id).where(Study.id == study.id).with_for_update())
+        pending = session.scalar(select(func.count(Run.id)).where(Run.study_id == study.id, Run.status == "pending"))
+        if (pending or 0) >= study.max_pending_runs:
+            raise HTTPException(
+                status.HTTP_503_SERVICE_UNAVAILABLE,
+                "the study is full right now: too many participants are waiting to start. Please try again in a "
+                "few minutes",
+                headers={"Retry-After": "120"},
+            )
         session.add(Run(study_id=study.id, participant_id=participant.id))
     try:
         session.commit()

@@ -33,6 +33,11 @@ class FeedbackSession(Base):
     decision: Mapped[str | None] = mapped_column(String(16), nullable=True)
     created_at: Mapped[datetime] = mapped_column(UTCDateTime, default=utcnow)
     completed_at: Mapped[datetime | None] = mapped_column(UTCDateTime, nullable=True)
+    # reported by the worker once it has learned from the session: the trainer's loop (synchronous or pipelined),
+    # the env step at which the last label reached it and the step at which it trained on them (``step``: asked)
+    loop: Mapped[str | None] = mapped_column(String(16), nullable=True)
+    answered_step: Mapped[int | None] = mapped_column(Integer, nullable=True)
+    trained_step: Mapped[int | None] = mapped_column(Integer, nullable=True)
 
 
 class QueryPair(Base):

@@ -15,7 +15,7 @@ from server.core.responses import ERUN
 from server.participants.schemas import DecisionRequest
 from server.participants.service import require_consent
 from server.queries import service
-from server.queries.schemas import BehaviourIn, NextView, PairIn, SessionIn, SessionLabels, SessionOut
+from server.queries.schemas import BehaviourIn, NextView, PairIn, SessionIn, SessionLabels, SessionOut, TrainedIn
 from server.runs.service import authenticate_run
 
 router = APIRouter()
@@ -42,7 +42,9 @@ async def put_clip(sha: str, request: Request, run: RunDep, session: SessionDep,
     if not SHA_RE.match(sha):
         raise HTTPException(status.HTTP_422_UNPROCESSABLE_CONTENT, "clip name must be a lowercase hex sha256")
     body = await request.body()
-    await run_in_threadpool(service.store_clip, session=session, clip_dir=settings.clip_dir, sha=sha, body=body)
+    await run_in_threadpool(
+        service.store_clip, session=session, run=run, clip_dir=settings.clip_dir, sha=sha, body=body
+    )
 
 
 @router.post("/api/trainer/runs/{run_id}/sessions", response_model=SessionOut, tags=["trainer"], responses=ERUN)
@@ -62,6 +64,17 @@ def create_session(data: SessionIn, run: RunDep, session: SessionDep, response: 
 def add_pair(index: PathId, data: PairIn, run: RunDep, session: SessionDep) -> None:
     """Add one pair (its two clips already uploaded); the participant can label it at once."""
     service.add_pair(session=session, run=run, index=index, data=data)
+
+
+@router.post(
+    "/api/trainer/runs/{run_id}/sessions/{index}/trained",
+    status_code=status.HTTP_204_NO_CONTENT,
+    tags=["trainer"],
+    responses={**ERUN, 409: {"description": "the session was asked at another step"}},
+)
+def session_trained(index: PathId, data: TrainedIn, run: RunDep, session: SessionDep) -> None:
+    """Record that the worker has learned from the session (idempotent: a resumed worker may report it again)."""
+    service.session_trained(session=session, run=run, index=index, data=data)
 
 
 @router.post(

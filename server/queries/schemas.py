@@ -25,6 +25,15 @@ class PairIn(Input):
     true_return1: float | None = None
 
 
+class TrainedIn(Input):
+    """The worker has learned from a session's labels: which loop ran, and the env steps of each stage."""
+
+    loop: Literal["synchronous", "pipelined"]
+    asked_step: int = Field(ge=0, le=INT_MAX)
+    answered_step: int = Field(ge=0, le=INT_MAX)
+    trained_step: int = Field(ge=0, le=INT_MAX)
+
+
 class BehaviourIn(Input):
     clips: list[str] = Field(min_length=1, max_length=4)
     success: list[float | None] = Field(default_factory=list)
@@ -40,6 +49,9 @@ class SessionOut(BaseModel):
 
 class LabelOut(BaseModel):
     position: int
+    segment0: str
+    """The segments of the pair the label is for, so a worker checks it is the pair it asked."""
+    segment1: str
     query_id: int
     choice: str
     y: float | None

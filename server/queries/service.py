@@ -26,8 +26,10 @@ from server.queries.schemas import (
     SessionIn,
     SessionLabels,
     SessionOut,
+    TrainedIn,
 )
 from server.runs.models import Run
+from server.runs.service import hold, run_writes
 from server.studies.models import Study
 
 MP4_MAGIC = b"ftyp"
@@ -37,9 +39,10 @@ def clip_path(clip_dir: Path, sha: str) -> Path:
     return clip_dir / sha[:2] / f"{sha}.mp4"
 
 
-def store_clip(*, session: Session, clip_dir: Path, sha: str, body: bytes) -> bool:
-    """Write a clip under its content hash (atomically: temp file, fsync, rename), then record it. Idempotent.
-    (The body's size limit is the middleware's: :mod:`server.core.middleware`.)"""
+def store_clip(*, session: Session, run: Run, clip_dir: Path, sha: str, body: bytes) -> bool:
+    """Write a clip under its content hash (atomically: temp file, fsync, rename, fsync of the directory), then
+    record it. Idempotent; a clip whose row exists but whose file is missing (lost in a crash, deleted by hand) is
+    written again. (The body's size limit is the middleware's: :mod:`server.core.middleware`.)"""
     if not body:
         raise HTTPException(status.HTTP_422_UNPROCESSABLE_CONTENT, "clip is empty")
     if hashlib.sha256(body).hexdigest() != sha:
@@ -47,27 +50,30 @@ def store_clip(*, session: Session, clip_dir: Path, sha: str, body: bytes) -> bo
     if body[4:8] != MP4_MAGIC:
         raise HTTPException(status.HTTP_415_UNSUPPORTED_MEDIA_TYPE, "clip is not an mp4 file")
     begin_write(session)
-    if session.get(Clip, sha) is not None:
-        return False
+    try:
+        hold(session=session, run=run)
+    except BaseException:
+        session.rollback()
+        raise
     path = clip_path(clip_dir, sha)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    if not path.exists():
-        fd, tmp = tempfile.mkstemp(dir=path.parent, suffix=".part")
-        try:
-            with os.fdopen(fd, "wb") as f:
-                f.write(body)
-                f.flush()
-                os.fsync(f.fileno())
-            os.replace(tmp, path)
-        except OSError as e:  # disk full, read-only volume: nothing is recorded, the worker retries the upload
-            Path(tmp).unlink(missing_ok=True)
-            raise HTTPException(
-                status.HTTP_507_INSUFFICIENT_STORAGE,
-                f"the server could not write the clip ({e.strerror or e}); nothing was stored, upload it again",
-            ) from None
-        except BaseException:
-            Path(tmp).unlink(missing_ok=True)
-            raise
+    recorded = session.get(Clip, sha) is not None
+    if recorded and path.exists():
+        session.commit()
+        return False
+    try:
+        write_file_durably(path, body)
+    except OSError as e:  # disk full, read-only volume, no directory: nothing is recorded, the worker retries
+        session.rollback()
+        raise HTTPException(
+            status.HTTP_507_INSUFFICIENT_STORAGE,
+            f"the server could not write the clip ({e.strerror or e}); nothing was stored, upload it again",
+        ) from None
+    except BaseException:
+        session.rollback()
+        raise
+    if recorded:
+        session.commit()
+        return True
     session.add(Clip(sha256=sha, size=len(body)))
     try:
         session.commit()
@@ -76,7 +82,36 @@ def store_clip(*, session: Session, clip_dir: Path, sha: str, body: bytes) -> bo
     return True
 
 
-@writes
+def write_file_durably(path: Path, body: bytes) -> None:
+    """Write ``path`` so that it survives a power loss once this returns: a temp file beside it, written and
+    fsynced, renamed over ``path``, then the directory fsynced (the rename is an entry of the directory). A new
+    shard directory is fsynced into its parent as well."""
+    new_dir = not path.parent.exists()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    if new_dir:
+        fsync_dir(path.parent.parent)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, suffix=".part")
+    try:
+        with os.fdopen(fd, "wb") as f:
+            f.write(body)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+    fsync_dir(path.parent)
+
+
+def fsync_dir(path: Path) -> None:
+    fd = os.open(path, os.O_RDONLY | getattr(os, "O_DIRECTORY", 0))
+    try:
+        os.fsync(fd)
+    finally:
+        os.close(fd)
+
+
+@run_writes
 def create_session(*, session: Session, run: Run, data: SessionIn) -> SessionOut:
     """Open feedback session ``index`` of a run; a repeat (a resumed worker) returns the existing one."""
     existing = session.scalar(
@@ -115,9 +150,11 @@ def get_session_row(*, session: Session, run: Run, index: int) -> FeedbackSessio
     return fs
 
 
-@writes
+@run_writes
 def add_pair(*, session: Session, run: Run, index: int, data: PairIn) -> bool:
-    """Add one pair to an open session (idempotent on position); its clips must have been uploaded."""
+    """Add one pair to an open session (idempotent on position); its clips must have been uploaded. A pair at a
+    position that holds a different pair (other segments or clips: a worker that resumed differently, or took the
+    run over) is refused with a 409, so that no label is given to one pair and read back as another's."""
     fs = get_session_row(session=session, run=run, index=index)
     if data.position >= fs.size:
         raise HTTPException(
@@ -126,19 +163,34 @@ def add_pair(*, session: Session, run: Run, index: int, data: PairIn) -> bool:
     for sha in (data.clip0, data.clip1):
         if session.get(Clip, sha) is None:
             raise HTTPException(status.HTTP_422_UNPROCESSABLE_CONTENT, f"clip {sha} was not uploaded")
-    if session.scalar(select(QueryPair.id).where(QueryPair.session_id == fs.id, QueryPair.position == data.position)):
-        return False
-    session.add(QueryPair(session_id=fs.id, run_id=run.id, **data.model_dump()))
-    run.phase = "waiting for labels"
-    try:
-        session.commit()
-    except IntegrityError:
-        session.rollback()
-        return False
-    return True
+    stored = session.scalar(select(QueryPair).where(QueryPair.session_id == fs.id, QueryPair.position == data.position))
+    if stored is None:
+        session.add(QueryPair(session_id=fs.id, run_id=run.id, **data.model_dump()))
+        run.phase = "waiting for labels"
+        try:
+            session.commit()
+            return True
+        except IntegrityError:  # the same position uploaded concurrently
+            session.rollback()
+            stored = session.scalar(
+                select(QueryPair).where(QueryPair.session_id == fs.id, QueryPair.position == data.position)
+            )
+            assert stored is not None
+    if (stored.segment0, stored.segment1, stored.clip0, stored.clip1) != (
+        data.segment0,
+        data.segment1,
+        data.clip0,
+        data.clip1,
+    ):
+        raise HTTPException(
+            status.HTTP_409_CONFLICT,
+            f"session {index} of run {run.id} holds another pair at position {data.position} "
+            f"(segments {stored.segment0}, {stored.segment1})",
+        )
+    return False
 
 
-@writes
+@run_writes
 def add_behaviour(*, session: Session, run: Run, index: int, data: BehaviourIn) -> None:
     fs = get_session_row(session=session, run=run, index=index)
     for sha in data.clips:
@@ -152,17 +204,42 @@ def add_behaviour(*, session: Session, run: Run, index: int, data: BehaviourIn) 
     session.commit()
 
 
+@run_writes
+def session_trained(*, session: Session, run: Run, index: int, data: TrainedIn) -> None:
+    """The worker's report that it has learned from session ``index``: the loop and the env steps of each stage."""
+    fs = get_session_row(session=session, run=run, index=index)
+    if data.asked_step != fs.step:
+        raise HTTPException(
+            status.HTTP_409_CONFLICT,
+            f"session {index} of run {run.id} was asked at step {fs.step}, not {data.asked_step}",
+        )
+    if not data.asked_step <= data.answered_step <= data.trained_step:
+        raise HTTPException(
+            status.HTTP_422_UNPROCESSABLE_CONTENT, "steps must satisfy asked_step <= answered_step <= trained_step"
+        )
+    fs.loop, fs.answered_step, fs.trained_step = data.loop, data.answered_step, data.trained_step
+    session.commit()
+
+
 def session_labels(*, session: Session, run: Run, index: int) -> SessionLabels:
     fs = get_session_row(session=session, run=run, index=index)
     rows = session.execute(
-        select(QueryPair.position, Label)
+        select(QueryPair.position, QueryPair.segment0, QueryPair.segment1, Label)
         .join(Label, Label.query_id == QueryPair.id)
         .where(QueryPair.session_id == fs.id)
         .order_by(QueryPair.position)
     ).all()
     labels = [
-        LabelOut(position=pos, query_id=lab.query_id, choice=lab.choice, y=lab.y, response_ms=lab.response_ms)
-        for pos, lab in rows
+        LabelOut(
+            position=pos,
+            segment0=seg0,
+            segment1=seg1,
+            query_id=lab.query_id,
+            choice=lab.choice,
+            y=lab.y,
+            response_ms=lab.response_ms,
+        )
+        for pos, seg0, seg1, lab in rows
     ]
     participant = session.get(Participant, run.participant_id)
     finished = participant is not None and participant.finished_at is not None

@@ -2,7 +2,11 @@
 
 from __future__ import annotations
 
+import functools
+import hmac
+from collections.abc import Callable
 from datetime import timedelta
+from typing import ParamSpec, TypeVar
 
 from fastapi import HTTPException, status
 from sqlalchemy import and_, or_, select, update
@@ -17,6 +21,8 @@ from server.runs.models import Run, RunMetric
 from server.runs.schemas import ClaimResponse, FinishIn, MetricIn, Progress
 from server.studies.models import Study
 
+P = ParamSpec("P")
+R = TypeVar("R")
 TRAIN_FIELDS = ("env_id", "algo", "feedback_budget", "queries_per_session", "feedback_every", "segment_length", "steps")
 
 
@@ -84,6 +90,8 @@ def list_runs(*, session: Session) -> list[Run]:
 
 
 def authenticate_run(*, session: Session, run_id: int, token: str | None) -> Run:
+    """The run whose token this is: 401 without a token; 403 for a wrong one, a superseded one (another worker has
+    claimed the run since) and an unknown run alike, so that the answer tells nobody which run ids exist."""
     if not token:
         raise HTTPException(
             status.HTTP_401_UNAUTHORIZED,
@@ -91,16 +99,47 @@ def authenticate_run(*, session: Session, run_id: int, token: str | None) -> Run
             headers={"WWW-Authenticate": "Bearer"},
         )
     run = session.get(Run, run_id)
-    if run is None:
-        raise HTTPException(status.HTTP_404_NOT_FOUND, f"no run {run_id}")
-    if run.token_hash != hash_token(token):
-        raise HTTPException(status.HTTP_409_CONFLICT, "this token no longer holds the run (claimed by another worker)")
+    if run is None or run.token_hash is None or not hmac.compare_digest(run.token_hash, hash_token(token)):
+        raise HTTPException(status.HTTP_403_FORBIDDEN, WRONG_RUN_TOKEN)
     return run
+
+
+WRONG_RUN_TOKEN = "this token does not hold the run (a wrong token, or the run was claimed by another worker)"
+
+
+def hold(*, session: Session, run: Run, finished_ok: bool = False) -> None:
+    """Check again, inside the write transaction (the run's row locked on PostgreSQL), that the token
+    :func:`authenticate_run` accepted still holds the run: a worker whose lease lapsed and was superseded between its
+    request's authentication and its write writes nothing (403). A finished or failed run's token no longer writes
+    (409) unless ``finished_ok``."""
+    held = run.token_hash
+    session.refresh(run, with_for_update=True)
+    if run.token_hash != held:
+        raise HTTPException(status.HTTP_403_FORBIDDEN, WRONG_RUN_TOKEN)
+    if not finished_ok and run.status in ("finished", "failed"):
+        raise HTTPException(status.HTTP_409_CONFLICT, f"run {run.id} is {run.status}: its token no longer writes")
+
+
+def run_writes(fn: Callable[P, R]) -> Callable[P, R]:
+    """:func:`server.core.db.writes` for a run's worker: the token is checked again (:func:`hold`) in the same
+    transaction as the write."""
+
+    @writes
+    @functools.wraps(fn)
+    def wrapper(*args: P.args, **kwargs: P.kwargs) -> R:
+        run = kwargs["run"]
+        assert isinstance(run, Run)
+        hold(session=kwargs["session"], run=run)  # type: ignore[arg-type]
+        return fn(*args, **kwargs)
+
+    return wrapper
 
 
 @writes
 def heartbeat(*, session: Session, run: Run, progress: Progress, lease_seconds: float) -> bool:
-    """Renew the lease and store progress; returns whether the worker should stop."""
+    """Renew the lease and store progress; returns whether the worker should stop (a finished run's worker is told
+    to stop; nothing is written)."""
+    hold(session=session, run=run, finished_ok=True)
     if run.status == "running":
         run.lease_expires_at = utcnow() + timedelta(seconds=lease_seconds)
         run.phase, run.step, run.feedback_used = progress.phase, progress.step, progress.feedback_used
@@ -111,7 +150,7 @@ def heartbeat(*, session: Session, run: Run, progress: Progress, lease_seconds: 
     return run.status != "running"
 
 
-@writes
+@run_writes
 def add_metric(*, session: Session, run: Run, data: MetricIn) -> None:
     session.add(RunMetric(run_id=run.id, **data.model_dump()))
     run.last_success = data.success_rate
@@ -123,6 +162,9 @@ def add_metric(*, session: Session, run: Run, data: MetricIn) -> None:
 
 @writes
 def finish(*, session: Session, run: Run, data: FinishIn) -> None:
+    """End the run (and the participant's study). A run the participant already ended takes the worker's final
+    counts, and nothing else: its status stays."""
+    hold(session=session, run=run, finished_ok=True)
     now = utcnow()
     reason = data.reason
     if data.step is not None:

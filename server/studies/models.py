@@ -3,7 +3,7 @@ from __future__ import annotations
 from datetime import datetime
 from typing import Any
 
-from sqlalchemy import JSON, Integer, String, Text
+from sqlalchemy import JSON, Boolean, Integer, String, Text
 from sqlalchemy.orm import Mapped, mapped_column
 
 from server.core.db import Base
@@ -30,4 +30,8 @@ class Study(Base):
     completion_url: Mapped[str | None] = mapped_column(String(500), nullable=True)
     completion_code: Mapped[str | None] = mapped_column(String(64), nullable=True)
     trainer_options: Mapped[dict[str, Any]] = mapped_column(JSON, default=dict)
+    require_signed_links: Mapped[bool] = mapped_column(Boolean, default=True, server_default="0")
+    """A ``pid`` entry needs the signature of ``prefstudy study link`` (studies made before 0003: false)."""
+    max_pending_runs: Mapped[int] = mapped_column(Integer, default=50, server_default="50")
+    """Consent is refused while the study has this many runs no worker has claimed yet."""
     created_at: Mapped[datetime] = mapped_column(UTCDateTime, default=utcnow)

@@ -1,7 +1,7 @@
 from __future__ import annotations
 
 import re
-from typing import Any
+from typing import Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, field_validator
 
@@ -30,6 +30,21 @@ class StudyCreate(Input):
     completion_url: str | None = Field(None, max_length=500)
     completion_code: str | None = Field(None, max_length=64, description="sent as ?cc=CODE to completion_url")
     trainer_options: dict[str, Any] = Field(default_factory=dict, description="extra `prefstudy train` options")
+    loop: Literal["pipelined", "synchronous"] = Field(
+        "pipelined",
+        description="pipelined: the agent keeps training while a session is labelled, so the next one is ready soon "
+        "after the last answer; synchronous: the paper's loop, the agent stops while people label",
+    )
+    max_steps_ahead: int | None = Field(
+        None, ge=0, le=INT_MAX, description="pipelined: steps the agent may run ahead of unanswered labels"
+    )
+    clips: bool = Field(
+        True, description="false: an oracle-only (simulated) study; pairs are uploaded without rendering clips"
+    )
+    require_signed_links: bool = Field(
+        True, description="a pid entry needs a signed link from `prefstudy study link` (Prolific entries never do)"
+    )
+    max_pending_runs: int = Field(50, gt=0, le=INT_MAX, description="consent waits while this many runs are unclaimed")
 
     @field_validator("slug")
     @classmethod
@@ -79,3 +94,5 @@ class StudyAdmin(StudyPublic):
     completion_url: str | None
     completion_code: str | None
     trainer_options: dict[str, Any]
+    require_signed_links: bool
+    max_pending_runs: int

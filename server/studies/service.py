@@ -22,7 +22,15 @@ def create_study(*, session: Session, data: StudyCreate) -> Study:
             status.HTTP_422_UNPROCESSABLE_CONTENT,
             f"env_id {data.env_id!r} is not of the form metaworld/<task> or dmc/<task>",
         )
-    study = Study(**data.model_dump())
+    # the loop settings and clips=false travel to the worker with the trainer options (they are options of its run)
+    values = data.model_dump(exclude={"loop", "max_steps_ahead", "clips"})
+    options = {"loop": data.loop, **values["trainer_options"]}
+    if data.max_steps_ahead is not None:
+        options["max_steps_ahead"] = data.max_steps_ahead
+    if not data.clips:
+        options["clips"] = False
+    values["trainer_options"] = options
+    study = Study(**values)
     session.add(study)
     try:
         session.commit()

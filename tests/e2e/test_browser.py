@@ -360,10 +360,13 @@ def test_participant_labels_two_sessions_with_the_keyboard(browser, live, clips)
     page.wait_for_timeout(200)
     assert [(q, c) for q, _, c, _, _ in live.labels()] == [(q0, "left"), (q1, "right")]
 
-    # the same participant in another browser (any tab): the same pair, no second run
+    # the same participant in another browser (any tab), with the ids of the first entry: the same pair, no second
+    # run; the Prolific id alone (someone who knows it) gets a page in words and changes nothing
     other = browser.new_context(viewport={"width": 1280, "height": 720})
     op = other.new_page()
-    op.goto(f"{live.base}/study/demo?PROLIFIC_PID=prolific-1")
+    r = op.goto(f"{live.base}/study/demo?PROLIFIC_PID=prolific-1")
+    assert r.status == 403 and "already entered this study" in op.locator("main").inner_text()
+    op.goto(f"{live.base}/study/demo?PROLIFIC_PID=prolific-1&STUDY_ID=st-1&SESSION_ID=se-1")
     assert ready_pair(op) == q2
     other.close()
     assert live.count(Run) == 1 and live.count(Participant) == 1
@@ -504,6 +507,17 @@ def test_pages_explain_problems_in_words(browser, live):
     page.keyboard.press("Enter")
     page.wait_for_selector("body[data-page=consent]")
     assert page.locator(".who code").inner_text() == "typed-pid"
+    # a link for another id asks first: staying keeps this browser's participant, switching is a button press
+    page.goto(f"{live.base}/study/demo?pid=someone-else")
+    assert page.locator("body").get_attribute("data-page") == "switch"
+    shot(page, "11-switch")
+    page.locator("#stay").click()
+    page.wait_for_selector("body[data-page=consent]")
+    assert page.locator(".who code").inner_text() == "typed-pid"
+    page.goto(f"{live.base}/study/demo?pid=someone-else")
+    page.locator("#switch").click()
+    page.wait_for_selector("body[data-page=consent]")
+    assert page.locator(".who code").inner_text() == "someone-else"
     # the consent form of a participant whose cookie is gone
     ctx.clear_cookies()
     page.locator("#agree").click()

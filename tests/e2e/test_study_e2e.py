@@ -4,6 +4,7 @@ with 2 participants on Meta-World window-open with tiny budgets, on SQLite and o
 from __future__ import annotations
 
 import csv
+import itertools
 import os
 import socket
 import subprocess
@@ -17,6 +18,7 @@ import pytest
 from sqlalchemy import create_engine, select
 from sqlalchemy.orm import Session
 
+from server.cli import wait_healthy
 from server.core.all_models import BehaviourClip, Clip, FeedbackSession, Label, Participant, QueryPair, Run
 from tests.server.conftest import study_body
 
@@ -62,17 +64,14 @@ def serve(
         "PREFSTUDY_LEASE_SECONDS": str(lease_s),
         "PYTHONPATH": str(ROOT),
     }
-    proc = start(["serve", "--port", str(port)], env, tmp_path / f"server-{time.monotonic_ns()}.log")
+    log = tmp_path / f"server-{time.monotonic_ns()}.log"
+    proc = start(["serve", "--port", str(port)], env, log)
     base = f"http://127.0.0.1:{port}"
-    deadline = time.monotonic() + 60
-    while True:
-        try:
-            if httpx.get(f"{base}/healthz", timeout=1).status_code == 200:
-                return proc, base, env
-        except httpx.TransportError:
-            pass
-        assert proc.poll() is None and time.monotonic() < deadline, (tmp_path / "server.log").read_text()
-        time.sleep(0.2)
+    try:
+        wait_healthy(base, proc, timeout_s=60)
+    except RuntimeError as e:
+        raise AssertionError(f"{e}\n{log.read_text()}") from None
+    return proc, base, env
 
 
 @pytest.fixture
@@ -146,6 +145,8 @@ def test_two_participants_label_through_the_platform(platform, db_url):
             "3",  # plays oracle-3 and oracle-4
             "--timeout-s",
             "400",
+            "--answer-s",
+            "0.3,0.6",  # people take a moment per pair: the pipelined agent trains meanwhile
         ],
         env=env,
         cwd=ROOT,
@@ -186,6 +187,14 @@ def test_two_participants_label_through_the_platform(platform, db_url):
                 ).all()
                 assert len(shown) == 2 and all(success in (0.0, 1.0) for success, _ in shown), shown
                 assert fs.completed_at is not None and all(t <= fs.completed_at for _, t in shown)
+            # new studies run the pipelined loop: the agent stepped on while each session was open, within the cap
+            # (max_steps_ahead = feedback_every), and the server knows when each session was trained on
+            sessions = s.scalars(select(FeedbackSession).where(FeedbackSession.run_id == run.id)).all()
+            for fs in sessions:
+                assert fs.loop == "pipelined", fs.loop
+                assert fs.step < fs.answered_step <= fs.trained_step <= fs.step + 500, vars(fs)
+            asked = sorted(fs.step for fs in sessions)
+            assert asked[0] == 1000 and all(b - a >= 500 and b % 500 == 0 for a, b in itertools.pairwise(asked))
             # the labels the worker trained on, session by session, with the same segments
             with (tmp / "worker" / "runs" / f"run-{run.id}" / "queries.csv").open() as f:
                 trained = {

@@ -80,6 +80,7 @@ def settings(db_url, tmp_path) -> Settings:
         secret_key="test-secret",
         lease_seconds=30.0,
         long_poll_seconds=2.0,
+        entry_burst=100_000,  # many entries from one test client; tests/server/test_entry.py tries the limit
     )
 
 
@@ -109,6 +110,7 @@ def study_body(**kw) -> dict:
         consent_version="1",
         task_text="Open the window.",
         allowed_answers=["left", "right"],
+        require_signed_links=False,  # plain ?pid= entries; tests/server/test_entry.py tries signed links
     )
     body.update(kw)
     return body

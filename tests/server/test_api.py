@@ -210,7 +210,7 @@ def test_trainer_auth_lease_and_idempotent_uploads(client, app, settings):
         s.commit()
     second = claim(client, "w2")
     assert second["run_id"] == first["run_id"] and second["resume"]
-    assert client.post(f"/api/trainer/runs/{first['run_id']}/heartbeat", json={}, headers=h1).status_code == 409
+    assert client.post(f"/api/trainer/runs/{first['run_id']}/heartbeat", json={}, headers=h1).status_code == 403
     h2 = {"Authorization": f"Bearer {second['token']}"}
     r = client.post(
         f"/api/trainer/runs/{first['run_id']}/sessions", json={"index": 0, "step": 1, "size": 1}, headers=h2

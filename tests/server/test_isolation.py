@@ -30,7 +30,7 @@ FRAMEWORK = {"/openapi.json", "/docs", "/docs/oauth2-redirect", "/redoc", "/heal
 NOT_PARTICIPANT = ("/api/admin/", "/admin", "/api/trainer/")
 # names of request fields that refer to stored objects (queries, pairs, clips, runs, sessions, labels)
 ID_NAME = re.compile(r"^(id|sha|index)$|_(id|sha|index)$|^(query|pair|clip|run|session|label)")
-ARRIVAL = {"PROLIFIC_PID", "STUDY_ID", "SESSION_ID", "pid"}
+ARRIVAL = {"PROLIFIC_PID", "STUDY_ID", "SESSION_ID", "pid", "sig"}
 """The ids of a study link: who the participant is (Prolific's ids), not ids of stored objects."""
 
 
@@ -212,6 +212,12 @@ def case_enter(w: World) -> None:
             r = c.post("/api/studies/demo/enter", json={"pid": f"newcomer{i}"})
         assert r.status_code == 200 and r.json()["participant_id"] not in (w.pid_a, w.pid_b), name
         assert not r.json()["consented"]
+    for name, c in [*w.strangers(), ("A's cookie", w.a)]:
+        for ids in ({"PROLIFIC_PID": PIDS[1]}, {"PROLIFIC_PID": PIDS[1], "STUDY_ID": "s1", "SESSION_ID": "guess"}):
+            with w.unchanged(f"entering as B with B's id only ({name})"):
+                r = c.post("/api/studies/demo/enter", json=ids)
+            assert r.status_code == 403 and "set-cookie" not in r.headers, name
+            w.shows_nothing_of_b(r.text, "enter as B")
     with w.unchanged("A entering again"):
         r = w.a.post("/api/studies/demo/enter", json={"PROLIFIC_PID": PIDS[0]})
     assert r.status_code == 200 and r.json()["participant_id"] == w.pid_a
@@ -340,6 +346,20 @@ def case_consent_form(w: World) -> None:
         assert w.a.post("/study/demo/consent", data=form, follow_redirects=False).status_code == 303
 
 
+def case_switch_form(w: World) -> None:
+    """POST /study/{slug}/enter (the switch page's form): B's id alone, or with a wrong SESSION_ID, enters no one,
+    whatever cookie the browser holds; A's own ids with A's cookie keep A."""
+    for name, c in [*w.strangers(), ("A's cookie", w.a)]:
+        for form in ({"PROLIFIC_PID": PIDS[1]}, {"PROLIFIC_PID": PIDS[1], "STUDY_ID": "s1", "SESSION_ID": "y"}):
+            with w.unchanged(f"the switch form as B ({name})"):
+                r = c.post("/study/demo/enter", data=form, follow_redirects=False)
+            assert r.status_code == 403 and "set-cookie" not in r.headers, f"{name}: {r.status_code}"
+            w.shows_nothing_of_b(r.text, f"the switch form ({name})")
+    with w.unchanged("A's switch form for A"):
+        r = w.a.post("/study/demo/enter", data={"PROLIFIC_PID": PIDS[0]}, follow_redirects=False)
+    assert r.status_code == 303 and w.a.get("/api/me").json()["participant_id"] == w.pid_a
+
+
 def case_task_page(w: World) -> None:
     """GET /study/{slug}/task: a browser that is not a consented participant of the study goes to the study page."""
     page_of_nobody(w, "GET", "/study/demo/task", 303)
@@ -360,6 +380,7 @@ SWEEP: dict[tuple[str, str], Callable[[World], None]] = {
     ("GET", "/study/{slug}"): case_study_page,
     ("POST", "/study/{slug}/consent"): case_consent_form,
     ("GET", "/study/{slug}/task"): case_task_page,
+    ("POST", "/study/{slug}/enter"): case_switch_form,
     ("POST", "/api/me/finish"): case_finish,  # last: it ends A's study
 }
 TAKES_IDS = {("GET", "/api/clips/{sha}.mp4"), ("POST", "/api/me/labels")}
@@ -406,7 +427,7 @@ def test_participants_see_and_change_only_their_own(world):
 
 def test_a_runs_token_cannot_touch_another_run(world):
     """The worker side of the same rule: every route of a run (enumerated from the app), called for B's run with A's
-    run token, the worker token or no token, is refused before it reads or changes anything of B's run: 409 (the
+    run token, the worker token or no token, is refused before it reads or changes anything of B's run: 403 (the
     token does not hold that run) or 401 (no token)."""
     w = world
     prefix = "/api/trainer/runs/{run_id}/"
@@ -426,5 +447,5 @@ def test_a_runs_token_cannot_touch_another_run(world):
             kw: dict[str, Any] = {"content": clip} if method == "PUT" else {"json": {}} if method == "POST" else {}
             with w.unchanged(f"{method} {url} with {name}"):
                 r = w.a.request(method, url, headers=headers, **kw)
-            assert r.status_code == (409 if token else 401), f"{method} {url} with {name}: {r.status_code} {r.text}"
+            assert r.status_code == (403 if token else 401), f"{method} {url} with {name}: {r.status_code} {r.text}"
             w.shows_nothing_of_b(r.text, f"{method} {url} with {name}")

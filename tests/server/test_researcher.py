@@ -321,7 +321,7 @@ def walk(routes):
 
 def admin_routes(app) -> list[tuple[str, str]]:
     """Every (method, path) of the admin API and the admin pages, path parameters filled in."""
-    fill = {"slug": "demo", "kind": "counts", "run_id": "1", "query_id": "1", "pid": "alice"}
+    fill = {"slug": "demo", "kind": "counts", "run_id": "1", "query_id": "1", "pid": "alice", "participant_id": "1"}
     public = {"/admin/login", "/admin/logout", "/admin/static/admin.css"}
     out = []
     for route in walk(app.routes):

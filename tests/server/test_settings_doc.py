@@ -1,7 +1,8 @@
-"""README's settings table against server/core/settings.py: every setting has its row, with its default and docstring.
+"""The settings table of docs/operations.md against server/core/settings.py: every setting has its row, with its
+default and docstring.
 
 The table is generated from the Settings fields and their docstrings: `python tests/server/test_settings_doc.py`
-prints it, to paste into README.md's "## Operations" section.
+prints it, to paste into docs/operations.md's "## Settings" section.
 """
 
 from __future__ import annotations
@@ -14,6 +15,8 @@ from trainer.options import field_docs
 
 ROOT = Path(__file__).resolve().parents[2]
 GENERATOR = "tests/server/test_settings_doc.py"
+DOC = "docs/operations.md"
+SECTION = "\n## Settings\n"
 ROW = re.compile(r"^\| `(PREFSTUDY_[A-Z_]+)` \|")
 
 
@@ -42,9 +45,9 @@ def table() -> str:
     return "\n".join(lines)
 
 
-def operations_section() -> str:
-    text = (ROOT / "README.md").read_text()
-    start = text.index("\n## Operations\n")
+def settings_section() -> str:
+    text = (ROOT / DOC).read_text()
+    start = text.index(SECTION)
     end = text.find("\n## ", start + 1)
     return text[start : end if end != -1 else len(text)]
 
@@ -53,16 +56,16 @@ def test_every_setting_has_a_docstring():
     assert set(docstrings()) == set(Settings.model_fields)
 
 
-def test_readme_table_lists_every_setting_as_generated():
-    section = operations_section()
+def test_settings_table_lists_every_setting_as_generated():
+    section = settings_section()
     rows = {m.group(1): line for line in section.splitlines() if (m := ROW.match(line))}
     expected = {f"PREFSTUDY_{name.upper()}" for name in Settings.model_fields}
     missing, unknown = sorted(expected - set(rows)), sorted(set(rows) - expected)
-    assert not missing, f"README's settings table lacks {missing}: regenerate it (python {GENERATOR})"
-    assert not unknown, f"README's settings table lists {unknown}, which are not settings"
+    assert not missing, f"{DOC}'s settings table lacks {missing}: regenerate it (python {GENERATOR})"
+    assert not unknown, f"{DOC}'s settings table lists {unknown}, which are not settings"
     for line in table().splitlines()[2:]:
         name = ROW.match(line).group(1)  # type: ignore[union-attr]
-        assert rows[name] == line, f"README's row of {name} differs from the generated one:\n{rows[name]}\n{line}"
+        assert rows[name] == line, f"{DOC}'s row of {name} differs from the generated one:\n{rows[name]}\n{line}"
 
 
 if __name__ == "__main__":

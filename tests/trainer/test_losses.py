@@ -1,4 +1,4 @@
-"""Hand-computed values for every reward-learning loss (trainer/aux_losses.py)."""
+"""Hand-computed values for every reward-learning loss (trainer/losses.py)."""
 
 import math
 

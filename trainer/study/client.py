@@ -23,6 +23,13 @@ class RunLost(ApiError):
     """The run's token no longer holds it (another worker claimed it after our lease expired)."""
 
 
+def _detail(r: httpx.Response) -> str:
+    try:
+        return str(r.json().get("detail", r.text))
+    except ValueError:
+        return r.text
+
+
 def _request(http: httpx.Client, method: str, url: str, retry_s: float, **kw: Any) -> httpx.Response:
     deadline, delay = time.monotonic() + retry_s, 0.2
     while True:
@@ -33,14 +40,14 @@ def _request(http: httpx.Client, method: str, url: str, retry_s: float, **kw: An
                 raise
         else:
             if r.status_code < 500:
-                if r.status_code == 409 and "claimed by another worker" in r.text:
-                    raise RunLost(r.status_code, r.json().get("detail", r.text))
+                if r.status_code == 403 and "/api/trainer/runs/" in url:
+                    # the run's token no longer holds it (the server answers a superseded, foreign or wrong token
+                    # alike, so as not to tell which runs exist)
+                    raise RunLost(r.status_code, _detail(r))
+                if r.status_code == 409 and "token no longer writes" in r.text:
+                    raise RunLost(r.status_code, _detail(r))  # the run has ended (finished, cancelled)
                 if r.status_code >= 400:
-                    try:
-                        detail = r.json().get("detail", r.text)
-                    except ValueError:
-                        detail = r.text
-                    raise ApiError(r.status_code, str(detail))
+                    raise ApiError(r.status_code, _detail(r))
                 return r
             if time.monotonic() > deadline:
                 raise ApiError(r.status_code, r.text)
@@ -98,6 +105,12 @@ class RunClient:
 
     def session_labels(self, index: int, wait_s: float) -> dict[str, Any]:
         return self._call("GET", f"/sessions/{index}/labels", params={"wait": wait_s}).json()
+
+    def session_trained(self, index: int, *, loop: str, asked_step: int, answered_step: int, trained_step: int) -> None:
+        """Record that the session's labels have been learned from, and at which env steps it was asked, answered
+        and trained on."""
+        body = {"loop": loop, "asked_step": asked_step, "answered_step": answered_step, "trained_step": trained_step}
+        self._call("POST", f"/sessions/{index}/trained", json=body)
 
     def post_metric(self, step: int, feedback_used: int, success_rate: float, values: dict[str, Any]) -> None:
         self._call(

@@ -13,7 +13,7 @@ import logging
 import random
 import threading
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any
 
 import httpx
@@ -51,6 +51,11 @@ class LabellerConfig:
     """Give up after this long."""
     poll_s: float = 0.3
     """Seconds between polls while the agent trains."""
+    max_sessions: int = 0
+    """End the study (decision stop) at the end of this many sessions (0 = go on until the run ends)."""
+    answer_s: str = "0"
+    """Seconds a simulated participant takes per pair before answering: a number, or LO,HI for a time drawn
+    uniformly (seeded per participant), like a person watching both clips and deciding."""
 
 
 @dataclass
@@ -59,16 +64,42 @@ class ParticipantResult:
     labels: int
     sessions: int
     finish: str
+    waits: list[float] = field(default_factory=list)
+    """Seconds from the last answer of each session to the next session's first pair (the participant's wait)."""
+    labelling_s: float = 0.0
+    """Seconds spent on pairs (from a pair appearing to its answer), all sessions."""
+
+
+def answer_times(spec: str) -> tuple[float, float]:
+    """``--answer-s``: "3" -> (3, 3); "2,8" -> (2, 8); anything else is a ValueError saying what is wrong."""
+    try:
+        parts = [float(x) for x in spec.split(",")]
+    except ValueError:
+        parts = []
+    if len(parts) == 1:
+        parts = parts * 2
+    if len(parts) != 2 or not 0 <= parts[0] <= parts[1] or not all(np.isfinite(parts)):
+        raise ValueError(f"--answer-s must be SECONDS or LO,HI with 0 <= LO <= HI, got {spec!r}")
+    return parts[0], parts[1]
 
 
 def play(cfg: LabellerConfig, n: int, admin: dict[str, str]) -> ParticipantResult:
     pid = f"{cfg.pid_prefix}-{n}"
     teacher = make_teacher(cfg.teacher, np.random.default_rng(cfg.seed * 1000 + n))
     rnd = random.Random(cfg.seed * 1000 + n)
+    pace = random.Random(cfg.seed * 1000 + n + 500)
+    lo, hi = answer_times(cfg.answer_s)
     labels = sessions = 0
+    waits: list[float] = []
+    labelling = 0.0
+    last_answer: float | None = None  # when the last pair of a session was answered (None: within a session)
+    shown: set[int] = set()
     deadline = time.monotonic() + cfg.timeout_s
     with httpx.Client(base_url=cfg.server, timeout=60) as http:
-        r = http.post(f"/api/studies/{cfg.study}/enter", json={"pid": pid})
+        # the signed link a recruiter would send (studies may admit only signed pid links)
+        link = http.get(f"/api/admin/studies/{cfg.study}/links/{pid}", headers=admin)
+        link.raise_for_status()
+        r = http.post(f"/api/studies/{cfg.study}/enter", json={"pid": pid, "sig": link.json()["sig"]})
         r.raise_for_status()
         study = http.get(f"/api/studies/{cfg.study}").json()
         http.post(
@@ -82,9 +113,15 @@ def play(cfg: LabellerConfig, n: int, admin: dict[str, str]) -> ParticipantResul
                 continue
             state = nxt["state"]
             if state == "finished":
-                return ParticipantResult(pid, labels, sessions, "finished")
+                return ParticipantResult(pid, labels, sessions, "finished", waits, labelling)
             if state == "query":
                 q = nxt["query"]
+                appeared = time.monotonic()
+                if last_answer is not None and q["session_index"] not in shown:
+                    waits.append(appeared - last_answer)
+                    last_answer = None
+                shown.add(q["session_index"])
+                time.sleep(pace.uniform(lo, hi))
                 truth = http.get(f"/api/admin/queries/{q['query_id']}/truth", headers=admin).json()
                 ans = teacher.label(np.array([[truth["true_return0"]]]), np.array([[truth["true_return1"]]]))
                 y = float(ans.labels[0])
@@ -100,9 +137,12 @@ def play(cfg: LabellerConfig, n: int, admin: dict[str, str]) -> ParticipantResul
                 if r.status_code not in (200, 201):
                     raise RuntimeError(f"label refused: {r.status_code} {r.text}")
                 labels += r.status_code == 201
+                labelling += time.monotonic() - appeared
+                if q.get("ask_goal"):  # the session's last pair
+                    last_answer = time.monotonic()
             elif state == "session_end":
                 sessions += 1
-                decision = "continue"
+                decision = "stop" if cfg.max_sessions and sessions >= cfg.max_sessions else "continue"
                 if cfg.stop_rule == "both-succeed":
                     ok = http.get(f"/api/admin/studies/{cfg.study}/participants/{pid}/behaviour", headers=admin)
                     success = ok.json()["success"] if ok.status_code == 200 else []
@@ -111,7 +151,7 @@ def play(cfg: LabellerConfig, n: int, admin: dict[str, str]) -> ParticipantResul
                 http.post("/api/me/decision", json={"decision": decision}).raise_for_status()
             else:
                 time.sleep(cfg.poll_s)
-    return ParticipantResult(pid, labels, sessions, "timeout")
+    return ParticipantResult(pid, labels, sessions, "timeout", waits, labelling)
 
 
 def run_labeller(cfg: LabellerConfig) -> list[ParticipantResult]:
@@ -123,6 +163,7 @@ def run_labeller(cfg: LabellerConfig) -> list[ParticipantResult]:
         raise ValueError("--stop-rule must be budget or both-succeed")
     if cfg.first < 1:
         raise ValueError(f"--first must be at least 1, got {cfg.first}")
+    answer_times(cfg.answer_s)
     token = cfg.admin_token or os.environ.get("PREFSTUDY_ADMIN_TOKEN", "dev-admin-token")
     admin = {"Authorization": f"Bearer {token}"}
     results: list[ParticipantResult | None] = [None] * cfg.participants

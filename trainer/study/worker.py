@@ -21,6 +21,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+import httpx
 import numpy as np
 
 from trainer.config import TrainConfig, resolve
@@ -58,6 +59,9 @@ class WorkerConfig:
     """Clip frame rate (0 = the renderer's default)."""
     render_workers: int = 0
     """Render processes (0 = one per core)."""
+    device: str = "auto"
+    """Where the trainer's networks live: auto (cuda when available), cpu or cuda; a study's own device option is
+    used when this is auto."""
 
 
 class RemoteTeacher:
@@ -68,6 +72,7 @@ class RemoteTeacher:
     def __init__(self, run: RunClient, pool: Any, clip_dir: Path, lease_s: float, env_id: str) -> None:
         self.run, self.pool, self.clip_dir, self.lease_s, self.env_id = run, pool, clip_dir, lease_s, env_id
         self.participant_finished = False
+        self._cancelled = threading.Event()
 
     def set_margin(self, mean_episode_return: float, segment_length: int, episode_length: int) -> None:
         return None  # people need no margin
@@ -79,10 +84,32 @@ class RemoteTeacher:
         from trainer.render.pool import PairRequest
 
         env_id, m = self.env_id, len(session.states)
-        self.run.create_session(session.index, session.step, m)
+        on_server = int(self.run.create_session(session.index, session.step, m).get("pairs", 0))
+        if on_server >= m:
+            return  # a resumed session whose pairs were all uploaded before the worker stopped
         ids = session.segment_ids()
         r0 = session.pairs.seg0.true_reward.sum(1)
         r1 = session.pairs.seg1.true_reward.sum(1)
+
+        def pair(pos: int, clip0: str, clip1: str) -> dict[str, Any]:
+            return {
+                "position": pos,
+                "segment0": ids[pos][0],
+                "segment1": ids[pos][1],
+                "clip0": clip0,
+                "clip1": clip1,
+                "true_return0": float(r0[pos]),
+                "true_return1": float(r1[pos]),
+            }
+
+        if self.pool is None:  # an oracle-only study: nothing is rendered (only the oracle labeller answers)
+            sha = self.placeholder_clip()
+            for position in range(on_server, m):
+                if position == m - 1 and len(session.behaviour_states) >= 2:
+                    success = [float(x) for x in session.behaviour_success[-2:]]
+                    self.run.add_behaviour(session.index, [sha, sha], success)
+                self.run.add_pair(session.index, pair(position, sha, sha))
+            return
         reqs = [
             PairRequest(
                 env_id,
@@ -109,6 +136,9 @@ class RemoteTeacher:
                     f"s{session.index}-b",
                 ),
             )
+        # pairs go up in position order, so a resumed session needs only those from ``on_server`` on
+        todo = [i for i, pos in enumerate(slots) if pos is None or pos >= on_server]
+        reqs, slots = [reqs[i] for i in todo], [slots[i] for i in todo]
         for pos, rendered in zip(slots, self.pool.iter_session(reqs, self.clip_dir), strict=True):
             self.run.put_clip(rendered.clip0, rendered.sha256_0)
             self.run.put_clip(rendered.clip1, rendered.sha256_1)
@@ -116,18 +146,20 @@ class RemoteTeacher:
                 success = [float(x) for x in session.behaviour_success[-2:]]
                 self.run.add_behaviour(session.index, [rendered.sha256_0, rendered.sha256_1], success)
                 continue
-            self.run.add_pair(
-                session.index,
-                {
-                    "position": pos,
-                    "segment0": ids[pos][0],
-                    "segment1": ids[pos][1],
-                    "clip0": rendered.sha256_0,
-                    "clip1": rendered.sha256_1,
-                    "true_return0": float(r0[pos]),
-                    "true_return1": float(r1[pos]),
-                },
-            )
+            self.run.add_pair(session.index, pair(pos, rendered.sha256_0, rendered.sha256_1))
+
+    def placeholder_clip(self) -> str:
+        """An oracle-only study's one clip: a single black 16 x 16 frame, encoded once and stored once by its hash
+        (the server's pairs always name clips); uploaded again for every session (idempotent)."""
+        from trainer.render.encode import clip_sha256, encode_mp4
+
+        path = self.clip_dir / "placeholder.mp4"
+        if not path.exists():
+            self.clip_dir.mkdir(parents=True, exist_ok=True)
+            encode_mp4(np.zeros((1, 16, 16, 3), np.uint8), path, fps=25, hold_last_s=0.0)
+        sha = clip_sha256(path)
+        self.run.put_clip(path, sha)
+        return sha
 
     def collect(self, session: QuerySession) -> TeacherAnswer:
         m = len(session.states)
@@ -135,35 +167,77 @@ class RemoteTeacher:
             got = self.run.session_labels(session.index, wait_s=min(20.0, self.lease_s / 2))
             if got["complete"]:
                 break
+            if self._cancelled.is_set():
+                raise RunEnded(f"run {self.run.run_id} ended while session {session.index} was open")
         labels = np.full(m, np.nan, np.float32)
+        ids = session.segment_ids()
         for lab in got["labels"]:
+            pos = lab["position"]
+            shown = (lab.get("segment0"), lab.get("segment1"))
+            if not 0 <= pos < m or shown != ids[pos]:
+                raise WrongPairs(
+                    f"run {self.run.run_id} session {session.index}: the label at position {pos} is for segments "
+                    f"{shown}, but this session asked {ids[pos] if 0 <= pos < m else 'nothing there'}"
+                )
             if lab["y"] is not None:
                 labels[lab["position"]] = lab["y"]
         self.participant_finished = bool(got["participant_finished"])
         return TeacherAnswer(labels=labels, answered=~np.isnan(labels))
 
+    def trained(
+        self, session: QuerySession, *, loop: str, asked_step: int, answered_step: int, trained_step: int
+    ) -> None:
+        self.run.session_trained(
+            session.index, loop=loop, asked_step=asked_step, answered_step=answered_step, trained_step=trained_step
+        )
+
+    def cancel(self) -> None:
+        """Stop waiting for labels (the run ended); a pending ``collect`` raises :class:`RunEnded`."""
+        self._cancelled.set()
+
+
+class RunEnded(Exception):
+    """The run ended while a session was still open."""
+
+
+class WrongPairs(RuntimeError):
+    """The server's labels are for other segments than the session asked (never trained on)."""
+
 
 class Heartbeat(threading.Thread):
-    """Renews the lease every lease/3 seconds with the latest progress; sets ``stop`` when the server says so."""
+    """Renews the lease every lease/3 seconds with the latest progress; sets ``stop`` when the server says so, and
+    ``lost`` when the server gives the run to another worker or when no heartbeat has succeeded for a whole lease
+    (the server may have handed the run on by then: training must stop before another worker resumes it)."""
 
     def __init__(self, run: RunClient, lease_s: float) -> None:
         super().__init__(daemon=True, name=f"heartbeat-{run.run_id}")
-        self.client, self.period = run, max(lease_s / 3.0, 0.2)
+        self.client, self.lease_s, self.period = run, lease_s, max(lease_s / 3.0, 0.2)
         self.progress: dict[str, Any] = {"phase": "starting"}
         self.stop = threading.Event()
         self.lost = threading.Event()
         self._done = threading.Event()
+        self.last_ok = time.monotonic()
+        self.on_lost: list[Any] = []
 
     def beat(self) -> None:
         try:
             got = self.client.heartbeat({k: v for k, v in self.progress.items() if v is not None})
+            self.last_ok = time.monotonic()
             if got.get("stop"):
                 self.stop.set()
         except RunLost:
-            self.lost.set()
-            self.stop.set()
-        except (ApiError, OSError) as e:  # the server is away: keep training, the lease may lapse
+            self._lose("the server gave the run to another worker")
+        except Exception as e:  # the server is away (any error: HTTP, transport, timeout): the lease may lapse
             log.warning("heartbeat failed: %s", e)
+        if not self.lost.is_set() and time.monotonic() - self.last_ok > self.lease_s:
+            self._lose(f"no heartbeat succeeded for {self.lease_s:.0f} s (the lease)")
+
+    def _lose(self, why: str) -> None:
+        log.warning("run %s: stopping: %s", self.client.run_id, why)
+        self.lost.set()
+        self.stop.set()
+        for fn in self.on_lost:
+            fn()
 
     def run(self) -> None:
         while not self._done.wait(self.period):
@@ -171,6 +245,33 @@ class Heartbeat(threading.Thread):
 
     def close(self) -> None:
         self._done.set()
+
+
+class RunDirLock:
+    """An exclusive lock on a run directory (``flock`` on ``.lock``), held while a worker trains the run, so two
+    workers sharing ``--data-dir`` never train one run at once. A worker that claims a run whose previous worker is
+    still alive waits for it to stop (it does within a lease of its last heartbeat)."""
+
+    def __init__(self, run_dir: Path) -> None:
+        run_dir.mkdir(parents=True, exist_ok=True)
+        self.path = run_dir / ".lock"
+        self._f = self.path.open("a+")
+
+    def acquire(self, timeout_s: float) -> bool:
+        import fcntl
+
+        deadline = time.monotonic() + timeout_s
+        while True:
+            try:
+                fcntl.flock(self._f.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)
+                return True
+            except BlockingIOError:
+                if time.monotonic() >= deadline:
+                    return False
+                time.sleep(0.2)
+
+    def release(self) -> None:
+        self._f.close()  # closing the file releases the lock
 
 
 TRAIN_FIELDS = {f.name for f in dataclasses.fields(TrainConfig)}
@@ -187,12 +288,19 @@ def end_reason(ended_by_participant: bool, tcfg: TrainConfig, feedback_used: int
     return "steps"
 
 
-def run_one(client: TrainerClient, claim: dict[str, Any], cfg: WorkerConfig, pool: Any) -> str:
+WORKER_OPTIONS = {"clips"}
+"""Study options for the worker rather than the trainer: ``clips = false`` (an oracle-only study: no rendering;
+every pair shows one placeholder clip, so only simulated participants, who read true returns, can answer)."""
+
+
+def train_claimed_run(client: TrainerClient, claim: dict[str, Any], cfg: WorkerConfig, pool: Any) -> str:
     """Train one claimed run to its end; returns how it ended."""
     run = client.run(claim["run_id"], claim["token"])
     run_dir = Path(cfg.data_dir) / "runs" / f"run-{claim['run_id']}"
-    opts = {k: v for k, v in claim["config"].items() if k in TRAIN_FIELDS}
-    unknown = sorted(set(claim["config"]) - TRAIN_FIELDS)
+    config = dict(claim["config"])
+    clips = bool(config.pop("clips", True))
+    opts = {k: v for k, v in config.items() if k in TRAIN_FIELDS}
+    unknown = sorted(set(config) - TRAIN_FIELDS - WORKER_OPTIONS)
     try:
         if unknown:
             raise ValueError(f"unknown trainer options {unknown}")
@@ -204,14 +312,33 @@ def run_one(client: TrainerClient, claim: dict[str, Any], cfg: WorkerConfig, poo
                     "resume": (run_dir / "checkpoint.pt").exists(),
                     "stop_at_budget": True,
                     "progress": False,
+                    "device": cfg.device if cfg.device != "auto" else opts.get("device", "auto"),
                 }
             )
         )
     except (TypeError, ValueError) as e:
         run.finish(f"bad config: {e}"[:32], failed=True)
         return "failed"
-    teacher = RemoteTeacher(run, pool, run_dir / "clips", claim["lease_seconds"], tcfg.env)
-    hb = Heartbeat(run, claim["lease_seconds"])
+    lease_s = float(claim["lease_seconds"])
+    lock = RunDirLock(run_dir)
+    if not lock.acquire(timeout_s=2 * lease_s):
+        log.warning("run %s: its directory is still locked by another worker; leaving it", claim["run_id"])
+        lock.release()
+        return "lost"
+    try:
+        # resume only after the lock: the previous worker may have written its last checkpoint meanwhile
+        tcfg = dataclasses.replace(tcfg, resume=(run_dir / "checkpoint.pt").exists())
+        return _train_locked(run, claim, tcfg, run_dir, lease_s, pool, clips)
+    finally:
+        lock.release()
+
+
+def _train_locked(
+    run: RunClient, claim: dict[str, Any], tcfg: TrainConfig, run_dir: Path, lease_s: float, pool: Any, clips: bool
+) -> str:
+    teacher = RemoteTeacher(run, pool if clips else None, run_dir / "clips", lease_s, tcfg.env)
+    hb = Heartbeat(run, lease_s)
+    hb.on_lost.append(teacher.cancel)
     hb.beat()
     hb.start()
     metrics_seen = 0
@@ -219,7 +346,11 @@ def run_one(client: TrainerClient, claim: dict[str, Any], cfg: WorkerConfig, poo
     def on_progress(info: dict[str, Any]) -> None:
         nonlocal metrics_seen
         hb.progress = info
-        metrics_seen = post_new_metrics(run, run_dir, metrics_seen)
+        try:
+            metrics_seen = post_new_metrics(run, run_dir, metrics_seen)
+        except RunLost:
+            hb.lost.set()
+            hb.stop.set()
 
     def stop() -> bool:
         return hb.stop.is_set() or teacher.participant_finished
@@ -229,10 +360,15 @@ def run_one(client: TrainerClient, claim: dict[str, Any], cfg: WorkerConfig, poo
         train(tcfg, teacher=teacher, on_progress=on_progress, stop=stop)
     except RunLost:
         hb.lost.set()
+    except (RunEnded, ApiError, httpx.TransportError) as e:
+        if not hb.lost.is_set() and not hb.stop.is_set():
+            raise
+        log.warning("run %s: training stopped: %s", claim["run_id"], e)
     finally:
         hb.close()
+        teacher.cancel()
     if hb.lost.is_set():
-        log.warning("run %s: lost to another worker", claim["run_id"])
+        log.warning("run %s: lost (another worker may resume it from its checkpoint)", claim["run_id"])
         return "lost"
     post_new_metrics(run, run_dir, metrics_seen)
     summary = json.loads((run_dir / "summary.json").read_text())
@@ -279,7 +415,7 @@ def run_worker(cfg: WorkerConfig) -> int:
                     return 0
                 time.sleep(cfg.poll_s)
                 continue
-            how = run_one(client, claim, cfg, pool)
+            how = train_claimed_run(client, claim, cfg, pool)
             log.info("run %s ended: %s", claim["run_id"], how)
             idle_since = time.monotonic()
             if cfg.once:
