@@ -1,5 +1,5 @@
-# Workers on the host's NVIDIA GPUs (needs the NVIDIA container toolkit): off-screen rendering (EGL) uses them;
-# the trainer itself runs on the CPU (it has no device option yet).
+# Workers on the host's NVIDIA GPUs (needs the NVIDIA container toolkit): off-screen rendering (EGL) uses them, and
+# so does training (`prefstudy worker --device auto`, the default, picks CUDA when the image's torch is a CUDA build).
 services:
   worker:
     environment:

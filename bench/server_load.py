@@ -258,7 +258,7 @@ def summarize(name: str, res: dict) -> dict:
     }
 
 
-def run_one(name: str, url: str, n: int, seconds: float, pairs: int, think_s: float) -> dict:
+def load_one_database(name: str, url: str, n: int, seconds: float, pairs: int, think_s: float) -> dict:
     with serve(url) as (base, _):
         asyncio.run(setup(base, n, pairs))
         res = asyncio.run(participants(base, n, seconds, think_s))
@@ -304,7 +304,7 @@ def main() -> None:
         f"{args.think_s:.1f} s per pair on average"
     )
     out = {
-        "sqlite": run_one(
+        "sqlite": load_one_database(
             "SQLite",
             f"sqlite:///{tempfile.mkdtemp()}/load.db",
             args.participants,
@@ -315,7 +315,9 @@ def main() -> None:
     }
     if args.postgres:
         with postgres_database(args.postgres) as url:
-            out["postgres"] = run_one("PostgreSQL", url, args.participants, args.seconds, args.pairs, args.think_s)
+            out["postgres"] = load_one_database(
+                "PostgreSQL", url, args.participants, args.seconds, args.pairs, args.think_s
+            )
     for k, v in out.items():
         print(f"{k}: label p99 {v['p99']:.1f} ms (target < 25 ms: {'met' if v['p99'] < 25 else 'missed'})")
     if "postgres" in out:

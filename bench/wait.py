@@ -34,9 +34,18 @@ from server.cli import wait_healthy  # noqa: E402
 from trainer.study.labeller import LabellerConfig, run_labeller  # noqa: E402
 
 sys.path.insert(0, str(ROOT / "bench"))
-from server_load import free_port, pct  # noqa: E402
+from server_load import free_port  # noqa: E402
 
 ADMIN_TOKEN, WORKER_TOKEN = "bench-admin", "bench-worker"
+
+
+def quantile(xs: list[float], q: float) -> float:
+    """The q-quantile of ``xs`` by linear interpolation between order statistics (numpy's default)."""
+    xs = sorted(xs)
+    pos = q * (len(xs) - 1)
+    lo = int(pos)
+    hi = min(lo + 1, len(xs) - 1)
+    return xs[lo] + (xs[hi] - xs[lo]) * (pos - lo)
 
 
 def run_loop(loop: str, args: argparse.Namespace) -> dict:
@@ -113,7 +122,7 @@ def run_loop(loop: str, args: argparse.Namespace) -> dict:
         "labels": labels,
         "waits_s": [round(w, 2) for w in waits],
         "wait_median_s": statistics.median(waits) if waits else None,
-        "wait_p95_s": pct(waits, 0.95) if waits else None,
+        "wait_p95_s": quantile(waits, 0.95) if waits else None,
         "wait_max_s": max(waits) if waits else None,
         "labelling_s": sum(r.labelling_s for r in results),
         "labels_per_participant_hour": 3600.0 * labels / participant_s if participant_s else None,

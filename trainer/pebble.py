@@ -88,13 +88,13 @@ class Run:
         return self.learner.model.predict if self.preference and self.state.rounds > 0 else None
 
     def checkpoint(self) -> None:
-        st = self.state
-        st.metrics_rows, st.feedback_rows, st.query_rows = (
+        state = self.state
+        state.metrics_rows, state.feedback_rows, state.query_rows = (
             self.metrics.rows,
             self.feedback_log.rows,
             self.query_log.rows,
         )
-        save_checkpoint(self.run_dir, self.cfg, st, self.learner, self.pending, self.env_rng_at_reset or {})
+        save_checkpoint(self.run_dir, self.cfg, state, self.learner, self.pending, self.env_rng_at_reset or {})
 
 
 def train(
@@ -112,7 +112,7 @@ def train(
     cfg = resolve(cfg)
     tune_process(cfg.threads)
     run = open_run(cfg, teacher, on_progress)
-    learner, st = run.learner, run.state
+    learner, state = run.learner, run.state
     agent, buffer, window, env = learner.agent, learner.buffer, learner.window, learner.env
     learn_start = cfg.seed_steps + (cfg.pretrain_steps if run.preference else 0)  # first session, critic reset
     budget = cfg.feedback_budget or 0
@@ -123,34 +123,34 @@ def train(
     obs, _ = env.reset()
     window.begin_episode(env.episode_context())
     episode_return = 0.0
-    last_ckpt = st.step
+    last_ckpt = state.step
     at_episode_start = True
     if run.pipelined and run.pending is not None:  # resumed while people were labelling: wait for them again
         assert isinstance(learner.teacher, AsyncTeacher)
-        run.asking = Asking(learner.teacher, run.pending, st)
-    while st.step < cfg.steps:
+        run.asking = Asking(learner.teacher, run.pending, state)
+    while state.step < cfg.steps:
         if stop is not None and stop():
             break
         # ---- evaluation
-        if st.step > 0 and st.step % cfg.eval_every == 0 and st.last_eval_step < st.step:
+        if state.step > 0 and state.step % cfg.eval_every == 0 and state.last_eval_step < state.step:
             evaluate_and_log(run)
 
         # ---- reward learning: the first session ends pre-training, then one every K steps within the budget
         if run.pipelined:
             if pipelined_feedback(run, learn_start, at_episode_start, stop):
                 break
-        elif run.preference and st.feedback_used < (cfg.feedback_budget or 0):
-            if st.step == learn_start:
+        elif run.preference and state.feedback_used < (cfg.feedback_budget or 0):
+            if state.step == learn_start:
                 feedback_session(run, first=True)
                 end_pretraining(run)
-            elif st.step > learn_start and st.step - st.last_feedback_step >= (cfg.feedback_every or 0):
+            elif state.step > learn_start and state.step - state.last_feedback_step >= (cfg.feedback_every or 0):
                 feedback_session(run, first=False)
-        if cfg.stop_at_budget and run.preference and run.pending is None and st.feedback_used >= budget:
+        if cfg.stop_at_budget and run.preference and run.pending is None and state.feedback_used >= budget:
             break
         at_episode_start = False
 
         # ---- act
-        if st.step < cfg.seed_steps:
+        if state.step < cfg.seed_steps:
             action = learner.rng.uniform(-1.0, 1.0, env.act_dim).astype(np.float32)
         else:
             action = agent.act(obs)
@@ -162,35 +162,35 @@ def train(
         obs = next_obs
 
         # ---- policy update: state-entropy reward while pre-training, the (learned) reward after
-        if st.step >= cfg.seed_steps and buffer.n_labelled > 0:
+        if state.step >= cfg.seed_steps and buffer.n_labelled > 0:
             batch = buffer.sample(agent.cfg.batch_size, learner.sample_gen)
-            if run.preference and st.rounds == 0:  # pre-training (pipelined: until the first labels are learned)
+            if run.preference and state.rounds == 0:  # pre-training (pipelined: until the first labels are learned)
                 batch = batch._replace(reward=state_entropy_reward(batch, buffer, cfg.knn_k, learner.entropy_stats))
-            st.last_update = agent.update(batch)._asdict()
-        st.step += 1
-        run.bar.update(st, on_progress)
+            state.last_update = agent.update(batch)._asdict()
+        state.step += 1
+        run.bar.update(state, on_progress)
 
         # ---- episode end (plumbing): commit to the window, label new rows, checkpoint, reset
         if terminated or truncated:
             window.end_episode()
             buffer.label_pending(run.reward_fn())
-            st.recent_returns = ([*st.recent_returns, episode_return])[-10:]
-            st.episode += 1
+            state.recent_returns = ([*state.recent_returns, episode_return])[-10:]
+            state.episode += 1
             episode_return = 0.0
             run.env_rng_at_reset = env.rng_state()
-            if st.step - last_ckpt >= cfg.checkpoint_every or st.step >= cfg.steps:
+            if state.step - last_ckpt >= cfg.checkpoint_every or state.step >= cfg.steps:
                 run.checkpoint()
-                last_ckpt = st.step
+                last_ckpt = state.step
             obs, _ = env.reset()
             window.begin_episode(env.episode_context())
             at_episode_start = True
 
     if run.asking is not None:
         run.asking.cancel()
-    if st.last_eval_step < st.step:
+    if state.last_eval_step < state.step:
         evaluate_and_log(run)
     summary: dict[str, Any] = {
-        k: getattr(st, k) for k in ("step", "episode", "feedback_used", "labels", "rounds", "last_success")
+        k: getattr(state, k) for k in ("step", "episode", "feedback_used", "labels", "rounds", "last_success")
     }
     summary["loop"] = "pipelined" if run.pipelined else "synchronous"
     summary["device"] = str(learner.agent.device)
@@ -235,10 +235,10 @@ def pipelined_feedback(run: Run, learn_start: int, at_episode_start: bool, stop:
     background thread while the agent trains on with the current reward model. When the labels are in, the reward
     model learns from them and the buffer is relabelled at once. The agent waits for them only when it has run
     ``max_steps_ahead`` steps past the pending session's step."""
-    cfg, st = run.cfg, run.state
+    cfg, state = run.cfg, run.state
     budget = cfg.feedback_budget or 0
     if run.pending is not None and run.asking is not None:
-        ahead = st.step - run.pending.step
+        ahead = state.step - run.pending.step
         must_wait = ahead >= (cfg.max_steps_ahead or 0) or (cfg.stop_at_budget and run.asked_feedback() >= budget)
         if not run.asking.done.is_set() and must_wait:
             run.bar.set_phase("waiting for labels", run.on_progress)
@@ -254,13 +254,15 @@ def pipelined_feedback(run: Run, learn_start: int, at_episode_start: bool, stop:
                 end_pretraining(run)
             run.bar.set_phase("training", run.on_progress)
     if run.pending is None:
-        if cfg.stop_at_budget and st.feedback_used >= budget:
+        if cfg.stop_at_budget and state.feedback_used >= budget:
             return True
-        due = st.step == learn_start or (
-            st.step > learn_start and st.rounds > 0 and st.step - st.last_feedback_step >= (cfg.feedback_every or 0)
+        due = state.step == learn_start or (
+            state.step > learn_start
+            and state.rounds > 0
+            and state.step - state.last_feedback_step >= (cfg.feedback_every or 0)
         )
-        if at_episode_start and due and st.feedback_used < budget and st.step >= learn_start:
-            first = st.rounds == 0
+        if at_episode_start and due and state.feedback_used < budget and state.step >= learn_start:
+            first = state.rounds == 0
             ask(run, first, background=True)
     return False
 
@@ -268,17 +270,19 @@ def pipelined_feedback(run: Run, learn_start: int, at_episode_start: bool, stop:
 def ask(run: Run, first: bool, background: bool = False) -> QueryPairs:
     """Select a session's pairs with the current reward model; with people, submit them (in a background thread
     when ``background``: the pipelined loop) and checkpoint with the session pending."""
-    cfg, learner, st = run.cfg, run.learner, run.state
+    cfg, learner, state = run.cfg, run.learner, run.state
     method = "uniform" if first else cfg.sampling
-    n = min(int(cfg.queries_per_session or 0), int(cfg.feedback_budget or 0) - st.feedback_used)
+    n = min(int(cfg.queries_per_session or 0), int(cfg.feedback_budget or 0) - state.feedback_used)
     pairs = select_queries(method, learner.window, n, cfg.segment_length, learner.rng, learner.model)
-    returns = st.recent_returns[-10:] or [0.0]
+    returns = state.recent_returns[-10:] or [0.0]
     learner.teacher.set_margin(float(np.mean(returns)), cfg.segment_length, learner.env.max_episode_steps)
-    st.last_feedback_step = st.step
+    state.last_feedback_step = state.step
     if isinstance(learner.teacher, AsyncTeacher):
-        run.pending = QuerySession.of(st.rounds, st.step, method, pairs, learner.window)
+        run.pending = QuerySession.of(state.rounds, state.step, method, pairs, learner.window)
         if background:
-            run.asking = Asking(learner.teacher, run.pending, st)
+            run.asking = Asking(learner.teacher, run.pending, state)
+            # the participant is waiting for this session: its first pair gets the cores, training resumes after
+            run.pending.first_pair_up.wait(FIRST_PAIR_WAIT_S)
         else:
             run.bar.set_phase("asking", run.on_progress)
             learner.teacher.submit(run.pending)
@@ -291,23 +295,23 @@ def learn_from(
 ) -> None:
     """A session's labels into D_h, then a reward update (Eq. 8 with the algorithm's auxiliary terms) and a full
     relabel of the buffer. A session counts in full against the budget, skipped queries included."""
-    cfg, learner, st = run.cfg, run.learner, run.state
+    cfg, learner, state = run.cfg, run.learner, run.state
     n = len(pairs.seg0.start)
-    asked_step = session.step if session is not None else st.step
-    answered_step = session.answered_step if session is not None and session.answered_step is not None else st.step
+    asked_step = session.step if session is not None else state.step
+    answered_step = session.answered_step if session is not None and session.answered_step is not None else state.step
     keep = np.flatnonzero(answer.answered)
     learner.data.add(take(pairs.seg0, keep), take(pairs.seg1, keep), answer.labels[keep])
-    log_queries(run.query_log, st.rounds, pairs, answer.labels)
+    log_queries(run.query_log, state.rounds, pairs, answer.labels)
     run.pending = None
-    st.feedback_used += n
-    st.labels += len(keep)
-    st.rounds += 1
+    state.feedback_used += n
+    state.labels += len(keep)
+    state.rounds += 1
     if learner.data.size > 0:
         terms = terms_for(cfg, learner.window)
         stats = learner.model.fit(learner.data, terms, learner.reward_gen, cfg.reward_epochs)
-        st.last_reward = {"accuracy": stats.accuracy, "ce": stats.ce, **stats.aux, "epochs": stats.epochs}
-        steps = {"asked_step": asked_step, "answered_step": answered_step, "trained_step": st.step}
-        log_feedback(run.feedback_log, st, method, n, len(keep), stats, loop=loop_name(run), steps=steps)
+        state.last_reward = {"accuracy": stats.accuracy, "ce": stats.ce, **stats.aux, "epochs": stats.epochs}
+        steps = {"asked_step": asked_step, "answered_step": answered_step, "trained_step": state.step}
+        log_feedback(run.feedback_log, state, method, n, len(keep), stats, loop=loop_name(run), steps=steps)
         if session is not None and isinstance(learner.teacher, AsyncTeacher):
             learner.teacher.trained(session, loop=loop_name(run), **steps)
     learner.buffer.relabel(learner.model.predict)
@@ -325,6 +329,10 @@ def end_pretraining(run: Run) -> None:
         agent.update(learner.buffer.sample(agent.cfg.batch_size, learner.sample_gen))
 
 
+FIRST_PAIR_WAIT_S = 15.0
+"""pipelined: longest the agent pauses after asking while the session's first pair renders and uploads."""
+
+
 class Asking(threading.Thread):
     """pipelined: uploads a session's pairs (any not yet on the server) and waits for its labels, off the training
     thread. ``done`` is set when the answer (or an error, re-raised by :meth:`result`) is in; the env step at which
@@ -340,7 +348,10 @@ class Asking(threading.Thread):
 
     def run(self) -> None:
         try:
-            self.teacher.submit(self.session)
+            try:
+                self.teacher.submit(self.session)
+            finally:
+                self.session.first_pair_up.set()  # uploaded, or never will be: the agent waits no longer
             self._answer = self.teacher.collect(self.session)
             self.session.answered_step = self.state.step
         except BaseException as e:  # handed to the training thread by result()
@@ -440,16 +451,16 @@ def open_run(cfg: TrainConfig, teacher: Teacher | AsyncTeacher | None, on_progre
         reward_gen=torch.Generator().manual_seed(cfg.seed + 2),
     )
     run_dir = Path(cfg.out or ".")
-    st, pending = RunState(), None
+    state, pending = RunState(), None
     run_dir.mkdir(parents=True, exist_ok=True)
     if cfg.resume and (run_dir / "checkpoint.pt").exists():
-        st, pending = load_checkpoint(run_dir, learner)
+        state, pending = load_checkpoint(run_dir, learner)
         if pending is not None:
             pending.resumed = True  # the killed worker may not have uploaded all its pairs
-        truncate_rows(run_dir / "metrics.csv", METRIC_COLUMNS, st.metrics_rows)
-        truncate_rows(run_dir / "feedback.csv", FEEDBACK_COLUMNS, st.feedback_rows)
-        truncate_rows(run_dir / "queries.csv", QUERY_COLUMNS, st.query_rows)
-        learner.buffer.relabel(learner.model.predict if preference and st.rounds > 0 else None)
+        truncate_rows(run_dir / "metrics.csv", METRIC_COLUMNS, state.metrics_rows)
+        truncate_rows(run_dir / "feedback.csv", FEEDBACK_COLUMNS, state.feedback_rows)
+        truncate_rows(run_dir / "queries.csv", QUERY_COLUMNS, state.query_rows)
+        learner.buffer.relabel(learner.model.predict if preference and state.rounds > 0 else None)
     else:
         for stale in ("metrics.csv", "feedback.csv", "queries.csv", "checkpoint.pt"):
             (run_dir / stale).unlink(missing_ok=True)
@@ -459,12 +470,12 @@ def open_run(cfg: TrainConfig, teacher: Teacher | AsyncTeacher | None, on_progre
     return Run(
         cfg=cfg,
         learner=learner,
-        state=st,
+        state=state,
         run_dir=run_dir,
         metrics=CsvLog(run_dir / "metrics.csv", METRIC_COLUMNS),
         feedback_log=CsvLog(run_dir / "feedback.csv", FEEDBACK_COLUMNS),
         query_log=CsvLog(run_dir / "queries.csv", QUERY_COLUMNS),
-        bar=ProgressBar(cfg, st.step, learn_start, enabled=cfg.progress),
+        bar=ProgressBar(cfg, state.step, learn_start, enabled=cfg.progress),
         on_progress=on_progress,
         pending=pending,
         env_rng_at_reset=env.rng_state(),
@@ -475,18 +486,18 @@ AUX_KEYS_NOT_LOSSES = ("accuracy", "ce", "epochs")
 
 
 def evaluate_and_log(run: Run) -> None:
-    st, learner = run.state, run.learner
+    state, learner = run.state, run.learner
     ev = evaluate(learner.agent, learner.model, learner.eval_env, run.cfg.eval_episodes)
-    st.last_success = ev.success_rate
-    st.last_eval_step = st.step
-    r, u = st.last_reward, st.last_update
+    state.last_success = ev.success_rate
+    state.last_eval_step = state.step
+    r, u = state.last_reward, state.last_update
     aux = {k: v for k, v in r.items() if k not in AUX_KEYS_NOT_LOSSES}
     run.metrics.write(
         {
-            "step": st.step,
-            "episode": st.episode,
-            "feedback_used": st.feedback_used,
-            "labels": st.labels,
+            "step": state.step,
+            "episode": state.episode,
+            "feedback_used": state.feedback_used,
+            "labels": state.labels,
             "success_rate": ev.success_rate,
             "true_return": ev.true_return,
             "pred_return": ev.pred_return,

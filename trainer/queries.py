@@ -6,7 +6,8 @@ independent uniform start each. Disagreement and entropy draw ``candidates`` x t
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+import threading
+from dataclasses import dataclass, field
 from typing import NamedTuple, Protocol
 
 import numpy as np
@@ -85,6 +86,8 @@ class QuerySession:
     """Restored from a checkpoint: the worker that asked may have died before uploading every pair."""
     answered_step: int | None = None
     """The env step at which its last label arrived (pipelined loop; the asked step in the synchronous one)."""
+    first_pair_up: threading.Event = field(default_factory=threading.Event, repr=False, compare=False)
+    """Set by the teacher once the session's first pair can be answered (its clips uploaded)."""
 
     @staticmethod
     def segment_id(episode: int, start: int) -> str:

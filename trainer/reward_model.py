@@ -138,7 +138,7 @@ class RewardModel:
         r, _ = self.member_forward(x.reshape(e, b * h, d))
         return r.reshape(e, b, h)
 
-    def segment_returns(self, x: torch.Tensor) -> torch.Tensor:
+    def predicted_returns(self, x: torch.Tensor) -> torch.Tensor:
         """x: [E, B, H, in] (or [B, H, in] for every member) -> summed predicted rewards [E, B]."""
         return self.segment_rewards(x).sum(-1)
 
@@ -153,7 +153,7 @@ class RewardModel:
         """P[sigma1 > sigma0] per member, [E, N] (for disagreement / entropy query selection)."""
         x0 = torch.from_numpy(np.concatenate([seg0.obs, seg0.act], -1))
         x1 = torch.from_numpy(np.concatenate([seg1.obs, seg1.act], -1))
-        return torch.sigmoid(self.segment_returns(x1) - self.segment_returns(x0))
+        return torch.sigmoid(self.predicted_returns(x1) - self.predicted_returns(x0))
 
     # ---- training
     def fit(
@@ -180,7 +180,7 @@ class RewardModel:
                 idx = perms[:, lo : lo + bs]  # [E, b]
                 yb = y[idx]
                 xb0, xb1 = x0[idx], x1[idx]
-                r0, r1 = self.segment_returns(xb0), self.segment_returns(xb1)
+                r0, r1 = self.predicted_returns(xb0), self.predicted_returns(xb1)
                 ce = bradley_terry_cross_entropy(r0, r1, yb)  # [E]
                 labelled = LabelledBatch(xb0, xb1, yb)
                 weighted = []

@@ -161,7 +161,7 @@ class Teacher(Protocol):
         ...
 
 
-def segment_returns(rewards: np.ndarray, gamma: float = 1.0) -> FloatArray:
+def true_segment_returns(rewards: np.ndarray, gamma: float = 1.0) -> FloatArray:
     """Returns of M segments from rewards [M, H]: ``sum_t gamma ** (H - 1 - t) * r_t``."""
     r = np.asarray(rewards, dtype=np.float64)
     if gamma == 1.0:
@@ -236,8 +236,8 @@ class ScriptedTeacher:
         m = r0.shape[0]
 
         # (1) Undiscounted returns.
-        ret0 = segment_returns(r0)
-        ret1 = segment_returns(r1)
+        ret0 = true_segment_returns(r0)
+        ret1 = true_segment_returns(r1)
         # (2) Skip: keep only pairs where at least one segment clears the threshold.
         answered = np.ones(m, dtype=bool)
         if p.eps_skip > 0.0:
@@ -248,8 +248,8 @@ class ScriptedTeacher:
             equal = np.abs(ret0 - ret1) < self.thres_equal
         # (4) Myopic returns.
         if p.gamma != 1.0:
-            ret0 = segment_returns(r0, p.gamma)
-            ret1 = segment_returns(r1, p.gamma)
+            ret0 = true_segment_returns(r0, p.gamma)
+            ret1 = true_segment_returns(r1, p.gamma)
         # (5) Preference. Deterministic: P is 1, 0, or 0.5 on a tie; Bernoulli(P) via u < P (u in [0, 1)).
         if p.deterministic:
             prob = np.where(ret1 > ret0, 1.0, np.where(ret0 > ret1, 0.0, 0.5))

@@ -19,6 +19,8 @@ from server.queries.schemas import BehaviourIn, NextView, PairIn, SessionIn, Ses
 from server.runs.service import authenticate_run
 
 router = APIRouter()
+CLIP_CACHE_CONTROL = "private, max-age=31536000, immutable"
+"""Clips are named by their content: cached by the participant's browser (not shared caches) and never revalidated."""
 SHA_RE = re.compile(r"^[0-9a-f]{64}$")
 
 
@@ -158,13 +160,19 @@ def decide(
     response_class=FileResponse,
     responses={401: {"description": "no participant session"}, 404: {"description": "no such clip for you"}},
 )
-def get_clip(sha: str, participant: CurrentParticipant, session: SessionDep, settings: SettingsDep) -> FileResponse:
-    """A clip of one of the participant's own queries (or their agent's behaviour clips); 404 for anything else."""
+def get_clip(
+    sha: str, request: Request, participant: CurrentParticipant, session: SessionDep, settings: SettingsDep
+) -> Response:
+    """A clip of one of the participant's own queries (or their agent's behaviour clips); 404 for anything else.
+
+    A clip's name is its content hash, so it never changes: its ETag is the hash, it may be cached for a year
+    (``immutable``: a browser does not even revalidate it), and a conditional GET with that ETag gets a 304 without
+    the bytes (after the same ownership check, so a 304 reveals nothing a 404 would hide)."""
     require_consent(participant)
     if not SHA_RE.match(sha) or not service.clip_owned_by(session=session, participant=participant, sha=sha):
         raise HTTPException(status.HTTP_404_NOT_FOUND, "no such clip")
-    return FileResponse(
-        service.clip_path(settings.clip_dir, sha),
-        media_type="video/mp4",
-        headers={"Cache-Control": "private, max-age=86400"},
-    )
+    etag = f'"{sha}"'
+    headers = {"Cache-Control": CLIP_CACHE_CONTROL, "ETag": etag}
+    if etag in [t.strip() for t in request.headers.get("if-none-match", "").split(",")]:
+        return Response(status_code=status.HTTP_304_NOT_MODIFIED, headers=headers)
+    return FileResponse(service.clip_path(settings.clip_dir, sha), media_type="video/mp4", headers=headers)

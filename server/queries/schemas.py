@@ -90,6 +90,10 @@ class RunProgressView(BaseModel):
     eta_s: float | None
     next_session_in_s: float | None
     fraction: float | None
+    queue_place: int | None = None
+    """While no worker has started the run: 1 = next in line for a free worker."""
+    queue_eta_s: float | None = None
+    """While queued: the place times the time between run ends over the last hour (None: none ended lately)."""
 
 
 class NextView(BaseModel):

@@ -5,6 +5,7 @@ from __future__ import annotations
 import hashlib
 import os
 import tempfile
+from datetime import timedelta
 from pathlib import Path
 
 from fastapi import HTTPException, status
@@ -13,6 +14,7 @@ from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session
 
 from server.core.db import begin_write, writes
+from server.core.models_base import utcnow
 from server.labels.models import Label
 from server.participants.models import Participant
 from server.queries.models import BehaviourClip, Clip, FeedbackSession, QueryPair
@@ -267,9 +269,21 @@ def _view(pair: QueryPair, fs: FeedbackSession) -> QueryView:
     )
 
 
-def _progress(run: Run) -> RunProgressView:
+QUEUE_WINDOW_S = 3600.0
+"""The queue estimate's window: how many runs ended in the last hour is the workers' recent throughput."""
+
+
+def _progress(session: Session, run: Run) -> RunProgressView:
     p = run.progress or {}
     total = p.get("total_steps")
+    place = queue_eta = None
+    if run.status == "pending":  # no worker has claimed the run yet: where it stands, and how long that may take
+        place = 1 + (
+            session.scalar(select(func.count()).select_from(Run).where(Run.status == "pending", Run.id < run.id)) or 0
+        )
+        since = utcnow() - timedelta(seconds=QUEUE_WINDOW_S)
+        ended = session.scalar(select(func.count()).select_from(Run).where(Run.finished_at >= since)) or 0
+        queue_eta = place * QUEUE_WINDOW_S / ended if ended else None
     return RunProgressView(
         phase=run.phase,
         step=run.step,
@@ -278,6 +292,8 @@ def _progress(run: Run) -> RunProgressView:
         eta_s=p.get("eta_s"),
         next_session_in_s=p.get("next_session_in_s"),
         fraction=(run.step / total) if total else None,
+        queue_place=place,
+        queue_eta_s=queue_eta,
     )
 
 
@@ -293,14 +309,16 @@ def next_for(*, session: Session, participant: Participant, study: Study) -> Nex
         select(FeedbackSession).where(FeedbackSession.run_id == run.id).order_by(FeedbackSession.index.desc()).limit(1)
     )
     if fs is None or fs.status == "decided":
-        return NextView(state="waiting", progress=_progress(run), labels_given=labels_given)
+        return NextView(state="waiting", progress=_progress(session, run), labels_given=labels_given)
     if fs.status == "labelled":
         clips = list(
             session.scalars(
                 select(BehaviourClip.clip).where(BehaviourClip.session_id == fs.id).order_by(BehaviourClip.position)
             )
         )
-        return NextView(state="session_end", behaviour_clips=clips, labels_given=labels_given, progress=_progress(run))
+        return NextView(
+            state="session_end", behaviour_clips=clips, labels_given=labels_given, progress=_progress(session, run)
+        )
     pending = session.scalars(
         select(QueryPair)
         .outerjoin(Label, Label.query_id == QueryPair.id)
@@ -309,7 +327,7 @@ def next_for(*, session: Session, participant: Participant, study: Study) -> Nex
         .limit(2)
     ).all()
     if not pending:  # the next pair is still rendering
-        return NextView(state="preparing", progress=_progress(run), labels_given=labels_given)
+        return NextView(state="preparing", progress=_progress(session, run), labels_given=labels_given)
     return NextView(
         state="query",
         query=_view(pending[0], fs),

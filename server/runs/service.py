@@ -5,18 +5,20 @@ from __future__ import annotations
 import functools
 import hmac
 from collections.abc import Callable
-from datetime import timedelta
+from datetime import datetime, timedelta
 from typing import ParamSpec, TypeVar
 
 from fastapi import HTTPException, status
-from sqlalchemy import and_, or_, select, update
+from sqlalchemy import and_, func, or_, select, update
 from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session
 
 from server.core.db import begin_write, writes
 from server.core.models_base import utcnow
 from server.core.security import hash_token, new_token
+from server.labels.models import Label
 from server.participants.models import Participant
+from server.queries.models import FeedbackSession, QueryPair
 from server.runs.models import Run, RunMetric
 from server.runs.schemas import ClaimResponse, FinishIn, MetricIn, Progress
 from server.studies.models import Study
@@ -141,6 +143,8 @@ def heartbeat(*, session: Session, run: Run, progress: Progress, lease_seconds: 
     to stop; nothing is written)."""
     hold(session=session, run=run, finished_ok=True)
     if run.status == "running":
+        abandon_if_idle(session=session, run=run)
+    if run.status == "running":
         run.lease_expires_at = utcnow() + timedelta(seconds=lease_seconds)
         run.phase, run.step, run.feedback_used = progress.phase, progress.step, progress.feedback_used
         if progress.last_success is not None:
@@ -148,6 +152,48 @@ def heartbeat(*, session: Session, run: Run, progress: Progress, lease_seconds: 
         run.progress = progress.model_dump()
     session.commit()
     return run.status != "running"
+
+
+def idle_since(*, session: Session, run: Run) -> datetime | None:
+    """Since when the run's participant has owed an action: the answer to a pair that is waiting for one (since it
+    appeared, or since their last answer in the session), or the decision at the end of a labelled session. None
+    while they owe nothing (the agent is training, or preparing the next pair)."""
+    fs = session.scalar(
+        select(FeedbackSession).where(FeedbackSession.run_id == run.id).order_by(FeedbackSession.index.desc()).limit(1)
+    )
+    if fs is None or fs.status == "decided":
+        return None
+    if fs.status == "labelled":
+        return fs.completed_at
+    unanswered = session.scalar(
+        select(func.min(QueryPair.created_at))
+        .outerjoin(Label, Label.query_id == QueryPair.id)
+        .where(QueryPair.session_id == fs.id, Label.id.is_(None))
+    )
+    if unanswered is None:
+        return None
+    last = session.scalar(
+        select(func.max(Label.created_at))
+        .join(QueryPair, QueryPair.id == Label.query_id)
+        .where(QueryPair.session_id == fs.id)
+    )
+    return max(unanswered, last) if last is not None else unanswered
+
+
+def abandon_if_idle(*, session: Session, run: Run) -> None:
+    """A participant who has owed an action for longer than their study's ``inactive_after_s`` walked away: they are
+    marked abandoned and the run ends (its worker is told to stop by this heartbeat's answer)."""
+    study = session.get(Study, run.study_id)
+    if study is None or not study.inactive_after_s:
+        return
+    since = idle_since(session=session, run=run)
+    now = utcnow()
+    if since is None or (now - since).total_seconds() < study.inactive_after_s:
+        return
+    participant = session.get(Participant, run.participant_id)
+    if participant is not None and participant.finished_at is None:
+        participant.finished_at, participant.finish_reason = now, "abandoned"
+    run.status, run.phase, run.finished_at = "finished", "abandoned", now
 
 
 @run_writes

@@ -33,5 +33,8 @@ class Study(Base):
     require_signed_links: Mapped[bool] = mapped_column(Boolean, default=True, server_default="0")
     """A ``pid`` entry needs the signature of ``prefstudy study link`` (studies made before 0003: false)."""
     max_pending_runs: Mapped[int] = mapped_column(Integer, default=50, server_default="50")
+    # a participant who owes an answer (or a session's decision) for this long is marked abandoned and their run
+    # ends, freeing its worker (0: never)
+    inactive_after_s: Mapped[int] = mapped_column(Integer, default=1800, server_default="1800")
     """Consent is refused while the study has this many runs no worker has claimed yet."""
     created_at: Mapped[datetime] = mapped_column(UTCDateTime, default=utcnow)

@@ -45,6 +45,13 @@ class StudyCreate(Input):
         True, description="a pid entry needs a signed link from `prefstudy study link` (Prolific entries never do)"
     )
     max_pending_runs: int = Field(50, gt=0, le=INT_MAX, description="consent waits while this many runs are unclaimed")
+    inactive_after_s: int = Field(
+        1800,
+        ge=0,
+        le=INT_MAX,
+        description="a participant who owes an answer or a decision for this many seconds is marked abandoned and "
+        "their run ends, freeing its worker (0: never)",
+    )
 
     @field_validator("slug")
     @classmethod
@@ -96,3 +103,4 @@ class StudyAdmin(StudyPublic):
     trainer_options: dict[str, Any]
     require_signed_links: bool
     max_pending_runs: int
+    inactive_after_s: int

@@ -525,3 +525,25 @@ def test_pages_explain_problems_in_words(browser, live):
     assert "session was not found" in page.locator("main").inner_text()
     assert live.count(Run) == 0
     ctx.close()
+
+
+def test_waiting_page_shows_the_place_in_line_when_no_worker_is_free(browser, live):
+    """More participants than free workers: each one's waiting page says where they stand in line."""
+    contexts, pages = [], []
+    for i in range(2):
+        ctx = browser.new_context(viewport={"width": 1280, "height": 720})
+        page = ctx.new_page()
+        page.goto(f"{live.base}/study/demo?PROLIFIC_PID=queued-{i}&STUDY_ID=st&SESSION_ID=se-{i}")
+        tab_to(page, "agree")
+        page.keyboard.press("Enter")
+        page.wait_for_selector("body[data-page=task]")
+        page.wait_for_function("document.activeElement && document.activeElement.id === 'start'")
+        page.keyboard.press("Enter")
+        page.wait_for_selector("body[data-screen=wait]")
+        contexts.append(ctx)
+        pages.append(page)
+    pages[0].wait_for_function("document.getElementById('wait-phase').textContent.includes('next in line')")
+    pages[1].wait_for_function("document.getElementById('wait-phase').textContent.includes('number 2 in line')")
+    shot(pages[1], "12-queued")
+    for ctx in contexts:
+        ctx.close()

@@ -327,3 +327,49 @@ def test_both_succeed_rule_ends_training_only_when_both_behaviour_clips_reach_th
     finally:
         server.terminate()
         server.wait(timeout=20)
+
+
+def test_oracle_only_study_renders_nothing(db_url, tmp_path):
+    """A study with clips = false (a simulated study): the worker renders no clip, every pair and end page shows one
+    placeholder clip stored once, and the oracle labeller still finishes the run, learning from every label."""
+    if not db_url.startswith("sqlite"):
+        pytest.skip("the worker's side does not depend on the database; SQLite is enough")
+    server, base, env = serve(db_url, tmp_path, lease_s=10)
+    procs = [server]
+    try:
+        body = study_body(feedback_budget=4, queries_per_session=2, feedback_every=500, segment_length=10, steps=3000,
+                          trainer_options=TINY, clips=False)  # fmt: skip
+        r = httpx.post(f"{base}/api/admin/studies", headers={"Authorization": "Bearer dev-admin-token"}, json=body)
+        assert r.status_code == 201, r.text
+        procs.append(start(["worker", "--server", base, "--data-dir", str(tmp_path / "worker"), "--poll-s", "0.3",
+                            "--once"], env, tmp_path / "w.log"))  # fmt: skip
+        out = subprocess.run(
+            [sys.executable, "-m", "prefstudy", "oracle-labeller", "--server", base, "--study", "demo",
+             "--participants", "1", "--timeout-s", "300"], env=env, cwd=ROOT, capture_output=True, text=True,
+            timeout=360,
+        )  # fmt: skip
+        assert out.returncode == 0, out.stdout + out.stderr + (tmp_path / "w.log").read_text()
+        assert "oracle-1: 4 labels over 2 sessions (finished)" in out.stdout
+        assert procs[1].wait(timeout=60) == 0
+        engine = create_engine(db_url)
+        with Session(engine) as s:
+            (run,) = s.scalars(select(Run)).all()
+            assert run.status == "finished" and run.feedback_used == 4
+            clips = {sha for pair in s.scalars(select(QueryPair)) for sha in (pair.clip0, pair.clip1)}
+            clips |= {b.clip for b in s.scalars(select(BehaviourClip))}
+            assert len(clips) == 1 and len(s.scalars(select(Clip)).all()) == 1
+            assert {b.success for b in s.scalars(select(BehaviourClip))} <= {0.0, 1.0}
+        engine.dispose()
+        run_dir = tmp_path / "worker" / "runs" / f"run-{run.id}"
+        assert [p.name for p in (run_dir / "clips").iterdir()] == ["placeholder.mp4"]
+        with (run_dir / "queries.csv").open() as f:
+            assert len(list(csv.DictReader(f))) == 4
+    finally:
+        for p in procs:
+            if p.poll() is None:
+                p.terminate()
+        for p in procs:
+            try:
+                p.wait(timeout=20)
+            except subprocess.TimeoutExpired:
+                p.kill()

@@ -7,7 +7,8 @@ from __future__ import annotations
 import pytest
 from fastapi.testclient import TestClient
 
-from server.core.all_models import FeedbackSession, Study
+from server.core.all_models import FeedbackSession, Run, Study
+from server.core.models_base import utcnow
 from tests.server.conftest import ADMIN, study_body
 from tests.server.test_api import claim, enter, upload_session
 
@@ -88,3 +89,27 @@ def test_admin_makes_signed_links_that_enter(client: TestClient):
     assert client.post("/api/studies/signed/enter", json={"pid": "p9"}).status_code == 403
     assert client.post("/api/studies/signed/enter", json={"pid": "p9", "sig": "0" * 64}).status_code == 403
     assert client.post("/api/studies/signed/enter", json={"pid": "p9", "sig": link["sig"]}).status_code == 200
+
+
+def test_waiting_page_shows_the_place_in_the_queue_and_an_estimate(app):
+    """More consented participants than free workers: each waiting page says where it stands in line, with an
+    estimate from how many runs ended in the last hour (none: no estimate rather than a made-up one)."""
+    clients = [TestClient(app) for _ in range(3)]
+    for i, c in enumerate(clients):
+        enter(c, f"q{i}")
+    views = [c.get("/api/me/next").json() for c in clients]
+    assert [v["state"] for v in views] == ["waiting"] * 3
+    assert [v["progress"]["queue_place"] for v in views] == [1, 2, 3]
+    assert all(v["progress"]["queue_eta_s"] is None for v in views)
+    with app.state.sessionmaker() as s:  # the first run ends (as a finished run would): 1 run per hour
+        first = s.query(Run).order_by(Run.id).first()
+        first.status, first.finished_at = "finished", utcnow()
+        s.commit()
+    views = [c.get("/api/me/next").json() for c in clients[1:]]
+    assert [v["progress"]["queue_place"] for v in views] == [1, 2]
+    assert [v["progress"]["queue_eta_s"] for v in views] == [3600.0, 7200.0]
+    claim(clients[0])  # a worker takes the next in line: it is no longer queued, the other moves up
+    views = [c.get("/api/me/next").json() for c in clients[1:]]
+    assert [v["progress"]["queue_place"] for v in views] == [None, 1]
+    for c in clients:
+        c.close()

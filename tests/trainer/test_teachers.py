@@ -22,8 +22,8 @@ from trainer.teachers import (
     TeacherParams,
     make_teacher,
     preference_probability,
-    segment_returns,
     teacher_from_name,
+    true_segment_returns,
 )
 
 
@@ -91,8 +91,8 @@ def test_tie_broken_by_rng_both_outcomes_and_seeded() -> None:
 def test_segment_returns_by_hand() -> None:
     # gamma = 0.9, H = 3: weights gamma ** (2 - t) = [0.81, 0.9, 1.0]
     r = _arr([[1, 1, 1], [10, 0, 0], [0, 0, 9]])
-    np.testing.assert_allclose(segment_returns(r, 0.9), [2.71, 8.1, 9.0])  # 0.81+0.9+1; 10*0.81; 9*1
-    np.testing.assert_allclose(segment_returns(r), [3.0, 10.0, 9.0])
+    np.testing.assert_allclose(true_segment_returns(r, 0.9), [2.71, 8.1, 9.0])  # 0.81+0.9+1; 10*0.81; 9*1
+    np.testing.assert_allclose(true_segment_returns(r), [3.0, 10.0, 9.0])
 
 
 def test_myopic_disagrees_with_undiscounted() -> None:

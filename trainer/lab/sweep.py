@@ -46,6 +46,7 @@ from pathlib import Path
 from typing import Any
 
 from trainer.config import TrainConfig, resolve
+from trainer.rundir import write_json
 
 RATE_WINDOW_S = 600.0
 """The progress line's steps/s and ETA are over this many recent seconds."""
@@ -194,13 +195,7 @@ def state_of(run: PlannedRun) -> str:
     return "new"
 
 
-def _write_json_atomic(path: Path, data: dict[str, Any]) -> None:
-    tmp = path.with_suffix(".tmp")
-    tmp.write_text(json.dumps(data) + "\n")
-    os.replace(tmp, path)
-
-
-def run_one(config: dict[str, Any], meta: dict[str, Any], threads: int) -> dict[str, Any]:
+def train_planned_run(config: dict[str, Any], meta: dict[str, Any], threads: int) -> dict[str, Any]:
     """Train one run to its end (resuming when it has a checkpoint). Runs inside a Ray worker; never raises."""
     from trainer.pebble import train
 
@@ -209,30 +204,27 @@ def run_one(config: dict[str, Any], meta: dict[str, Any], threads: int) -> dict[
     out.mkdir(parents=True, exist_ok=True)
     (out / "run.json").write_text(json.dumps(meta, indent=2) + "\n")
     resumed = (out / "checkpoint.pt").exists()
-    cfg = TrainConfig(**{**config, "resume": True, "progress": False, "threads": threads})
-    progress_path = out / "progress.json"
-    try:
-        train(cfg, on_progress=lambda info: _write_json_atomic(progress_path, info))
-    except Exception:
-        (out / "error.txt").write_text(traceback.format_exc())
+
+    def outcome(status: str, error: str) -> dict[str, Any]:
         return {
             "run_id": meta["run_id"],
-            "status": "failed",
+            "status": status,
             "resumed": resumed,
             "wall_s": time.monotonic() - t0,
             "host": socket.gethostname(),
-            "error": traceback.format_exc(limit=3),
+            "error": error,
         }
+
+    cfg = TrainConfig(**{**config, "resume": True, "progress": False, "threads": threads})
+    progress_path = out / "progress.json"
+    try:
+        train(cfg, on_progress=lambda info: write_json(progress_path, info))
+    except Exception:
+        (out / "error.txt").write_text(traceback.format_exc())
+        return outcome("failed", traceback.format_exc(limit=3))
     progress_path.unlink(missing_ok=True)
     (out / "error.txt").unlink(missing_ok=True)
-    return {
-        "run_id": meta["run_id"],
-        "status": "finished",
-        "resumed": resumed,
-        "wall_s": time.monotonic() - t0,
-        "host": socket.gethostname(),
-        "error": "",
-    }
+    return outcome("finished", "")
 
 
 @contextmanager
@@ -316,7 +308,7 @@ def _drive(todo: list[PlannedRun], runs: list[PlannedRun], results: Path, opts: 
             log_to_driver=False,
             object_store_memory=100 * 1024**2,
         )
-    remote = ray.remote(num_cpus=1, max_calls=1, max_retries=0)(run_one)
+    remote = ray.remote(num_cpus=1, max_calls=1, max_retries=0)(train_planned_run)
     total_steps = sum(r.config["steps"] for r in runs)
     by_id = {r.run_id: r for r in runs}
     pending = {

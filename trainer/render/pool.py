@@ -106,9 +106,13 @@ def _die_with_parent() -> None:
         pass
 
 
-def _worker_init(settings: RenderSettings, warm_envs: tuple[str, ...], barrier: Any, lp_threads: int) -> None:
+def _worker_init(
+    settings: RenderSettings, warm_envs: tuple[str, ...], barrier: Any, lp_threads: int, nice: int = 0
+) -> None:
     global _WORKER_RENDERER, _WORKER_BARRIER
     _die_with_parent()
+    if nice:
+        os.nice(nice)
     # Before the first GL context: llvmpipe reads its thread count when the EGL display starts.
     os.environ["LP_NUM_THREADS"] = str(lp_threads)
     os.environ.setdefault("MUJOCO_GL", "egl")
@@ -160,6 +164,9 @@ class RenderPool:
     does not wait for start-up. A clip is the unit of work, submitted in order, so the two clips of the first
     pair render side by side first.
 
+    ``nice`` lowers the workers' scheduling priority (``os.nice``): a trainer that keeps training while people
+    label (the pipelined loop) then gets the cores whenever it wants them, and rendering takes what is left.
+
     Workers are spawned, so a script that makes a pool needs the ``if __name__ == "__main__":`` guard. Use as a
     context manager or call :meth:`close`.
     """
@@ -170,6 +177,7 @@ class RenderPool:
         workers: int | None = None,
         *,
         warm_envs: Sequence[str] = (),
+        nice: int = 0,
     ) -> None:
         self.settings = settings if settings is not None else RenderSettings()
         cores = _cores()
@@ -186,7 +194,7 @@ class RenderPool:
             max_workers=n,
             mp_context=ctx,
             initializer=_worker_init,
-            initargs=(self.settings, warm, barrier, max(1, cores // n)),
+            initargs=(self.settings, warm, barrier, max(1, cores // n), nice),
         )
         self._closed = False
         _LIVE_POOLS.add(self)

@@ -27,6 +27,7 @@ import numpy as np
 from trainer.config import TrainConfig, resolve
 from trainer.pebble import train
 from trainer.queries import QuerySession
+from trainer.rundir import write_json
 from trainer.study.client import ApiError, RunClient, RunLost, TrainerClient
 from trainer.teachers import TeacherAnswer
 
@@ -58,7 +59,8 @@ class WorkerConfig:
     render_fps: int = 0
     """Clip frame rate (0 = the renderer's default)."""
     render_workers: int = 0
-    """Render processes (0 = one per core)."""
+    """Render processes (0 = one per core). They run at a lower priority (nice 10), so the pipelined trainer keeps
+    training at full speed while a session's clips render."""
     device: str = "auto"
     """Where the trainer's networks live: auto (cuda when available), cpu or cuda; a study's own device option is
     used when this is auto."""
@@ -85,6 +87,8 @@ class RemoteTeacher:
 
         env_id, m = self.env_id, len(session.states)
         on_server = int(self.run.create_session(session.index, session.step, m).get("pairs", 0))
+        if on_server > 0:
+            session.first_pair_up.set()
         if on_server >= m:
             return  # a resumed session whose pairs were all uploaded before the worker stopped
         ids = session.segment_ids()
@@ -109,6 +113,7 @@ class RemoteTeacher:
                     success = [float(x) for x in session.behaviour_success[-2:]]
                     self.run.add_behaviour(session.index, [sha, sha], success)
                 self.run.add_pair(session.index, pair(position, sha, sha))
+                session.first_pair_up.set()
             return
         reqs = [
             PairRequest(
@@ -147,6 +152,7 @@ class RemoteTeacher:
                 self.run.add_behaviour(session.index, [rendered.sha256_0, rendered.sha256_1], success)
                 continue
             self.run.add_pair(session.index, pair(pos, rendered.sha256_0, rendered.sha256_1))
+            session.first_pair_up.set()
 
     def placeholder_clip(self) -> str:
         """An oracle-only study's one clip: a single black 16 x 16 frame, encoded once and stored once by its hash
@@ -247,6 +253,25 @@ class Heartbeat(threading.Thread):
         self._done.set()
 
 
+class ClaimTag:
+    """The claim a run directory belongs to (``claim.json``: the worker and a hash of its run token), written when a
+    worker starts on it and checked about once a second while it trains: a second line of defence where the
+    directory lock cannot hold (a file system without working ``flock``)."""
+
+    def __init__(self, run_dir: Path, claim: dict[str, Any]) -> None:
+        import hashlib
+
+        self.path = run_dir / "claim.json"
+        self.tag = {"run_id": claim["run_id"], "token_sha256": hashlib.sha256(claim["token"].encode()).hexdigest()}
+        write_json(self.path, self.tag)
+
+    def still_ours(self) -> bool:
+        try:
+            return json.loads(self.path.read_text()) == self.tag
+        except (OSError, ValueError):
+            return False
+
+
 class RunDirLock:
     """An exclusive lock on a run directory (``flock`` on ``.lock``), held while a worker trains the run, so two
     workers sharing ``--data-dir`` never train one run at once. A worker that claims a run whose previous worker is
@@ -293,6 +318,25 @@ WORKER_OPTIONS = {"clips"}
 every pair shows one placeholder clip, so only simulated participants, who read true returns, can answer)."""
 
 
+RENDER_NICE = 10
+"""How much lower the render processes' priority is than the trainer's."""
+
+
+def trainer_threads(loop: str, clips: bool) -> int:
+    """torch threads for a run (unless its study sets them): all cores, except that a pipelined run that renders
+    leaves one core to the render processes (torch's threads spin while they wait, so sharing a core with a renderer
+    slows both)."""
+    return max(1, cores() - 1) if loop == "pipelined" and clips else 0
+
+
+def cores() -> int:
+    """CPU cores this process may run on."""
+    try:
+        return len(os.sched_getaffinity(0))
+    except AttributeError:  # not on Linux
+        return os.cpu_count() or 1
+
+
 def train_claimed_run(client: TrainerClient, claim: dict[str, Any], cfg: WorkerConfig, pool: Any) -> str:
     """Train one claimed run to its end; returns how it ended."""
     run = client.run(claim["run_id"], claim["token"])
@@ -313,6 +357,7 @@ def train_claimed_run(client: TrainerClient, claim: dict[str, Any], cfg: WorkerC
                     "stop_at_budget": True,
                     "progress": False,
                     "device": cfg.device if cfg.device != "auto" else opts.get("device", "auto"),
+                    "threads": opts.get("threads", trainer_threads(opts.get("loop", "synchronous"), clips)),
                 }
             )
         )
@@ -342,6 +387,7 @@ def _train_locked(
     hb.beat()
     hb.start()
     metrics_seen = 0
+    tag = ClaimTag(run_dir, claim)
 
     def on_progress(info: dict[str, Any]) -> None:
         nonlocal metrics_seen
@@ -349,6 +395,10 @@ def _train_locked(
         try:
             metrics_seen = post_new_metrics(run, run_dir, metrics_seen)
         except RunLost:
+            hb.lost.set()
+            hb.stop.set()
+        if not tag.still_ours():  # another worker has taken the run directory over (a lock that did not hold)
+            log.warning("run %s: its directory now belongs to another claim; stopping", claim["run_id"])
             hb.lost.set()
             hb.stop.set()
 
@@ -405,7 +455,7 @@ def run_worker(cfg: WorkerConfig) -> int:
     settings = RenderSettings(width=cfg.render_width, height=cfg.render_height)
     if cfg.render_fps:
         settings = dataclasses.replace(settings, fps=cfg.render_fps)
-    pool = RenderPool(settings, workers=cfg.render_workers or None)
+    pool = RenderPool(settings, workers=cfg.render_workers or None, nice=RENDER_NICE)
     idle_since = time.monotonic()
     try:
         while True:

@@ -511,7 +511,7 @@
     pretraining: "The robot is getting to know its surroundings…",
     training: "It is practising the task with what it has learned from you…",
     "preparing queries": "Preparing the next pairs of videos…",
-    "waiting for labels": "Preparing the next pairs of videos…",
+    "waiting for labels": "The robot has caught up with you and is waiting for your answers…",
   };
   let pollTimer = null;
   let waitingSince = null;
@@ -539,7 +539,10 @@
     const p = v.progress || {};
     $("wait-title").textContent = v.state === "preparing" ? "The next pair is almost ready"
       : labelsGiven === 0 ? "The robot is getting ready" : "The robot is learning from your answers";
-    $("wait-phase").textContent = v.state === "preparing" ? PHASES["preparing queries"] : PHASES[p.phase] || `The robot is busy (${p.phase || "working"})…`;
+    $("wait-phase").textContent = v.state === "preparing" ? PHASES["preparing queries"]
+      : typeof p.queue_place === "number" ? (p.queue_place === 1 ? "You are next in line for a free computer to train your robot."
+        : `You are number ${p.queue_place} in line for a free computer to train your robot.`)
+      : PHASES[p.phase] || `The robot is busy (${p.phase || "working"})…`;
     const meter = $("meter");
     if (typeof p.fraction === "number") {
       const pct = Math.max(0, Math.min(100, Math.round(p.fraction * 100)));
@@ -553,7 +556,7 @@
       $("meter-fill").style.width = "";
       $("meter-text").textContent = "Training progress: starting";
     }
-    const eta = v.state === "preparing" ? 5 : p.next_session_in_s;
+    const eta = v.state === "preparing" ? 5 : typeof p.queue_place === "number" ? p.queue_eta_s : p.next_session_in_s;
     $("wait-eta").textContent = typeof eta === "number" ? `in ${duration(eta)}` : "as soon as possible";
     $("wait-feedback").textContent = cfg.feedback_budget ? `${p.feedback_used || 0} of at most ${cfg.feedback_budget}` : String(p.feedback_used || 0);
     const el = Math.round((performance.now() - waitingSince) / 1000);
