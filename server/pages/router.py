@@ -117,12 +117,19 @@ async def switch_form(
 ) -> HTMLResponse | RedirectResponse:
     """The confirmation page's form (``switch.html``): enter as the participant the link named (its ids as hidden
     fields), replacing this browser's session."""
+    form = await _read_form(request)
+    if isinstance(form, HTMLResponse):
+        return form
+    return await run_in_threadpool(_switch, slug, form, request, session, settings)
+
+
+async def _read_form(request: Request) -> dict[str, str] | HTMLResponse:
+    """A page form's fields (the first value of each), or the error page when the body is refused (too large)."""
     try:
         raw = await request.body()
     except HTTPException as e:
         return _error(request, e)
-    form = {k: v[0] for k, v in parse_qs(raw.decode("utf-8", "replace")).items()}
-    return await run_in_threadpool(_switch, slug, form, request, session, settings)
+    return {k: v[0] for k, v in parse_qs(raw.decode("utf-8", "replace")).items()}
 
 
 def _switch(
@@ -152,11 +159,9 @@ async def consent_form(
 ) -> HTMLResponse | RedirectResponse:
     """The consent page's form: ``answer`` = agree or decline, ``consent_version`` as shown. (Its size is bounded by
     the body limit, :mod:`server.core.middleware`, answered here as a page while the body streams in.)"""
-    try:
-        raw = await request.body()
-    except HTTPException as e:
-        return _error(request, e)
-    form = {k: v[0] for k, v in parse_qs(raw.decode("utf-8", "replace")).items()}
+    form = await _read_form(request)
+    if isinstance(form, HTMLResponse):
+        return form
     return await run_in_threadpool(_consent, slug, form, request, session, settings)
 
 

@@ -74,6 +74,18 @@ def serve(
     return proc, base, env
 
 
+def stop_all(procs: list[subprocess.Popen]) -> None:
+    """SIGTERM every process still running, then wait for each (SIGKILL after 20 s)."""
+    for p in procs:
+        if p.poll() is None:
+            p.terminate()
+    for p in procs:
+        try:
+            p.wait(timeout=20)
+        except subprocess.TimeoutExpired:
+            p.kill()
+
+
 @pytest.fixture
 def platform(db_url, tmp_path):
     server, base, env = serve(db_url, tmp_path, lease_s=10)
@@ -118,13 +130,7 @@ def platform(db_url, tmp_path):
             )
         )
     yield base, env, tmp_path
-    for p in procs:
-        p.terminate()
-    for p in procs:
-        try:
-            p.wait(timeout=20)
-        except subprocess.TimeoutExpired:
-            p.kill()
+    stop_all(procs)
 
 
 def test_two_participants_label_through_the_platform(platform, db_url):
@@ -259,14 +265,7 @@ def test_killed_worker_is_replaced_and_the_run_resumes_without_a_gap(db_url, tmp
         assert trained == db_labels
         assert "resume=True" in (tmp_path / "w2.log").read_text()
     finally:
-        for p in procs:
-            if p.poll() is None:
-                p.terminate()
-        for p in procs:
-            try:
-                p.wait(timeout=20)
-            except subprocess.TimeoutExpired:
-                p.kill()
+        stop_all(procs)
 
 
 def test_both_succeed_rule_ends_training_only_when_both_behaviour_clips_reach_the_goal(db_url, tmp_path):
@@ -365,11 +364,4 @@ def test_oracle_only_study_renders_nothing(db_url, tmp_path):
         with (run_dir / "queries.csv").open() as f:
             assert len(list(csv.DictReader(f))) == 4
     finally:
-        for p in procs:
-            if p.poll() is None:
-                p.terminate()
-        for p in procs:
-            try:
-                p.wait(timeout=20)
-            except subprocess.TimeoutExpired:
-                p.kill()
+        stop_all(procs)

@@ -14,6 +14,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from tests.trainer.test_pebble import tiny as pebble_tiny
 from trainer.config import TrainConfig, resolve
 from trainer.pebble import train
 from trainer.queries import QuerySession
@@ -51,33 +52,9 @@ class DelayedPeople:
 
 
 def tiny(out: Path, **kw) -> TrainConfig:
-    base = dict(
-        algo="adloss",
-        env="metaworld/window-open",
-        steps=3000,
-        seed_steps=500,
-        pretrain_steps=500,
-        feedback_every=T,
-        queries_per_session=5,
-        feedback_budget=15,
-        eval_every=1000,
-        eval_episodes=1,
-        hidden=32,
-        depth=2,
-        batch_size=32,
-        segment_length=10,
-        reward_epochs=2,
-        ad_batch=32,
-        reset_updates=5,
-        checkpoint_every=500,
-        progress=False,
-        out=str(out),
-        seed=3,
-        threads=1,
-        loop="pipelined",
-    )
-    base.update(kw)
-    return TrainConfig(**base)
+    """test_pebble's tiny ADLoss run, with sessions at episode ends (as with people) and the pipelined loop."""
+    base = dict(steps=3000, feedback_every=T, feedback_budget=15, eval_every=1000, loop="pipelined")
+    return pebble_tiny("adloss", out, **{**base, **kw})
 
 
 def rows(path: Path) -> list[dict[str, str]]:
