@@ -143,12 +143,13 @@ PR_SET_PDEATHSIG = 1
 
 
 def up(port: int, data_dir: Path, study_file: Path) -> int:
-    """Server + one worker + the demo study on SQLite, as separate processes. Ctrl-C, SIGTERM and SIGHUP stop both
-    (and wait for them); if ``up`` itself is killed, they get SIGTERM from the kernel."""
+    """Server + one worker + the demo study on SQLite, as separate processes. Ctrl-C (SIGINT), SIGTERM and SIGHUP stop
+    both (SIGTERM to each, then a wait); if ``up`` itself is killed, they get SIGTERM from the kernel."""
     data_dir = data_dir.resolve()
     env = {**os.environ, "PREFSTUDY_DATA_DIR": str(data_dir / "server")}
     os.environ.update(env)
-    for sig in (signal.SIGTERM, signal.SIGHUP):
+    # SIGINT too: a process started in the background by a non-interactive shell inherits SIGINT ignored
+    for sig in (signal.SIGINT, signal.SIGTERM, signal.SIGHUP):
         signal.signal(sig, _raise_stop)
     procs: list[subprocess.Popen] = []
     try:
@@ -187,7 +188,7 @@ def up(port: int, data_dir: Path, study_file: Path) -> int:
             signal.signal(sig, signal.SIG_IGN)
         for proc in procs:
             if proc.poll() is None:
-                proc.send_signal(signal.SIGINT)
+                proc.terminate()  # SIGTERM: the children may have inherited SIGINT ignored; both stop cleanly on it
         for proc in procs:
             try:
                 proc.wait(timeout=15)

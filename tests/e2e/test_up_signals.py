@@ -42,7 +42,11 @@ def alive(pid: int) -> bool:
     return state not in ("Z", "X")  # a zombie has exited (only its parent has not reaped it yet)
 
 
-def start_up(tmp_path: Path) -> tuple[subprocess.Popen, set[int]]:
+def ignore_sigint() -> None:
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+
+
+def start_up(tmp_path: Path, sigint_ignored: bool = False) -> tuple[subprocess.Popen, set[int]]:
     """`prefstudy up` with no set-up (no PREFSTUDY_ variables) on a free port, once its server answers and its worker
     has started: (the process, its server and worker and their descendants)."""
     port = free_port()
@@ -55,6 +59,7 @@ def start_up(tmp_path: Path) -> tuple[subprocess.Popen, set[int]]:
         cwd=ROOT,
         stdout=log,
         stderr=subprocess.STDOUT,
+        preexec_fn=ignore_sigint if sigint_ignored else None,
     )
     deadline = time.monotonic() + 120
     while True:
@@ -83,6 +88,23 @@ def test_up_stops_its_children_on_a_signal(tmp_path, sig):
         proc.send_signal(sig)
         assert proc.wait(timeout=40) == 0
         assert not gone(kids, timeout_s=5), f"children survived prefstudy up's {sig.name}"
+    finally:
+        for p in kids:
+            if alive(p):
+                os.kill(p, signal.SIGKILL)
+
+
+def test_up_started_as_a_background_job_still_stops_on_sigint(tmp_path):
+    """A non-interactive shell starts background jobs with SIGINT ignored, and children inherit that: `up` still
+    stops on SIGINT, and its children stop by themselves, well before its SIGKILL fallback (15 s)."""
+    proc, kids = start_up(tmp_path, sigint_ignored=True)
+    try:
+        t0 = time.monotonic()
+        proc.send_signal(signal.SIGINT)
+        assert proc.wait(timeout=40) == 0
+        assert time.monotonic() - t0 < 12, "a child needed prefstudy up's SIGKILL"
+        assert not gone(kids, timeout_s=5)
+        assert "leaked semaphore" not in (tmp_path / "up.log").read_text()
     finally:
         for p in kids:
             if alive(p):

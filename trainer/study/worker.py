@@ -449,6 +449,7 @@ def run_worker(cfg: WorkerConfig) -> int:
 
     # SIGTERM (docker stop, a supervisor) unwinds like Ctrl-C: the render pool and its processes are closed
     signal.signal(signal.SIGTERM, lambda *_: sys.exit(0))
+    signal.signal(signal.SIGINT, signal.default_int_handler)  # even if started with SIGINT ignored (a background job)
     token = cfg.worker_token or os.environ.get("PREFSTUDY_WORKER_TOKEN", "dev-worker-token")
     worker_id = cfg.worker_id or f"{socket.gethostname()}-{os.getpid()}"
     client = TrainerClient(cfg.server, token)
