@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import threading
 from collections.abc import Callable
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -68,14 +68,16 @@ class Run:
     env_rng_at_reset: dict[str, Any] | None = None
     """The env's generator just before the current episode's reset (what a checkpoint restores)."""
 
+    pipelined: bool = field(init=False)
+    """The agent trains on while people label (only people answer later; a scripted teacher answers at once)."""
+
     @property
     def preference(self) -> bool:
         return self.cfg.algo != "sac"
 
-    @property
-    def pipelined(self) -> bool:
-        """The agent trains on while people label (only people answer later; a scripted teacher answers at once)."""
-        return self.cfg.loop == "pipelined" and isinstance(self.learner.teacher, AsyncTeacher)
+    def __post_init__(self) -> None:
+        # decided once: a Protocol isinstance check is too slow to make at every env step
+        self.pipelined = self.cfg.loop == "pipelined" and isinstance(self.learner.teacher, AsyncTeacher)
 
     def asked_feedback(self) -> int:
         """Queries asked so far: those learned from plus the pending session's."""
