@@ -84,28 +84,20 @@ def make_engine(url: str) -> Engine:
                 raise
             conn.info["prefstudy_writer"] = True
 
-        @event.listens_for(engine, "commit")
-        def _sqlite_commit(conn):
-            # the event comes before the driver's commit: COMMIT here, so that the lock is released only once the
-            # transaction is durable and SQLite's own lock is free (the driver's commit that follows finds no open
-            # transaction and does nothing)
+        def end_write(conn, sql: str) -> None:
+            # the commit/rollback events come before the driver's own: end the transaction here, so that the lock is
+            # released only once it is durable (or undone) and SQLite's own lock is free (the driver's commit or
+            # rollback that follows finds no open transaction and does nothing)
             if conn.info.pop("prefstudy_writer", False):
                 try:
                     dbapi_conn = conn.connection.dbapi_connection
                     if dbapi_conn.in_transaction:
-                        dbapi_conn.execute("COMMIT")
+                        dbapi_conn.execute(sql)
                 finally:
                     writer.release()
 
-        @event.listens_for(engine, "rollback")
-        def _sqlite_rollback(conn):
-            if conn.info.pop("prefstudy_writer", False):
-                try:
-                    dbapi_conn = conn.connection.dbapi_connection
-                    if dbapi_conn.in_transaction:
-                        dbapi_conn.execute("ROLLBACK")
-                finally:
-                    writer.release()
+        event.listen(engine, "commit", lambda conn: end_write(conn, "COMMIT"))
+        event.listen(engine, "rollback", lambda conn: end_write(conn, "ROLLBACK"))
 
         return engine
     return create_engine(url, pool_size=POOL_SIZE, max_overflow=0, pool_pre_ping=True)
