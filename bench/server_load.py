@@ -1,12 +1,24 @@
-"""Load on the study server: N simulated participants on loopback fetching next pairs and posting labels.
+"""Load on the study server: N simulated participants and their workers on loopback.
 
 Starts `prefstudy serve` (a separate process) on SQLite and, when a PostgreSQL URL is given (or
-PREFSTUDY_TEST_POSTGRES is set, as .ci/run sets it), on PostgreSQL too; uploads one session of pairs per
-participant through the trainer API, then runs the participants concurrently for a bounded time (it stops by itself).
-Prints p50/p99 latency of each request kind, throughput, errors, and lost or duplicated labels (acknowledged labels
-checked against the database; all must be 0). Target: label p99 under 25 ms. The peer is the other database.
+PREFSTUDY_TEST_POSTGRES is set, as .ci/run sets it), on PostgreSQL too, in the same run. It makes one study with a
+claimed run per participant; then, for a bounded time (it stops by itself), the participants fetch their next pair and
+post labels (about one pair per --think-s seconds each, as people do), while a simulated worker per run does what a
+trainer worker does meanwhile: it keeps --ahead pairs uploaded ahead of its participant (in chunks of --chunk) and holds
+a long-poll open for the session's labels (GET .../labels?wait=20, renewed when it returns).
 
-    python bench/server_load.py [--participants 50] [--seconds 30] [--postgres URL]
+Prints, per database: p50/p99 latency of each request kind (next, label, pair upload, long-poll), requests/s, the
+server's CPU seconds per request (utime + stime of the server processes over the measured phase, from /proc), errors,
+and lost or duplicated labels (acknowledged labels checked against the database; all must be 0). Ends with one line
+``label p99 ms: sqlite=X postgresql=Y``. Target with 50 participants: label p99 <= 25 ms and next p99 <= 25 ms. The
+peer is the other database.
+
+--prefill N first fills the tables with N labels of another study (N/100 participants with a run, a session and 100
+labelled pairs each; one INSERT ... SELECT per table), so that the same load can be measured on grown tables.
+--profile DIR records the server with py-spy (raw collapsed stacks, DIR/<database>.txt) during the measured phase and
+prints the functions with the most samples (their own, and including what they call).
+
+    python bench/server_load.py [--participants 50] [--seconds 30] [--postgres URL] [--prefill 1000000]
 """
 
 from __future__ import annotations
@@ -15,6 +27,7 @@ import argparse
 import asyncio
 import contextlib
 import hashlib
+import math
 import os
 import random
 import socket
@@ -23,7 +36,7 @@ import sys
 import tempfile
 import time
 import uuid
-from collections import defaultdict
+from collections import Counter, defaultdict
 from collections.abc import Iterator
 from pathlib import Path
 
@@ -34,6 +47,7 @@ from server.cli import wait_healthy
 ROOT = Path(__file__).resolve().parents[1]
 ADMIN = {"Authorization": "Bearer bench-admin"}
 WORKER = {"Authorization": "Bearer bench-worker"}
+MAX_SESSION = 1000  # the trainer API's largest feedback session (SessionIn.size)
 
 
 def free_port() -> int:
@@ -56,12 +70,20 @@ def pct(xs: list[float], q: float) -> float:
 
 
 class Timings:
-    """Latencies (s) per request kind, and when each request started (s since this object was made)."""
+    """Latencies (s) per request kind, and when each request started (s since this object was made); and the
+    server's own part of them (its Server-Timing header, s), where recorded."""
 
     def __init__(self) -> None:
         self.t0 = time.perf_counter()
         self.lat: dict[str, list[float]] = defaultdict(list)
         self.at: dict[str, list[float]] = defaultdict(list)
+        self.app: dict[str, list[float]] = defaultdict(list)
+
+    def server(self, kind: str, r: httpx.Response) -> None:
+        """Record the server's Server-Timing of a response."""
+        value = r.headers.get("server-timing", "")
+        if value.startswith("app;dur="):
+            self.app[kind].append(float(value[8:]) / 1000)
 
     @contextlib.contextmanager
     def time(self, kind: str) -> Iterator[None]:
@@ -93,7 +115,8 @@ async def add_pairs(
 
 async def setup(base: str, n: int, pairs: int, size: int | None = None) -> list[dict]:
     """A study, n consenting participants p0..p{n-1} and their claimed runs, each with session 0 of ``size``
-    (default ``pairs``) pairs of which the first ``pairs`` are uploaded. Returns the claims: claims[i] is p{i}'s run."""
+    (default ``pairs``) pairs of which the first ``pairs`` are uploaded. Returns the claims: claims[i] is p{i}'s run,
+    with p{i}'s session cookie under "cookies" (an unsigned pid entry cannot be repeated without it)."""
     size = size or pairs
     async with httpx.AsyncClient(base_url=base, timeout=60) as http:
         r = await http.post(
@@ -119,9 +142,10 @@ async def setup(base: str, n: int, pairs: int, size: int | None = None) -> list[
             async with httpx.AsyncClient(base_url=base, timeout=60) as p:
                 (await p.post("/api/studies/load/enter", json={"pid": f"p{i}"})).raise_for_status()
                 (await p.post("/api/me/consent", json={"agree": True, "consent_version": "1"})).raise_for_status()
+                cookies = dict(p.cookies)
             r = await w.post("/api/trainer/claim", headers=WORKER, json={"worker_id": "bench"})
             r.raise_for_status()
-            claims.append(r.json())
+            claims.append({**r.json(), "cookies": cookies})
 
         async def upload(c: dict) -> None:
             async with sem:
@@ -140,11 +164,17 @@ async def setup(base: str, n: int, pairs: int, size: int | None = None) -> list[
 
 
 async def participants(
-    base: str, n: int, seconds: float, think_s: float, timings: Timings | None = None, progress: list[int] | None = None
+    base: str,
+    claims: list[dict],
+    seconds: float,
+    think_s: float,
+    timings: Timings | None = None,
+    progress: list[int] | None = None,
 ) -> dict:
-    """Participants p0..p{n-1} label until ``seconds`` have passed or their pairs run out. ``progress[i]``, when
-    given, is kept at the number of pairs p{i} has been through; a participant whose next pair is not uploaded yet
-    ("preparing") waits and counts as starved."""
+    """Participants p0..p{n-1} (with the cookies of ``setup``'s claims) label until ``seconds`` have passed or their
+    pairs run out. ``progress[i]``, when given, is kept at the number of pairs p{i} has been through; a participant
+    whose next pair is not uploaded yet ("preparing") waits and counts as starved. Each participant starts at a
+    random moment of the first ``think_s`` seconds."""
     timings = timings or Timings()
     lat = timings.lat
     errors: list[str] = []
@@ -153,11 +183,16 @@ async def participants(
     ended: list[str] = []
     stop_at = time.monotonic() + seconds
 
+    # every participant's client made before the clock starts (making one loads the CA bundle: ~50 ms of this
+    # process's event loop each, which would show as the server's latency), sharing one SSL context
+    ssl_ctx = httpx.create_ssl_context()
+    clients = [httpx.AsyncClient(base_url=base, timeout=30, cookies=c["cookies"], verify=ssl_ctx) for c in claims]
+
     async def one(i: int) -> None:
         nonlocal dup_acks, starved
         rnd = random.Random(i)
-        async with httpx.AsyncClient(base_url=base, timeout=30) as p:
-            (await p.post("/api/studies/load/enter", json={"pid": f"p{i}"})).raise_for_status()
+        await asyncio.sleep(rnd.uniform(0.0, think_s))  # people do not all arrive at one instant
+        async with clients[i] as p:
             while time.monotonic() < stop_at:
                 try:
                     with timings.time("next"):
@@ -165,6 +200,7 @@ async def participants(
                 except httpx.TransportError as e:
                     errors.append(f"next {type(e).__name__}")
                     continue
+                timings.server("next", r)
                 if r.status_code != 200:
                     errors.append(f"next {r.status_code}")
                     continue
@@ -183,6 +219,7 @@ async def participants(
                 except httpx.TransportError as e:
                     errors.append(f"label {type(e).__name__}")
                     continue
+                timings.server("label", r)
                 if progress is not None:
                     progress[i] = nxt["query"]["position"] + 1
                 if think_s:
@@ -195,10 +232,11 @@ async def participants(
                     errors.append(f"label {r.status_code}")
 
     t0 = time.monotonic()
-    await asyncio.gather(*(one(i) for i in range(n)))
+    await asyncio.gather(*(one(i) for i in range(len(claims))))
     wall = time.monotonic() - t0
     async with httpx.AsyncClient(base_url=base, timeout=60) as a:
-        export = (await a.get("/api/admin/export/labels", params={"format": "json"}, headers=ADMIN)).json()
+        r = await a.get("/api/admin/studies/load/export/labels", params={"format": "json"}, headers=ADMIN)
+        export = r.raise_for_status().json()
         stored = [row["query_id"] for row in export["rows"]]
     return {
         "lat": lat,
@@ -213,8 +251,92 @@ async def participants(
     }
 
 
+async def feed(
+    base: str,
+    claims: list[dict],
+    progress: list[int],
+    uploaded: list[int],
+    *,
+    size: int,
+    ahead: int,
+    chunk: int,
+    stop_at: float,
+    timings: Timings,
+) -> list[str]:
+    """A worker per run (claims[i] is participant i's): once only ``ahead - chunk`` of its uploaded pairs are left
+    unlabelled, it uploads the next ``chunk``, up to the session's ``size``. Returns its errors."""
+    errors: list[str] = []
+
+    async def one(i: int, claim: dict, w: httpx.AsyncClient) -> None:
+        while time.monotonic() < stop_at:
+            if uploaded[i] < size and uploaded[i] - progress[i] <= ahead - chunk:
+                stop = min(size, uploaded[i] + chunk)
+                try:
+                    await add_pairs(w, claim, uploaded[i], stop, timings)
+                    uploaded[i] = stop
+                except httpx.HTTPError as e:  # a status error or a transport error: counted, then tried again
+                    errors.append(f"pair {type(e).__name__}")
+                    await asyncio.sleep(1.0)
+            else:
+                await asyncio.sleep(0.5)
+
+    async with httpx.AsyncClient(base_url=base, timeout=30) as w:
+        await asyncio.gather(*(one(i, c, w) for i, c in enumerate(claims)))
+    return errors
+
+
+async def long_polls(base: str, claims: list[dict], *, stop_at: float, wait_s: float, timings: Timings) -> list[str]:
+    """Each run's worker waits for its session's labels as the trainer does: a long-poll held open by the server
+    (at most its long-poll limit), renewed as soon as it returns, until ``stop_at``; the workers' first long-polls
+    are spread over ``wait_s`` (they were not started at one instant). Returns its errors."""
+    errors: list[str] = []
+
+    async def one(claim: dict, w: httpx.AsyncClient) -> None:
+        h = {"Authorization": f"Bearer {claim['token']}"}
+        url = f"/api/trainer/runs/{claim['run_id']}/sessions/0/labels"
+        # workers do not start in step: each one's first long-poll is somewhere in the first wait_s seconds
+        await asyncio.sleep(random.Random(claim["run_id"]).uniform(0.0, wait_s))
+        while time.monotonic() < stop_at:
+            wait = min(wait_s, max(0.0, stop_at - time.monotonic()))
+            try:
+                with timings.time("longpoll"):
+                    r = await w.get(url, params={"wait": wait}, headers=h)
+                r.raise_for_status()
+            except httpx.HTTPError as e:
+                errors.append(f"longpoll {type(e).__name__}")
+                await asyncio.sleep(1.0)
+
+    async with httpx.AsyncClient(base_url=base, timeout=wait_s + 30) as w:
+        await asyncio.gather(*(one(c, w) for c in claims))
+    return errors
+
+
+def cpu_seconds(pid: int) -> float:
+    """User + system CPU seconds of a process and of its descendants that are still running (a server with several
+    worker processes), from /proc."""
+    tick = os.sysconf("SC_CLK_TCK")
+    children: dict[int, list[int]] = defaultdict(list)
+    stats: dict[int, list[str]] = {}
+    for d in Path("/proc").iterdir():
+        if d.name.isdigit():
+            try:
+                raw = (d / "stat").read_text()
+            except OSError:
+                continue
+            fields = raw[raw.rindex(")") + 2 :].split()  # after "pid (comm) "
+            stats[int(d.name)] = fields
+            children[int(fields[1])].append(int(d.name))
+    total, todo = 0.0, [pid]
+    while todo:
+        p = todo.pop()
+        if p in stats:
+            total += (int(stats[p][11]) + int(stats[p][12])) / tick  # utime, stime
+        todo.extend(children.get(p, []))
+    return total
+
+
 @contextlib.contextmanager
-def serve(url: str) -> Iterator[tuple[str, subprocess.Popen]]:
+def serve(url: str, server_args: tuple[str, ...] = ()) -> Iterator[tuple[str, subprocess.Popen]]:
     """`prefstudy serve` on ``url`` as a separate process, on a free loopback port; yields (base URL, process)."""
     data = Path(tempfile.mkdtemp(prefix="prefstudy-load-"))
     port = free_port()
@@ -226,7 +348,9 @@ def serve(url: str) -> Iterator[tuple[str, subprocess.Popen]]:
         "PREFSTUDY_WORKER_TOKEN": "bench-worker",
         "PREFSTUDY_ENTRY_BURST": "1000000",  # every simulated participant enters from this one address
     }
-    server = subprocess.Popen([sys.executable, "-m", "prefstudy", "serve", "--port", str(port)], env=env, cwd=ROOT)
+    server = subprocess.Popen(
+        [sys.executable, "-m", "prefstudy", "serve", "--port", str(port), *server_args], env=env, cwd=ROOT
+    )
     base = f"http://127.0.0.1:{port}"
     try:
         wait_healthy(base, server, 120)
@@ -251,6 +375,7 @@ def summarize(name: str, res: dict) -> dict:
     )
     return {
         "p99": pct(lab, 0.99),
+        "next_p99": pct(nxt, 0.99),
         "rate": len(lab) / res["wall"],
         "errors": len(res["errors"]),
         "lost": lost,
@@ -258,11 +383,318 @@ def summarize(name: str, res: dict) -> dict:
     }
 
 
-def load_one_database(name: str, url: str, n: int, seconds: float, pairs: int, think_s: float) -> dict:
-    with serve(url) as (base, _):
-        asyncio.run(setup(base, n, pairs))
-        res = asyncio.run(participants(base, n, seconds, think_s))
-    return summarize(name, res)
+# ---- pre-filling the tables
+
+
+def prefill(url: str, labels: int) -> None:
+    """Fill the tables with ``labels`` labels of a study of their own (study ``prefill``, made beforehand through the
+    API): labels/100 finished participants, each with a run, one labelled session and 100 labelled pairs. One
+    INSERT ... SELECT per table over a generated series of numbers (a recursive CTE on SQLite)."""
+    from sqlalchemy import bindparam, create_engine, text
+
+    from server.core.models_base import UTCDateTime, utcnow
+
+    per = 100
+    people = max(1, math.ceil(labels / per))
+    engine = create_engine(url)
+    pg = engine.dialect.name == "postgresql"
+
+    def nums(n: int) -> str:
+        if pg:
+            return f"(SELECT g AS n FROM generate_series(0, {n - 1}) AS g)"
+        return f"(WITH RECURSIVE s(n) AS (SELECT 0 UNION ALL SELECT n + 1 FROM s WHERE n < {n - 1}) SELECT n FROM s)"
+
+    now = bindparam("now", utcnow(), type_=UTCDateTime())
+    t = time.monotonic()
+    with engine.begin() as c:
+        sid = c.execute(text("SELECT id FROM studies WHERE slug = 'prefill'")).scalar_one()
+        c.execute(
+            text("INSERT INTO clips (sha256, size, created_at) VALUES (:sha, 1, :now)").bindparams(now),
+            {"sha": "f" * 64},
+        )
+        c.execute(
+            text(
+                "INSERT INTO participants (study_id, external_id, consent_at, consent_version, finished_at, "
+                "finish_reason, session_nonce, created_at) "
+                f"SELECT :sid, 'f' || n, :now, '1', :now, 'complete', 'x', :now FROM {nums(people)} AS q"
+            ).bindparams(now),
+            {"sid": sid},
+        )
+        c.execute(
+            text(
+                "INSERT INTO runs (study_id, participant_id, status, phase, step, feedback_used, progress, claims, "
+                "created_at, updated_at, finished_at) "
+                f"SELECT :sid, id, 'finished', 'done', 0, {per}, '{{}}', 1, :now, :now, :now "
+                "FROM participants WHERE study_id = :sid"
+            ).bindparams(now),
+            {"sid": sid},
+        )
+        c.execute(
+            text(
+                'INSERT INTO feedback_sessions (run_id, "index", step, size, status, decision, created_at, '
+                f"completed_at) SELECT id, 0, 0, {per}, 'decided', 'complete', :now, :now FROM runs "
+                "WHERE study_id = :sid"
+            ).bindparams(now),
+            {"sid": sid},
+        )
+        c.execute(
+            text(
+                "INSERT INTO query_pairs (session_id, run_id, position, segment0, segment1, clip0, clip1, created_at) "
+                f"SELECT fs.id, fs.run_id, q.n, 'a', 'b', :sha, :sha, :now FROM feedback_sessions fs "
+                f"JOIN runs r ON r.id = fs.run_id CROSS JOIN {nums(per)} AS q WHERE r.study_id = :sid"
+            ).bindparams(now),
+            {"sid": sid, "sha": "f" * 64},
+        )
+        c.execute(
+            text(
+                "INSERT INTO labels (query_id, participant_id, choice, y, response_ms, created_at) "
+                "SELECT qp.id, r.participant_id, 'left', 0.0, 500, :now FROM query_pairs qp "
+                "JOIN runs r ON r.id = qp.run_id WHERE r.study_id = :sid"
+            ).bindparams(now),
+            {"sid": sid},
+        )
+    with engine.connect() as c:  # fresh statistics, as autovacuum's analyze would have them after such growth
+        c.execution_options(isolation_level="AUTOCOMMIT").exec_driver_sql("ANALYZE")
+        n = c.exec_driver_sql("SELECT count(*) FROM labels").scalar_one()
+    engine.dispose()
+    print(f"prefill: {n} labels ({people} participants) in {time.monotonic() - t:.1f} s", flush=True)
+
+
+async def make_prefill_study(base: str) -> None:
+    async with httpx.AsyncClient(base_url=base, timeout=60) as http:
+        body = {"slug": "prefill", "title": "prefill", "consent_text": "c", "task_text": "t"}
+        (await http.post("/api/admin/studies", headers=ADMIN, json=body)).raise_for_status()
+
+
+# ---- query plans
+
+
+def explain(url: str) -> None:
+    """EXPLAIN ANALYZE (SQLite: EXPLAIN QUERY PLAN) of the hot path's statements, as the server builds them, for
+    participant p0 of the load study; the writes are rolled back."""
+    from datetime import UTC, datetime
+
+    from sqlalchemy import create_engine, select
+    from sqlalchemy.orm import Session
+
+    from server.labels.models import Label
+    from server.labels.service import _count_label, _insert_label
+    from server.participants.models import Participant
+    from server.queries.models import FeedbackSession, QueryPair
+    from server.queries.service import current_run_id, load_participant
+    from server.studies.models import Study
+
+    engine = create_engine(url)
+    pg = engine.dialect.name == "postgresql"
+    plans: list[tuple[str, object]] = []
+    with Session(engine) as s:
+        pid = s.scalar(
+            select(Participant.id)
+            .join(Study, Study.id == Participant.study_id)
+            .where(Study.slug == "load", Participant.external_id == "p0")
+        )
+        state = load_participant(session=s, participant_id=pid)
+        assert state.run is not None and state.fs is not None
+        pair = s.scalar(
+            select(QueryPair)
+            .outerjoin(Label, Label.query_id == QueryPair.id)
+            .where(QueryPair.session_id == state.fs.id, Label.id.is_(None))
+            .limit(1)
+        )
+        assert pair is not None
+        # the statements themselves, captured as the server sends them
+        captured: list[tuple[str, object]] = []
+
+        def grab(_c, _cur, statement, params, _ctx, _many):  # type: ignore[no-untyped-def]
+            captured.append((statement, params))
+
+        from sqlalchemy import event
+
+        event.listen(engine, "before_cursor_execute", grab)
+        load_participant(session=s, participant_id=pid, query_id=pair.id)
+        s.scalars(
+            select(QueryPair)
+            .outerjoin(Label, Label.query_id == QueryPair.id)
+            .where(QueryPair.session_id == state.fs.id, Label.id.is_(None))
+            .order_by(QueryPair.position)
+            .limit(2)
+        ).all()
+        now = datetime.now(UTC)
+        values = {"participant_id": pid, "choice": "left", "y": 0.0, "response_ms": 1, "goal_answer": None,
+                  "definition_hash": None, "created_at": now}  # fmt: skip
+        _insert_label(s, run_id=state.run.id, participant_id=pid, query_id=pair.id, values=values)
+        _count_label(s, session_id=pair.session_id, participant=state.participant, now=now)
+        s.execute(select(FeedbackSession.id).where(FeedbackSession.run_id == current_run_id(pid)))
+        event.remove(engine, "before_cursor_execute", grab)
+        s.rollback()
+        plans = [(st, pa) for st, pa in captured if not st.startswith(("BEGIN", "SAVEPOINT"))]
+    with engine.connect() as c:
+        for statement, params in plans:
+            head = " ".join(statement.split())[:110]
+            prefix = "EXPLAIN (ANALYZE, BUFFERS, COSTS OFF) " if pg else "EXPLAIN QUERY PLAN "
+            rows = c.exec_driver_sql(prefix + statement, params).all()  # type: ignore[arg-type]
+            print(f"-- {head}")
+            for r in rows:
+                print("   " + (str(r[0]) if pg else str(r[-1])))
+        c.rollback()
+    engine.dispose()
+
+
+# ---- profile
+
+
+IDLE_LEAVES = ("Condition.wait", "EpollSelector.select", "Lock.acquire", "Event.wait")
+"""Leaf frames of a thread that is waiting, not working (idle pool threads, the event loop's select)."""
+
+
+def summarize_profile(path: Path, top: int = 15) -> list[tuple[float, str]]:
+    """The functions with most samples in a py-spy raw (collapsed) profile of busy threads (stacks whose leaf is a
+    wait are left out): their own samples, and those including their callees (each frame once per stack). Returns
+    the inclusive list (share of busy samples, frame)."""
+    own: Counter[str] = Counter()
+    incl: Counter[str] = Counter()
+    total = idle = 0
+    for line in path.read_text().splitlines():
+        stack, _, count = line.rpartition(" ")
+        if not stack or not count.isdigit():
+            continue
+        k = int(count)
+        frames = []
+        for f in stack.split(";"):
+            name, _, where = f.partition(" (")
+            frames.append(f"{name} ({where.rsplit('/', 1)[-1]}" if where else name)
+        if frames[-1].split(" (")[0] in IDLE_LEAVES:
+            idle += k
+            continue
+        total += k
+        own[frames[-1]] += k
+        for f in set(frames):
+            incl[f] += k
+    if not total:
+        print(f"profile {path}: no busy samples")
+        return []
+    print(f"profile {path}: {total} busy samples ({idle} idle left out); own time:")
+    for f, k in own.most_common(top):
+        print(f"  {100 * k / total:5.1f}%  {f}")
+    print("including callees (frames under 90% of the busy samples):")
+    rows = [(100 * k / total, f) for f, k in incl.most_common() if k < 0.9 * total]
+    for share, f in rows[: top + 10]:
+        print(f"  {share:5.1f}%  {f}")
+    return rows
+
+
+# ---- one database
+
+
+def load_one_database(name: str, url: str, args: argparse.Namespace) -> dict:
+    n, think_s = args.participants, args.think_s
+    # pairs a participant can need: at most one per 0.5 x think_s; up front when they label as fast as possible
+    if think_s > 0 and not args.participants_only:
+        size = min(MAX_SESSION, math.ceil(args.seconds / (0.5 * think_s)) + args.ahead + args.chunk)
+        first = args.ahead
+    else:
+        size = first = args.pairs if think_s <= 0 else min(MAX_SESSION, math.ceil(args.seconds / (0.5 * think_s)) + 5)
+    server_args = ("--workers", str(args.workers)) if args.workers > 1 else ()
+    with serve(url, server_args) as (base, server):
+        if args.prefill:
+            asyncio.run(make_prefill_study(base))
+            prefill(url, args.prefill)
+        claims = asyncio.run(setup(base, n, first, size=size))
+        prof = None
+        if args.profile:
+            args.profile.mkdir(parents=True, exist_ok=True)
+            out = args.profile / f"{name.lower()}.txt"
+            prof = subprocess.Popen(
+                ["py-spy", "record", "--pid", str(server.pid), "--format", "raw", "-o", str(out), "--nonblocking"]
+                + (["--subprocesses"] if args.workers > 1 else [])
+                + (["--gil"] if args.profile_gil else []),
+                stdout=subprocess.DEVNULL,
+                stderr=subprocess.DEVNULL,
+            )
+        cpu0 = cpu_seconds(server.pid)
+        res = asyncio.run(measure(base, claims, args, size))
+        cpu = cpu_seconds(server.pid) - cpu0
+        if prof is not None:
+            prof.send_signal(2)  # SIGINT: py-spy writes its profile and exits
+            prof.wait(timeout=60)
+    if args.explain:
+        explain(url)
+    s = summarize(name, res)
+    timings: Timings = res["timings"]
+    requests = sum(len(v) for v in timings.lat.values())
+    for kind in ("next", "label", "pair", "longpoll"):
+        xs, app = timings.lat.get(kind, []), timings.app.get(kind, [])
+        inside = (
+            f" | in the server (Server-Timing) p50 {pct(app, 0.5):6.1f} ms p99 {pct(app, 0.99):7.1f} ms" if app else ""
+        )
+        print(f"{name:10s} {kind:8s} n {len(xs):6d}  p50 {pct(xs, 0.5):8.1f} ms  p99 {pct(xs, 0.99):8.1f} ms{inside}")
+    slow = sorted(
+        at
+        for kind in ("next", "label")
+        for at, lat in zip(timings.at[kind], timings.lat[kind], strict=True)
+        if lat > 0.1
+    )
+    if slow:
+        per_s = Counter(int(a) for a in slow)
+        print(f"{name:10s} next/label slower than 100 ms, by second of the run: {dict(sorted(per_s.items()))}")
+    extra = res["feed_errors"] + res["poll_errors"]
+    lag = res["client_lag"]
+    print(f"{name:10s} the client's own event-loop lag: p50 {pct(lag, 0.5):.1f} ms p99 {pct(lag, 0.99):.1f} ms")
+    print(
+        f"{name:10s} {requests / res['wall']:.1f} requests/s, server CPU {cpu:.1f} s = "
+        f"{1000 * cpu / max(1, requests):.2f} ms per request | worker errors {len(extra)} | starved {res['starved']}",
+        flush=True,
+    )
+    if res["errors"] or extra:
+        print(f"{name}: errors by kind: {dict(Counter(res['errors'] + extra))}", flush=True)
+    if args.profile:
+        summarize_profile(args.profile / f"{name.lower()}.txt")
+    s["errors"] += len(extra)
+    s["cpu_ms_per_request"] = 1000 * cpu / max(1, requests)
+    return s
+
+
+async def measure(base: str, claims: list[dict], args: argparse.Namespace, size: int) -> dict:
+    n = len(claims)
+    timings = Timings()
+    progress, uploaded = [0] * n, [args.ahead if args.think_s > 0 else size] * n
+    stop_at = time.monotonic() + args.seconds
+    lag: list[float] = []
+    ticker = asyncio.create_task(loop_lag(stop_at, lag))
+    if args.participants_only:
+        res = await participants(base, claims, args.seconds, args.think_s, timings=timings, progress=progress)
+        res["feed_errors"], res["poll_errors"] = [], []
+        res["client_lag"] = lag
+        ticker.cancel()
+        return res
+    res, feed_errors, poll_errors = await asyncio.gather(
+        participants(base, claims, args.seconds, args.think_s, timings=timings, progress=progress),
+        feed(
+            base,
+            claims,
+            progress,
+            uploaded,
+            size=size,
+            ahead=args.ahead,
+            chunk=args.chunk,
+            stop_at=stop_at,
+            timings=timings,
+        ),
+        long_polls(base, claims, stop_at=stop_at, wait_s=20.0, timings=timings),
+    )
+    res["feed_errors"], res["poll_errors"] = feed_errors, poll_errors
+    res["client_lag"] = lag
+    ticker.cancel()
+    return res
+
+
+async def loop_lag(stop_at: float, out: list[float], every: float = 0.05) -> None:
+    """How late this (the client's) event loop wakes up from a sleep of ``every`` seconds: a busy client measures
+    its own delays as the server's."""
+    while time.monotonic() < stop_at:
+        t = time.perf_counter()
+        await asyncio.sleep(every)
+        out.append(time.perf_counter() - t - every)
 
 
 @contextlib.contextmanager
@@ -286,42 +718,55 @@ def main() -> None:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--participants", type=int, default=50)
     p.add_argument("--seconds", type=float, default=30.0)
-    p.add_argument("--pairs", type=int, default=100, help="pairs per participant's session")
+    p.add_argument("--pairs", type=int, default=100, help="pairs per participant's session with --think-s 0")
     p.add_argument(
         "--think-s",
         type=float,
         default=1.0,
-        help="mean seconds a participant takes per pair (0 = as fast as the server answers)",
+        help="mean seconds a participant takes per pair (0 = as fast as the server answers, all pairs up front)",
     )
+    p.add_argument("--ahead", type=int, default=20, help="unlabelled pairs each simulated worker keeps uploaded")
+    p.add_argument("--chunk", type=int, default=10, help="pairs a simulated worker uploads at a time")
+    p.add_argument(
+        "--participants-only",
+        action="store_true",
+        help="no workers' uploads and long-polls (every pair uploaded up front): the participants' load alone",
+    )
+    p.add_argument("--explain", action="store_true", help="print the hot statements' query plans after the load")
+    p.add_argument("--prefill", type=int, default=0, help="labels of another study put in the tables first")
+    p.add_argument("--workers", type=int, default=1, help="server processes (prefstudy serve --workers)")
+    p.add_argument("--databases", default="sqlite,postgres", help="comma-separated: sqlite, postgres")
+    p.add_argument("--profile", type=Path, help="record the server with py-spy into this directory")
+    p.add_argument("--profile-gil", action="store_true", help="profile only threads holding the GIL (CPU time)")
     p.add_argument(
         "--postgres",
         default=os.environ.get("PREFSTUDY_TEST_POSTGRES", ""),
         help="admin URL of a PostgreSQL server (a fresh database is made for the run)",
     )
     args = p.parse_args()
+    dbs = [d.strip() for d in args.databases.split(",") if d.strip()]
+    if not 0 < args.chunk < args.ahead:
+        p.error("--chunk must be at least 1 and smaller than --ahead")
     print(
-        f"{args.participants} participants for at most {args.seconds:.0f} s on loopback, "
-        f"{args.think_s:.1f} s per pair on average"
+        f"{args.participants} participants and their workers for {args.seconds:.0f} s on loopback, "
+        f"{args.think_s:.1f} s per pair on average, tables pre-filled with {args.prefill} labels",
+        flush=True,
     )
-    out = {
-        "sqlite": load_one_database(
-            "SQLite",
-            f"sqlite:///{tempfile.mkdtemp()}/load.db",
-            args.participants,
-            args.seconds,
-            args.pairs,
-            args.think_s,
-        )
-    }
-    if args.postgres:
+    out = {}
+    if "sqlite" in dbs:
+        out["sqlite"] = load_one_database("SQLite", f"sqlite:///{tempfile.mkdtemp()}/load.db", args)
+    if "postgres" in dbs and args.postgres:
         with postgres_database(args.postgres) as url:
-            out["postgres"] = load_one_database(
-                "PostgreSQL", url, args.participants, args.seconds, args.pairs, args.think_s
-            )
+            out["postgresql"] = load_one_database("PostgreSQL", url, args)
     for k, v in out.items():
-        print(f"{k}: label p99 {v['p99']:.1f} ms (target < 25 ms: {'met' if v['p99'] < 25 else 'missed'})")
-    if "postgres" in out:
-        print(f"throughput ratio PostgreSQL / SQLite: {out['postgres']['rate'] / out['sqlite']['rate']:.2f}")
+        met = v["p99"] <= 25 and v["next_p99"] <= 25
+        print(
+            f"{k}: label p99 {v['p99']:.1f} ms, next p99 {v['next_p99']:.1f} ms, {v['cpu_ms_per_request']:.2f} ms "
+            f"CPU per request (target <= 25 ms: {'met' if met else 'missed'})"
+        )
+    if "postgresql" in out and "sqlite" in out:
+        print(f"throughput ratio PostgreSQL / SQLite: {out['postgresql']['rate'] / out['sqlite']['rate']:.2f}")
+    print("label p99 ms: " + " ".join(f"{k}={v['p99']:.1f}" for k, v in out.items()), flush=True)
 
 
 if __name__ == "__main__":

@@ -27,12 +27,10 @@ import tempfile
 import time
 from pathlib import Path
 
-import httpx
-
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from server_load import (
     Timings,
-    add_pairs,
+    feed,
     participants,
     pct,
     postgres_database,
@@ -55,40 +53,6 @@ def rss_mib(pid: int) -> dict[str, float]:
     return out
 
 
-async def feed(
-    base: str,
-    claims: list[dict],
-    progress: list[int],
-    uploaded: list[int],
-    *,
-    size: int,
-    ahead: int,
-    chunk: int,
-    stop_at: float,
-    timings: Timings,
-) -> list[str]:
-    """A worker per run (claims[i] is participant i's): once only ``ahead - chunk`` of its uploaded pairs are left
-    unlabelled, it uploads the next ``chunk``, up to the session's ``size``. Returns its errors."""
-    errors: list[str] = []
-
-    async def one(i: int, claim: dict, w: httpx.AsyncClient) -> None:
-        while time.monotonic() < stop_at:
-            if uploaded[i] < size and uploaded[i] - progress[i] <= ahead - chunk:
-                stop = min(size, uploaded[i] + chunk)
-                try:
-                    await add_pairs(w, claim, uploaded[i], stop, timings)
-                    uploaded[i] = stop
-                except httpx.HTTPError as e:  # a status error or a transport error: counted, then tried again
-                    errors.append(f"pair {type(e).__name__}")
-                    await asyncio.sleep(1.0)
-            else:
-                await asyncio.sleep(0.5)
-
-    async with httpx.AsyncClient(base_url=base, timeout=30) as w:
-        await asyncio.gather(*(one(i, c, w) for i, c in enumerate(claims)))
-    return errors
-
-
 async def sample_rss(pid: int, width: float, seconds: float, samples: list[float]) -> None:
     """The server's VmRSS (MiB) at the end of each interval of ``width`` seconds: samples[k] ends interval k."""
     t0 = time.monotonic()
@@ -104,7 +68,7 @@ async def soak(base: str, pid: int, claims: list[dict], args: argparse.Namespace
     stop_at = time.monotonic() + args.seconds
     rss: list[float] = []
     res, feed_errors, _ = await asyncio.gather(
-        participants(base, n, args.seconds, args.think_s, timings=timings, progress=progress),
+        participants(base, claims, args.seconds, args.think_s, timings=timings, progress=progress),
         feed(
             base,
             claims,

@@ -19,12 +19,22 @@ def run_migrations_online() -> None:
 
         Path(url.removeprefix("sqlite:///")).parent.mkdir(parents=True, exist_ok=True)
     engine = make_engine(url)
+    sqlite = url.startswith("sqlite")
     with engine.connect() as connection:
-        context.configure(
-            connection=connection, target_metadata=target_metadata, render_as_batch=url.startswith("sqlite")
-        )
+        if sqlite:
+            # SQLite's batch mode recreates a table to change its constraints; with foreign keys on, dropping the old
+            # table would cascade to its children (runs, labels, ...). Off for the migrations, set on the driver's
+            # connection before the migrations' transaction (SQLite ignores the pragma inside one), then checked.
+            connection.connection.dbapi_connection.execute("PRAGMA foreign_keys=OFF")  # type: ignore[union-attr]
+        context.configure(connection=connection, target_metadata=target_metadata, render_as_batch=sqlite)
         with context.begin_transaction():
             context.run_migrations()
+        if sqlite:
+            dbapi = connection.connection.dbapi_connection
+            broken = dbapi.execute("PRAGMA foreign_key_check").fetchall()  # type: ignore[union-attr]
+            dbapi.execute("PRAGMA foreign_keys=ON")  # type: ignore[union-attr]
+            if broken:
+                raise RuntimeError(f"the migrations left rows whose foreign keys point nowhere: {broken[:5]}")
     engine.dispose()
 
 

@@ -4,13 +4,14 @@ from __future__ import annotations
 
 import sys
 
-TRAINER_COMMANDS = ("train", "sweep", "report", "render", "worker", "oracle-labeller", "plot")
+TRAINER_COMMANDS = ("train", "sweep", "report", "reward-bench", "render", "worker", "oracle-labeller", "plot")
 SERVER_COMMANDS = ("serve", "up", "study", "export")
 HELP = """usage: prefstudy COMMAND ...
 
   train            run SAC, PEBBLE or ADLoss with a scripted teacher
   sweep            a grid of training runs from a TOML spec on Ray; skips finished runs, resumes killed ones
   report           Markdown tables and PNG learning curves of a sweep's results
+  reward-bench     offline reward learning on scripted-expert trajectories: each method's held-out accuracy vs labels
   render           render a quick clip of an env
   worker           claim runs from a study server and train them with people's labels
   oracle-labeller  simulated participants labelling through the participant API

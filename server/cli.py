@@ -67,6 +67,37 @@ def create_study_from_file(path: Path, exist_ok: bool = False) -> str:
     return data.slug
 
 
+def update_study_from_file(path: Path) -> tuple[str, int, bool]:
+    """Apply a changed study file to its study (same slug): a wording change of a study with participants makes a
+    new version; a design change of one is refused (server/studies/wording.py). (slug, version, new version?)"""
+    from fastapi import HTTPException
+    from pydantic import ValidationError
+    from sqlalchemy.orm import sessionmaker
+
+    from server.core.db import make_engine
+    from server.core.settings import get_settings
+    from server.studies import wording
+    from server.studies.schemas import StudyCreate
+    from server.studies.service import get_study, study_values
+
+    settings = get_settings()
+    try:
+        data = StudyCreate(**load_study_file(path))
+    except ValidationError as e:
+        raise ValueError(f"{path}: {e}") from None
+    migrate(settings.resolved_database_url)
+    engine = make_engine(settings.resolved_database_url)
+    try:
+        with sessionmaker(engine)() as s:
+            study = get_study(session=s, slug=data.slug)
+            study, new = wording.update_study(session=s, study=study, data=data, new=study_values(data))
+            return study.slug, study.definition_version, new
+    except HTTPException as e:
+        raise ValueError(str(e.detail)) from None
+    finally:
+        engine.dispose()
+
+
 def study_link(slug: str, pid: str, base: str) -> str:
     """A participant's signed study link: ``pid`` and the HMAC of the study and the id under the server's secret key
     (PREFSTUDY_SECRET_KEY, so run it with the server's settings). Needs no database."""
@@ -85,7 +116,13 @@ def study_link(slug: str, pid: str, base: str) -> str:
     return f"{base.rstrip('/')}/study/{slug}?{query}"
 
 
-def serve(host: str, port: int) -> int:
+def serve(host: str, port: int, workers: int = 1) -> int:
+    """The study server under uvicorn (uvloop and httptools when installed: ``uvicorn[standard]``).
+
+    ``workers`` > 1 starts that many server processes on one socket (for PostgreSQL: SQLite has one writer, and
+    its processes would queue on SQLite's file lock instead of one in-process lock). Per process: the label and
+    entry rate-limit buckets (a participant may post up to ``workers`` times the rate), the study cache, and the
+    long-polls' wake-ups (a label taken by another process is seen within the long-poll's recheck interval)."""
     import uvicorn
 
     from server.core.settings import get_settings
@@ -93,7 +130,13 @@ def serve(host: str, port: int) -> int:
 
     settings = get_settings().for_listening(host)  # refuses the default secrets on a reachable address
     migrate(settings.resolved_database_url)
-    uvicorn.run(create_app(settings), host=host, port=port, log_level="warning", timeout_graceful_shutdown=5)
+    opts = {"host": host, "port": port, "log_level": "warning", "timeout_graceful_shutdown": 5}
+    if workers > 1:
+        if settings.cookie_secure:  # the worker processes read their settings from the environment
+            os.environ["PREFSTUDY_COOKIE_SECURE"] = "true"
+        uvicorn.run("server.main:create_app", factory=True, workers=workers, **opts)  # type: ignore[arg-type]
+    else:
+        uvicorn.run(create_app(settings), **opts)  # type: ignore[arg-type]
     return 0
 
 
@@ -248,6 +291,7 @@ def main(argv: list[str]) -> int:
     s = sub.add_parser("serve", help="run the study server (migrates the database first)")
     s.add_argument("--host", default="127.0.0.1")
     s.add_argument("--port", type=int, default=8000)
+    s.add_argument("--workers", type=int, default=1, help="server processes (PostgreSQL; rate limits are per process)")
     u = sub.add_parser("up", help="server + worker + demo study on SQLite")
     u.add_argument("--port", type=int, default=8000)
     u.add_argument("--data-dir", type=Path, default=Path("prefstudy-data"))
@@ -256,6 +300,11 @@ def main(argv: list[str]) -> int:
     st_sub = st.add_subparsers(dest="study_cmd", required=True)
     c = st_sub.add_parser("create", help="create a study from a TOML or YAML file")
     c.add_argument("file", type=Path)
+    up_ = st_sub.add_parser(
+        "update",
+        help="apply a changed study file: a running study may change only its wording (a new version)",
+    )
+    up_.add_argument("file", type=Path)
     lk = st_sub.add_parser(
         "link",
         help="print a participant's signed study link (for studies with require_signed_links)",
@@ -274,7 +323,7 @@ def main(argv: list[str]) -> int:
         "clips that reached the goal, decision). Timestamps in UTC (ISO 8601). Without --study: all studies "
         "(counts grouped by env and algorithm).",
     )
-    ex.add_argument("kind", choices=("counts", "labels", "consent", "sessions"))  # server.admin.exports.KINDS
+    ex.add_argument("kind", choices=("counts", "labels", "consent", "sessions", "quality"))  # exports.KINDS
     ex.add_argument("--study", metavar="SLUG", help="one study (default: all studies)")
     ex.add_argument("--format", dest="fmt", choices=("csv", "json"), default="csv")
     ex.add_argument("--out", type=Path, metavar="FILE", help="write here instead of stdout")
@@ -283,11 +332,17 @@ def main(argv: list[str]) -> int:
         if args.cmd == "export":
             return export(args.kind, args.study, args.fmt, args.out)
         if args.cmd == "serve":
-            return serve(args.host, args.port)
+            if args.workers < 1:
+                raise ValueError("--workers must be at least 1")
+            return serve(args.host, args.port, args.workers)
         if args.cmd == "up":
             return up(args.port, args.data_dir, args.study)
         if args.study_cmd == "link":
             print(study_link(args.study, args.pid, args.base))
+            return 0
+        if args.study_cmd == "update":
+            slug, version, new = update_study_from_file(args.file)
+            print(f"study {slug!r}: " + (f"new version {version}" if new else f"unchanged (version {version})"))
             return 0
         slug = create_study_from_file(args.file)
         print(f"created study {slug!r}")

@@ -5,14 +5,16 @@ from __future__ import annotations
 
 from contextlib import asynccontextmanager
 
+from anyio import to_thread
 from fastapi import FastAPI
 from fastapi.staticfiles import StaticFiles
 from sqlalchemy.orm import sessionmaker
 
 from server.admin.router import router as admin_router
-from server.core.db import make_engine
+from server.core.db import REQUEST_THREADS, make_engine
 from server.core.errors import add_error_handlers
-from server.core.middleware import BodyLimit, SameOriginWrites
+from server.core.middleware import BodyLimit, SameOriginWrites, ServerTiming
+from server.core.routing import OneHopRoute
 from server.core.settings import Settings, get_settings
 from server.core.templates import STATIC_DIR
 from server.labels.ratelimit import LabelRateLimit
@@ -32,6 +34,8 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     @asynccontextmanager
     async def lifespan(app: FastAPI):
         settings.clip_dir.mkdir(parents=True, exist_ok=True)
+        # request threads sized for the database (its connection pool), not anyio's default of 40
+        to_thread.current_default_thread_limiter().total_tokens = REQUEST_THREADS
         yield
         engine.dispose()
 
@@ -54,7 +58,9 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     # the last added is the outermost: a cross-site write is refused before its size is looked at
     app.add_middleware(BodyLimit, settings=settings)
     app.add_middleware(SameOriginWrites, settings=settings)
+    app.add_middleware(ServerTiming)
     add_error_handlers(app)
+    app.router.route_class = OneHopRoute  # the routes added here (the health check)
 
     @app.get("/healthz", tags=["ops"])
     def healthz() -> dict[str, str]:

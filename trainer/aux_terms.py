@@ -5,6 +5,9 @@ algorithm adds."""
 
 from __future__ import annotations
 
+import math
+from dataclasses import dataclass
+
 import numpy as np
 import torch
 
@@ -14,6 +17,7 @@ from trainer.losses import (
     action_distance_dataset,
     action_distance_loss,
     bisimulation_loss,
+    bradley_terry_cross_entropy,
     forward_dynamics_loss,
     masked_cross_entropy,
     preference_centroids,
@@ -21,7 +25,7 @@ from trainer.losses import (
     surf_pseudo_labels,
     triplet_loss,
 )
-from trainer.reward_model import AuxTerm, LabelledBatch, RewardModel
+from trainer.reward_model import AuxTerm, LabelledBatch, PreferenceData, RewardModel, RewardStats
 
 
 class ActionDistanceTerm:
@@ -51,10 +55,19 @@ class ActionDistanceTerm:
         """d_y of the sampled pairs ``p`` [E, B] (whose inputs are ``xi``, ``xj``): here |j - i| (scaled)."""
         return self.target[p]
 
+    def to(self, device: torch.device) -> None:
+        """Move the term's data to ``device`` (the reward model's; a no-op where it already is)."""
+        if self.x.device != device:
+            self.x, self.traj, self.i, self.j, self.target = (
+                t.to(device) for t in (self.x, self.traj, self.i, self.j, self.target)
+            )
+
     def loss(
         self, model: RewardModel, generator: torch.Generator, labelled: LabelledBatch | None = None
     ) -> torch.Tensor:
+        self.to(model.device)  # indices are drawn on the CPU generator whatever the device (same draws everywhere)
         p = torch.randint(0, self.traj.shape[0], (model.ensemble, self.batch_size), generator=generator)
+        p = p.to(model.device)
         tr = self.traj[p]
         xi, xj = self.x[tr, self.i[p]], self.x[tr, self.j[p]]  # [E, B, in]
         _, ei = model.member_forward(xi)
@@ -87,10 +100,15 @@ class _Transitions:
         self.x = torch.from_numpy(np.ascontiguousarray(trajectories, dtype=np.float32))
         self.k, self.length = k, length
 
-    def draw(self, shape: tuple[int, int], generator: torch.Generator) -> tuple[torch.Tensor, torch.Tensor]:
-        """(x_t, x_{t+1}), each [*shape, obs+act]: a step and the next step of the same episode."""
-        tr = torch.randint(0, self.k, shape, generator=generator)
-        t = torch.randint(0, self.length - 1, shape, generator=generator)
+    def draw(
+        self, shape: tuple[int, int], generator: torch.Generator, device: torch.device
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """(x_t, x_{t+1}), each [*shape, obs+act] on ``device`` (where the data moves at its first draw): a step and
+        the next step of the same episode. Indices come from the CPU generator whatever the device."""
+        if self.x.device != device:
+            self.x = self.x.to(device)
+        tr = torch.randint(0, self.k, shape, generator=generator).to(device)
+        t = torch.randint(0, self.length - 1, shape, generator=generator).to(device)
         return self.x[tr, t], self.x[tr, t + 1]
 
 
@@ -108,7 +126,7 @@ class ForwardDynamicsTerm:
     def loss(
         self, model: RewardModel, generator: torch.Generator, labelled: LabelledBatch | None = None
     ) -> torch.Tensor:
-        x, x_next = self.data.draw((model.ensemble, self.batch_size), generator)
+        x, x_next = self.data.draw((model.ensemble, self.batch_size), generator, model.device)
         _, z = model.member_forward(x)
         pred = model.head(self.name, self.obs_dim)(z)
         return forward_dynamics_loss(pred, x_next[..., : self.obs_dim])
@@ -131,8 +149,8 @@ class BisimulationTerm:
     def parts(self, model: RewardModel, generator: torch.Generator) -> tuple[torch.Tensor, torch.Tensor]:
         """(Eq. 11 [E], next-embedding MSE [E]) on one draw of pairs."""
         shape = (model.ensemble, self.batch_size)
-        xi, xi_next = self.data.draw(shape, generator)
-        xj, xj_next = self.data.draw(shape, generator)
+        xi, xi_next = self.data.draw(shape, generator, model.device)
+        xj, xj_next = self.data.draw(shape, generator, model.device)
         r_i, z_i = model.member_forward(xi)
         r_j, z_j = model.member_forward(xj)
         with torch.no_grad():
@@ -165,14 +183,57 @@ class UnlabelledPool:
         self.window, self.n, self.length, self.sets = window, n, length, sets
         self._x: torch.Tensor | None = None
 
-    def get(self, generator: torch.Generator) -> torch.Tensor:
+    def get(self, generator: torch.Generator, device: torch.device | None = None) -> torch.Tensor:
+        """The pool (drawn at the first call), moved to ``device`` when given (and kept there)."""
         if self._x is None:
             seed = int(torch.randint(0, 2**31 - 1, (1,), generator=generator))
             rng = np.random.default_rng(seed)
             segs = [self.window.sample_segments(self.n, self.length, rng) for _ in range(self.sets)]
             x = np.stack([np.concatenate([s.obs, s.act], -1) for s in segs])
             self._x = torch.from_numpy(np.ascontiguousarray(x, dtype=np.float32))
+        if device is not None and self._x.device != device:
+            self._x = self._x.to(device)
         return self._x
+
+
+class PersistentPairPool:
+    """SURF's unlabelled pairs, kept across feedback sessions (as SURF's reference keeps its unlabelled buffer): each
+    session adds its draw of ``n`` new pairs from the episode window as it is then (uniform, seeded from the reward
+    generator at the session's first use), and once more than ``capacity`` are held the oldest are dropped.
+    :meth:`get` returns [2, P, length, obs+act], P = the pairs held."""
+
+    def __init__(self, capacity: int, length: int) -> None:
+        if capacity <= 0:
+            raise ValueError(f"the unlabelled pool needs room for at least one pair, got capacity {capacity}")
+        self.capacity, self.length = capacity, length
+        self._x: torch.Tensor | None = None
+        self.sessions = 0
+
+    @property
+    def size(self) -> int:
+        return 0 if self._x is None else int(self._x.shape[1])
+
+    def add(self, window: EpisodeWindow, n: int, generator: torch.Generator) -> None:
+        new = UnlabelledPool(window, n, self.length).get(generator)  # [2, n, S, in]
+        x = new if self._x is None else torch.cat([self._x, new.to(self._x.device)], 1)
+        self._x = x[:, -self.capacity :].contiguous()
+        self.sessions += 1
+
+    def get(self, device: torch.device | None = None) -> torch.Tensor:
+        """The pairs held, moved to ``device`` when given (and kept there)."""
+        if self._x is None:
+            raise RuntimeError("the unlabelled pool is empty: add a session's pairs first")
+        if device is not None and self._x.device != device:
+            self._x = self._x.to(device)
+        return self._x
+
+
+@dataclass
+class TermState:
+    """What auxiliary terms keep across feedback sessions (terms themselves are rebuilt every session): SURF's
+    unlabelled pool. Held by the loop (not checkpointed: a resumed SURF run starts a fresh pool)."""
+
+    surf_pool: PersistentPairPool | None = None
 
 
 def temporal_crop_masks(
@@ -191,8 +252,11 @@ def temporal_crop_masks(
 
 class SemiSupervisedTerm:
     """SURF's semi-supervised term (Table 4: mu = 4, tau = 0.95, lambda = 1): each step, each member draws mu x b
-    unlabelled pairs (b = the labelled minibatch) from the session's :class:`UnlabelledPool`, pseudo-labels them by
-    its own prediction (argmax, kept when P >= tau) and adds the masked cross-entropy (masked pairs count as zero).
+    unlabelled pairs (b = the configured labelled minibatch size, ``RewardModel.batch_size``, also when fewer labels
+    exist, as SURF's reference sizes it) from the :class:`PersistentPairPool` (this session's ``pool_pairs`` new
+    pairs added to those kept from earlier sessions), pseudo-labels them by its own prediction (argmax, kept when
+    P >= tau) and adds the masked cross-entropy (masked pairs count as zero). Without a ``pool`` the term keeps one
+    of its own (only this session's pairs).
 
     ``crop``: SURF's temporal augmentation on the unlabelled pairs: pool segments are stored ``length + 2 x 5``
     long, pseudo-labels come from the centre ``length`` steps, and the loss is taken on crops of a length in
@@ -212,17 +276,31 @@ class SemiSupervisedTerm:
         mu: int = 4,
         tau: float = 0.95,
         crop: bool = False,
+        pool: PersistentPairPool | None = None,
     ) -> None:
         self.length, self.mu, self.tau, self.crop, self.weight = length, mu, tau, crop, weight
         self.stored = length + 2 * self.CROP if crop else length
-        self.pool = UnlabelledPool(window, pool_pairs, self.stored)
+        if not 0 < self.stored <= window.T:
+            raise ValueError(f"unlabelled segments of {self.stored} steps do not fit episodes of {window.T} steps")
+        if pool_pairs <= 0:
+            raise ValueError(f"the unlabelled pool needs at least one segment, got {pool_pairs}")
+        if pool is not None and pool.length != self.stored:
+            raise ValueError(
+                f"the kept unlabelled pool holds {pool.length}-step segments, this term needs {self.stored}"
+            )
+        self.window, self.pool_pairs = window, pool_pairs
+        self.pool = pool if pool is not None else PersistentPairPool(pool_pairs, self.stored)
+        self._added = False
 
     def loss(
         self, model: RewardModel, generator: torch.Generator, labelled: LabelledBatch | None = None
     ) -> torch.Tensor:
-        x = self.pool.get(generator)  # [2, P, S, in]
-        b = labelled.y.shape[-1] if labelled is not None else model.batch_size
-        idx = torch.randint(0, x.shape[1], (model.ensemble, self.mu * b), generator=generator)
+        if not self._added:  # this session's pairs join the pool at its first use
+            self.pool.add(self.window, self.pool_pairs, generator)
+            self._added = True
+        x = self.pool.get(model.device)  # [2, P, S, in]
+        b = model.batch_size
+        idx = torch.randint(0, x.shape[1], (model.ensemble, self.mu * b), generator=generator).to(model.device)
         r0, r1 = model.segment_rewards(x[0][idx]), model.segment_rewards(x[1][idx])  # [E, n, S]
         if not self.crop:
             ret0, ret1 = r0.sum(-1), r1.sum(-1)
@@ -230,7 +308,7 @@ class SemiSupervisedTerm:
             return masked_cross_entropy(ret0, ret1, y, mask)
         c, h = self.CROP, self.length
         y, mask = surf_pseudo_labels(r0[..., c : c + h].sum(-1), r1[..., c : c + h].sum(-1), self.tau)
-        m0, m1 = temporal_crop_masks(tuple(y.shape), self.stored, h, c, generator)
+        m0, m1 = (m.to(model.device) for m in temporal_crop_masks(tuple(y.shape), self.stored, h, c, generator))
         return masked_cross_entropy((r0 * m0).sum(-1), (r1 * m1).sum(-1), y, mask)
 
 
@@ -265,15 +343,16 @@ class TripletTerm:
         r0 = model.segment_rewards(labelled.x0[:, :k])  # [E, k, H]
         r1 = model.segment_rewards(labelled.x1[:, :k])
         mu_g, mu_b, valid = preference_centroids(r0, r1, labelled.y[:, :k])
-        x = self.pool.get(generator)[0]  # [P, H, in]
-        idx = torch.randint(0, x.shape[0], (model.ensemble, k), generator=generator)
+        x = self.pool.get(generator, model.device)[0]  # [P, H, in]
+        idx = torch.randint(0, x.shape[0], (model.ensemble, k), generator=generator).to(model.device)
         anchors = model.segment_rewards(x[idx])  # [E, k, H]
         return triplet_loss(anchors, mu_g, mu_b, self.margin) * valid
 
 
-def terms_for(cfg: TrainConfig, window: EpisodeWindow) -> list[AuxTerm]:
+def terms_for(cfg: TrainConfig, window: EpisodeWindow, state: TermState | None = None) -> list[AuxTerm]:
     """The one place that decides which auxiliary terms an algorithm adds to the cross-entropy (Eq. 8); called at
-    every feedback session with the episode window as it is then (docs/baselines.md)."""
+    every feedback session with the episode window as it is then (docs/baselines.md). ``state`` carries what terms
+    keep across sessions (SURF's unlabelled pool); without it nothing is kept."""
     slots = window.recent_slots(cfg.ad_window)
     obs_dim = window.obs.shape[-1]
 
@@ -293,6 +372,12 @@ def terms_for(cfg: TrainConfig, window: EpisodeWindow) -> list[AuxTerm]:
     if cfg.algo == "bisim":
         terms.append(BisimulationTerm(recent(), weight=cfg.lambda_aux, batch_size=cfg.ad_batch, gamma=cfg.bisim_gamma))
     if cfg.algo == "surf":
+        pool = None
+        if state is not None:
+            stored = cfg.segment_length + (2 * SURF_CROP if cfg.surf_crop else 0)
+            if state.surf_pool is None:
+                state.surf_pool = PersistentPairPool(cfg.surf_pool_size, stored)
+            pool = state.surf_pool
         terms.append(
             SemiSupervisedTerm(
                 window,
@@ -302,6 +387,7 @@ def terms_for(cfg: TrainConfig, window: EpisodeWindow) -> list[AuxTerm]:
                 mu=cfg.surf_mu,
                 tau=cfg.surf_tau,
                 crop=cfg.surf_crop,
+                pool=pool,
             )
         )
     if cfg.algo in ("tloss", "adloss-tloss"):
@@ -316,3 +402,64 @@ def terms_for(cfg: TrainConfig, window: EpisodeWindow) -> list[AuxTerm]:
             )
         )
     return terms
+
+
+def reward_schedule(cfg: TrainConfig) -> tuple[int, float]:
+    """(epochs, stop accuracy) of a feedback session's reward update: SURF runs its own schedule, all of
+    ``--surf-reward-update`` epochs with no accuracy stop (SURF's reference, reward_update 20 on Meta-World); every
+    other algorithm PEBBLE's: up to ``--reward-epochs``, stopping once an epoch's mean accuracy exceeds 97%."""
+    if cfg.algo == "surf":
+        return cfg.surf_reward_update, math.inf
+    return cfg.reward_epochs, 0.97
+
+
+def shared_layer_parameters(model: RewardModel) -> list[torch.Tensor]:
+    """The layers every term's gradient can reach: the hidden layers up to the embedding (not the reward output
+    layer, which only the cross-entropy reaches, nor the heads, which only their term reaches)."""
+    return [p for layer in model.net.hidden for p in layer.parameters()]
+
+
+def shared_gradient_norms(
+    model: RewardModel, data: PreferenceData, terms: list[AuxTerm], generator: torch.Generator
+) -> dict[str, float]:
+    """L2 norms of the gradients on the shared layers of each part of Eq. 8 as it enters the objective, on one
+    minibatch drawn like a training step: ``grad_ce`` (the cross-entropy summed over members) and ``grad_<name>``
+    (weight x term) for each auxiliary term. ``generator`` is copied, not advanced, so measuring changes no later
+    draw; the model's parameters and optimiser are untouched."""
+    n = data.size
+    if n == 0:
+        raise RuntimeError("no labelled pairs to measure gradients on")
+    g = torch.Generator().set_state(generator.get_state())
+    idx = torch.stack([torch.randperm(n, generator=g)[: model.batch_size] for _ in range(model.ensemble)])
+    x0, x1, y = torch.from_numpy(data.x0)[idx], torch.from_numpy(data.x1)[idx], torch.from_numpy(data.y)[idx]
+    x0, x1, y = x0.to(model.device), x1.to(model.device), y.to(model.device)
+    params = shared_layer_parameters(model)
+
+    def norm(loss: torch.Tensor) -> float:
+        grads = torch.autograd.grad(loss, params, allow_unused=True)
+        return math.sqrt(sum(float(gr.pow(2).sum()) for gr in grads if gr is not None))
+
+    ce = bradley_terry_cross_entropy(model.predicted_returns(x0), model.predicted_returns(x1), y).sum()
+    out = {"grad_ce": norm(ce)}
+    labelled = LabelledBatch(x0, x1, y)
+    for term in terms:
+        out[f"grad_{term.name}"] = norm(term.weight * term.loss(model, g, labelled).sum())
+    return out
+
+
+def reward_update(
+    cfg: TrainConfig,
+    model: RewardModel,
+    data: PreferenceData,
+    window: EpisodeWindow,
+    state: TermState,
+    generator: torch.Generator,
+) -> RewardStats:
+    """A feedback session's reward update, as the online loop and the reward bench both run it: the algorithm's
+    terms (:func:`terms_for`) and schedule (:func:`reward_schedule`), :meth:`RewardModel.fit` on Eq. 8, then the
+    shared-layer gradient norms of each part (``grad_ce``, ``grad_<term>``, in ``RewardStats.aux``)."""
+    terms = terms_for(cfg, window, state)
+    epochs, stop_accuracy = reward_schedule(cfg)
+    stats = model.fit(data, terms, generator, epochs, stop_accuracy=stop_accuracy)
+    stats.aux.update(shared_gradient_norms(model, data, terms, generator))
+    return stats

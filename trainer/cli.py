@@ -1,5 +1,6 @@
-"""Trainer commands: ``prefstudy train``, ``sweep``, ``report``, ``render``, ``worker``, ``oracle-labeller``,
-``plot``. Thin mains: options from each command's config dataclass (trainer/options.py), the work elsewhere."""
+"""Trainer commands: ``prefstudy train``, ``sweep``, ``report``, ``reward-bench``, ``render``, ``worker``,
+``oracle-labeller``, ``plot``. Thin mains: options from each command's config dataclass (trainer/options.py), the
+work elsewhere."""
 
 from __future__ import annotations
 
@@ -105,12 +106,25 @@ def report_main(argv: list[str]) -> int:
     return 0
 
 
+def reward_bench_main(argv: list[str]) -> int:
+    from trainer.lab.reward_bench import RewardBenchOptions, report_only, run_bench
+
+    p = parser_for(RewardBenchOptions, "prefstudy reward-bench")
+    p.add_argument("--report-only", action="store_true", help="redraw report.md and PNGs from --out's summary.csv")
+    ns = vars(p.parse_args(argv))
+    only = ns.pop("report_only")
+    opts = RewardBenchOptions(**ns)
+    print(f"wrote {report_only(opts) if only else run_bench(opts)}")
+    return 0
+
+
 COMMANDS: dict[str, Callable[[list[str]], int]] = {
     name: refusals(name, body)
     for name, body in {
         "train": train_main,
         "sweep": sweep_main,
         "report": report_main,
+        "reward-bench": reward_bench_main,
         "render": render_main,
         "worker": worker_main,
         "oracle-labeller": labeller_main,

@@ -8,8 +8,9 @@ from typing import Any
 
 import torch
 
-from trainer.envs import parse_env_id
+from trainer.envs import METAWORLD_OBS_MODES, parse_env_id
 from trainer.queries import SAMPLINGS
+from trainer.sac import INITS as SAC_INITS
 from trainer.teachers import PRESETS
 
 LOOPS = ("synchronous", "pipelined")
@@ -30,6 +31,10 @@ class TrainConfig:
     baseline: surf, rdynamics, l2embedding, bisim, tloss, adloss-tloss (docs/baselines.md)."""
     env: str = "metaworld/window-open"
     """Environment id, e.g. metaworld/door-open or dmc/quadruped-lift-front-right-leg."""
+    metaworld_obs: str = "goal-observable"
+    """Meta-World observation mode: goal-observable (v3 MT1: goal xyz in obs[36:39], 50 fixed placements) or
+    goal-hidden (goal zeroed, a new placement drawn at every reset, as B-Pref and SURF ran Meta-World). DMC ignores
+    it."""
     teacher: str = "oracle"
     """Scripted teacher preset: oracle, mistake, noisy, skip, myopic, equal."""
     steps: int = 1_000_000
@@ -96,6 +101,9 @@ class TrainConfig:
     """Show a progress bar."""
     precision: str = "float32"
     """SAC update matmul precision: float32, or bfloat16 (faster on CPUs with AMX; learning parity not yet shown)."""
+    sac_init: str = "orthogonal"
+    """Initial weights of SAC's actor and critic: orthogonal (zero biases, as B-Pref initialises them) or torch
+    (torch's default per-layer uniform init, what runs made before this option used)."""
     device: str = "auto"
     """Where networks, optimiser state and sampled batches live: auto (cuda when available, else cpu), cpu or
     cuda. The replay buffer stays in host memory."""
@@ -123,6 +131,12 @@ class TrainConfig:
     surf_crop: bool = False
     """surf: temporal crop of the unlabelled pairs (stored 2 x 5 steps longer, cropped to segment length +-5);
     off as in the paper."""
+    surf_reward_update: int = 20
+    """surf: reward-model epochs per feedback session, all of them (SURF's own schedule, reward_update 20 on
+    Meta-World: no early stop at --reward-epochs' 97% accuracy)."""
+    surf_pool_size: int = 5000
+    """surf: most unlabelled pairs kept across sessions; each session adds --unlabelled-ratio x its queries and the
+    oldest go first."""
     unlabelled_ratio: int = 10
     """surf, tloss: unlabelled pairs (surf) or segments (tloss) drawn each session per query of the session."""
     tloss_margin: float = 1.0
@@ -187,6 +201,8 @@ def resolve(cfg: TrainConfig) -> TrainConfig:
             "--feedback-budget 0 with a preference algorithm would never ask for a label (and train on the "
             "pre-training reward forever): give a budget, or use --algo sac for the true reward"
         )
+    if c.sac_init not in SAC_INITS:
+        problems.append(f"--sac-init must be one of {', '.join(SAC_INITS)}, got {c.sac_init!r}")
     if c.precision not in ("float32", "bfloat16"):
         problems.append(f"--precision must be float32 or bfloat16, got {c.precision!r}")
     if c.ad_target not in ("raw", "normalized"):
@@ -220,7 +236,9 @@ def resolve(cfg: TrainConfig) -> TrainConfig:
             f"--seed-steps + --pretrain-steps ({c.seed_steps + c.pretrain_steps}) leave no steps for preference "
             f"learning within --steps {c.steps}"
         )
-    for name in ("surf_mu", "unlabelled_ratio"):
+    if c.metaworld_obs not in METAWORLD_OBS_MODES:
+        problems.append(f"--metaworld-obs must be one of {', '.join(METAWORLD_OBS_MODES)}, got {c.metaworld_obs!r}")
+    for name in ("surf_mu", "unlabelled_ratio", "surf_reward_update", "surf_pool_size"):
         if getattr(c, name) <= 0:
             problems.append(f"--{name.replace('_', '-')} must be positive, got {getattr(c, name)}")
     for name in ("lambda_aux", "surf_lambda", "tloss_lambda", "tloss_margin"):

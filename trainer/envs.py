@@ -1,8 +1,12 @@
 """Environment ids -> gymnasium-style envs with physics-state capture and restore.
 
 Ids:
-  ``metaworld/<task>``  Meta-World v3, goal observable (39-d obs, goal xyz at obs[36:39]), 500-step episodes,
-                        success from ``info['success']``. One of :data:`METAWORLD_TASKS`.
+  ``metaworld/<task>``  Meta-World v3, 500-step episodes, success from ``info['success']``. One of
+                        :data:`METAWORLD_TASKS`. Observation mode (:data:`METAWORLD_OBS_MODES`, a recorded choice of
+                        every run): ``goal-observable`` (the default: MT1's 50 fixed variations, 39-d obs with the
+                        goal xyz at obs[36:39]) or ``goal-hidden`` (as B-Pref and SURF ran Meta-World: obs[36:39]
+                        zeroed, and a new object/goal placement drawn continuously at every reset from the env's
+                        seeded generator instead of one of 50 fixed variations).
   ``dmc/quadruped-lift-front-right-leg``  DMC quadruped with the paper's human-study task (Appendix I). DMC has no
                         such task, so :class:`LiftFrontRightLeg` defines a scripted reward for oracle runs (see there).
 
@@ -35,6 +39,8 @@ METAWORLD_TASKS = (
     "plate-slide",
 )
 DMC_TASKS = ("quadruped-lift-front-right-leg",)
+METAWORLD_OBS_MODES = ("goal-observable", "goal-hidden")
+"""Meta-World observation modes: see the module docstring."""
 ENV_IDS = tuple(f"metaworld/{t}" for t in METAWORLD_TASKS) + tuple(f"dmc/{t}" for t in DMC_TASKS)
 
 
@@ -107,21 +113,29 @@ class PrefEnv(gym.Env):
 
 
 class MetaWorldEnv(PrefEnv):
-    """A Meta-World v3 task (MT1: 50 fixed variations from ``seed``, one drawn at every reset).
+    """A Meta-World v3 task. ``goal-observable``: MT1's 50 fixed variations from ``seed``, one drawn at every reset.
+    ``goal-hidden``: the goal is zeroed in the observation and the placement is drawn anew at every reset from the
+    env's own generator (seeded by ``seed``), as B-Pref's goal-hidden envs do.
 
     Built from the raw Sawyer env rather than ``gym.make('Meta-World/MT1')`` so that no checker or statistics wrapper
     runs on every step, and so that the variation draw uses our own seeded generator (resumable).
     """
 
-    def __init__(self, task: str, seed: int = 0) -> None:
+    def __init__(self, task: str, seed: int = 0, obs_mode: str = "goal-observable") -> None:
         import metaworld
 
+        if obs_mode not in METAWORLD_OBS_MODES:
+            raise ValueError(
+                f"Meta-World observation mode must be one of {', '.join(METAWORLD_OBS_MODES)}, got {obs_mode!r}"
+            )
         name = f"{task}-v3"
         bench = metaworld.MT1(name, seed=seed)
         self._env = bench.train_classes[name]()
         self._env.seed(seed)
         self._tasks = list(bench.train_tasks)
         self._task_rng = np.random.default_rng(seed)
+        self.obs_mode = obs_mode
+        self._continuous = obs_mode == "goal-hidden"
         self.env_id = f"metaworld/{task}"
         self.family = "metaworld"
         self.max_episode_steps = int(self._env.max_path_length)
@@ -136,11 +150,17 @@ class MetaWorldEnv(PrefEnv):
         self._steps = 0
         # A task must be set before the first physics_state() call (state_dim) is meaningful.
         self._env.set_task(self._tasks[0])
+        if self._continuous:  # the task's fixed parameters stay; the placement is drawn anew at every reset
+            self._env._freeze_rand_vec = False
+            self._env.seeded_rand_vec = True
+            self._env._partially_observable = True
+            self._env.__dict__.pop("sawyer_observation_space", None)  # a cached property that depends on it
 
     def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
         if seed is not None:
             self._task_rng = np.random.default_rng(seed)
-        self._env.set_task(self._tasks[int(self._task_rng.integers(len(self._tasks)))])
+        if not self._continuous:
+            self._env.set_task(self._tasks[int(self._task_rng.integers(len(self._tasks)))])
         obs, info = self._env.reset()
         self._steps = 0
         return obs.astype(np.float32), info
@@ -165,6 +185,7 @@ class MetaWorldEnv(PrefEnv):
         self._env._last_rand_vec = np.asarray(context, dtype=np.float64).copy()
         self._env._freeze_rand_vec = True
         self._env.reset()
+        self._env._freeze_rand_vec = not self._continuous  # goal-hidden: later resets draw anew again
         nq, nv, nm = self.model.nq, self.model.nv, self.model.nmocap
         self._env.set_env_state((state[:nq].copy(), state[nq : nq + nv].copy()))
         self.data.mocap_pos[:] = state[nq + nv : nq + nv + 3 * nm].reshape(nm, 3)
@@ -305,9 +326,10 @@ class DMCQuadrupedLiftEnv(PrefEnv):
         self._env.close()
 
 
-def make_env(env_id: str, seed: int = 0) -> PrefEnv:
-    """Build the env named by ``env_id`` (see the module docstring), seeded."""
+def make_env(env_id: str, seed: int = 0, obs_mode: str = "goal-observable") -> PrefEnv:
+    """Build the env named by ``env_id`` (see the module docstring), seeded; ``obs_mode`` applies to Meta-World
+    (:data:`METAWORLD_OBS_MODES`) and is ignored by DMC, whose observation has no goal."""
     spec = parse_env_id(env_id)
     if spec.family == "metaworld":
-        return MetaWorldEnv(spec.task, seed=seed)
+        return MetaWorldEnv(spec.task, seed=seed, obs_mode=obs_mode)
     return DMCQuadrupedLiftEnv(seed=seed)

@@ -66,6 +66,24 @@ class EnsembleMLP(nn.Module):
         return self.head(h, detach_params), h
 
 
+def orthogonal_init_(module: nn.Module) -> None:
+    """Orthogonal weights (gain 1) and zero biases in every :class:`nn.Linear` and :class:`EnsembleLinear` of
+    ``module``, member by member, as B-Pref initialises SAC's actor and critic. A layer's weight as ``nn.Linear``
+    holds it ([out, in]) gets orthonormal rows when out <= in (W W^T = I) and orthonormal columns otherwise
+    (W^T W = I). Draws from torch's global RNG (so a seed fixes it)."""
+    for m in module.modules():
+        if isinstance(m, nn.Linear):
+            nn.init.orthogonal_(m.weight)
+            nn.init.zeros_(m.bias)
+        elif isinstance(m, EnsembleLinear):
+            with torch.no_grad():
+                for w in m.weight:  # [in, out]: the transpose of nn.Linear's [out, in]
+                    q = torch.empty(w.shape[1], w.shape[0], dtype=w.dtype)
+                    nn.init.orthogonal_(q)
+                    w.copy_(q.t())
+                m.bias.zero_()
+
+
 def mlp(in_dim: int, out_dim: int, hidden: int = 256, depth: int = 3) -> nn.Sequential:
     """A plain ReLU MLP (the SAC actor)."""
     layers: list[nn.Module] = []

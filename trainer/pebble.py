@@ -18,7 +18,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from trainer.aux_terms import terms_for
+from trainer.aux_terms import TermState, reward_update
 from trainer.buffer import EpisodeWindow, ReplayBuffer
 from trainer.config import TrainConfig, resolve, torch_device
 from trainer.entropy import RunningStd, state_entropy_reward
@@ -67,6 +67,8 @@ class Run:
     """pipelined: the background upload of ``pending`` and the wait for its labels."""
     env_rng_at_reset: dict[str, Any] | None = None
     """The env's generator just before the current episode's reset (what a checkpoint restores)."""
+    term_state: TermState = field(default_factory=TermState)
+    """What auxiliary terms keep across feedback sessions (SURF's unlabelled pool; not checkpointed)."""
 
     pipelined: bool = field(init=False)
     """The agent trains on while people label (only people answer later; a scripted teacher answers at once)."""
@@ -309,8 +311,7 @@ def learn_from(
     state.labels += len(keep)
     state.rounds += 1
     if learner.data.size > 0:
-        terms = terms_for(cfg, learner.window)
-        stats = learner.model.fit(learner.data, terms, learner.reward_gen, cfg.reward_epochs)
+        stats = reward_update(cfg, learner.model, learner.data, learner.window, run.term_state, learner.reward_gen)
         state.last_reward = {"accuracy": stats.accuracy, "ce": stats.ce, **stats.aux, "epochs": stats.epochs}
         steps = {"asked_step": asked_step, "answered_step": answered_step, "trained_step": state.step}
         log_feedback(run.feedback_log, state, method, n, len(keep), stats, loop=loop_name(run), steps=steps)
@@ -415,7 +416,8 @@ def open_run(cfg: TrainConfig, teacher: Teacher | AsyncTeacher | None, on_progre
     preference = cfg.algo != "sac"
     learn_start = cfg.seed_steps + (cfg.pretrain_steps if preference else 0)
     torch.manual_seed(cfg.seed)
-    env, eval_env = make_env(cfg.env, seed=cfg.seed), make_env(cfg.env, seed=cfg.seed + 10_000)
+    env = make_env(cfg.env, seed=cfg.seed, obs_mode=cfg.metaworld_obs)
+    eval_env = make_env(cfg.env, seed=cfg.seed + 10_000, obs_mode=cfg.metaworld_obs)
     T = env.max_episode_steps
     if preference and learn_start < T:
         raise ValueError(
@@ -428,17 +430,21 @@ def open_run(cfg: TrainConfig, teacher: Teacher | AsyncTeacher | None, on_progre
             f"({cfg.feedback_every}) must be multiples of the episode length ({T}): sessions start at episode ends"
         )
     assert cfg.hidden and cfg.depth and cfg.batch_size and cfg.lr and cfg.feedback_budget is not None  # resolve()
+    device = torch_device(cfg.device)
     sac_cfg = SACConfig(
         hidden=cfg.hidden,
         depth=cfg.depth,
         batch_size=cfg.batch_size,
         lr=cfg.lr,
         precision=cfg.precision,
-        device=str(torch_device(cfg.device)),
+        init=cfg.sac_init,
+        device=str(device),
     )
     learner = Learner(
         agent=SAC(env.obs_dim, env.act_dim, sac_cfg),
-        model=RewardModel(env.obs_dim, env.act_dim, cfg.ensemble, lr=cfg.reward_lr, batch_size=cfg.reward_batch),
+        model=RewardModel(
+            env.obs_dim, env.act_dim, cfg.ensemble, lr=cfg.reward_lr, batch_size=cfg.reward_batch, device=device
+        ),
         buffer=ReplayBuffer(cfg.steps, env.obs_dim, env.act_dim),
         window=EpisodeWindow(
             cfg.query_window, T, env.obs_dim, env.act_dim, env.state_dim, env.episode_context().shape[0]

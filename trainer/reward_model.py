@@ -102,11 +102,15 @@ class RewardModel:
         depth: int = 3,
         lr: float = 3e-4,
         batch_size: int = 128,
+        device: str | torch.device = "cpu",
     ) -> None:
         self.obs_dim, self.act_dim, self.ensemble, self.hidden = obs_dim, act_dim, ensemble, hidden
+        # where the ensemble, its heads and its Adam state live and training batches go (labelled pairs stay in host
+        # memory between fits); built on the CPU, then moved, so a seed gives the same weights on every device
+        self.device = torch.device(device)
         self.net = EnsembleMLP(
             ensemble, obs_dim + act_dim, 1, hidden, depth, activation=lambda h: F.leaky_relu(h, 0.01)
-        )
+        ).to(self.device)
         self.opt = torch.optim.Adam(self.net.parameters(), lr=lr)
         self.batch_size = batch_size
         self.heads: dict[str, EnsembleLinear] = {}
@@ -117,7 +121,7 @@ class RewardModel:
         parameter group (same learning rate) and :meth:`state_dict`; it persists across feedback sessions."""
         h = self.heads.get(name)
         if h is None:
-            h = EnsembleLinear(self.ensemble, self.hidden, out_dim)
+            h = EnsembleLinear(self.ensemble, self.hidden, out_dim).to(self.device)
             self.heads[name] = h
             self.opt.add_param_group({"params": list(h.parameters())})
         elif h.weight.shape[-1] != out_dim:
@@ -126,8 +130,9 @@ class RewardModel:
 
     # ---- forward passes
     def member_forward(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """x: [E, N, in] -> (rewards [E, N] in [-1, 1], embeddings [E, N, hidden])."""
-        out, emb = self.net(x)
+        """x: [E, N, in] -> (rewards [E, N] in [-1, 1], embeddings [E, N, hidden]), on :attr:`device` (x is moved
+        there)."""
+        out, emb = self.net(x.to(self.device))
         return torch.tanh(out.squeeze(-1)), emb
 
     def segment_rewards(self, x: torch.Tensor) -> torch.Tensor:
@@ -144,16 +149,16 @@ class RewardModel:
 
     @torch.no_grad()
     def predict(self, obs: torch.Tensor, act: torch.Tensor) -> torch.Tensor:
-        """Ensemble-mean reward of each (s, a): what the replay buffer is relabelled with. [N]."""
-        r, _ = self.member_forward(torch.cat([obs, act], -1))
-        return r.mean(0)
+        """Ensemble-mean reward of each (s, a): what the replay buffer is relabelled with. [N], on the CPU."""
+        r, _ = self.member_forward(torch.cat([obs.to(self.device), act.to(self.device)], -1))
+        return r.mean(0).cpu()
 
     @torch.no_grad()
     def preference_probs(self, seg0: Segments, seg1: Segments) -> torch.Tensor:
-        """P[sigma1 > sigma0] per member, [E, N] (for disagreement / entropy query selection)."""
+        """P[sigma1 > sigma0] per member, [E, N] on the CPU (for disagreement / entropy query selection)."""
         x0 = torch.from_numpy(np.concatenate([seg0.obs, seg0.act], -1))
         x1 = torch.from_numpy(np.concatenate([seg1.obs, seg1.act], -1))
-        return torch.sigmoid(self.predicted_returns(x1) - self.predicted_returns(x0))
+        return torch.sigmoid(self.predicted_returns(x1) - self.predicted_returns(x0)).cpu()
 
     # ---- training
     def fit(
@@ -169,12 +174,13 @@ class RewardModel:
         n, e, bs = data.size, self.ensemble, self.batch_size
         if n == 0:
             raise RuntimeError("no labelled pairs to train on")
-        x0, x1, y = torch.from_numpy(data.x0), torch.from_numpy(data.x1), torch.from_numpy(data.y)
+        x0, x1, y = (torch.from_numpy(a[:n]).to(self.device) for a in (data.x0, data.x1, data.y))
         acc, ce_mean, aux_mean, epoch = 0.0, 0.0, {t.name: 0.0 for t in aux_terms}, 0
         for epoch in range(1, max_epochs + 1):  # noqa: B007 (the count is returned)
-            perms = torch.stack([torch.randperm(n, generator=generator) for _ in range(e)])  # [E, n]
-            correct = torch.zeros(e)
-            strict = torch.zeros(e)
+            # drawn on the CPU generator whatever the device, so a seed gives the same minibatches everywhere
+            perms = torch.stack([torch.randperm(n, generator=generator) for _ in range(e)]).to(self.device)  # [E, n]
+            correct = torch.zeros(e, device=self.device)
+            strict = torch.zeros(e, device=self.device)
             ce_sum, aux_sum, steps = 0.0, dict.fromkeys(aux_mean, 0.0), 0
             for lo in range(0, n, bs):
                 idx = perms[:, lo : lo + bs]  # [E, b]

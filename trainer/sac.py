@@ -1,12 +1,15 @@
 """Soft actor-critic with twin critics fused into one batched MLP (Haarnoja et al. 2018; B-Pref's settings).
 
 Speed on a CPU comes from: both critics in one ``baddbmm`` per layer; no weight gradients for the critic during the
-actor step (its parameters enter detached); the target update as one ``torch._foreach_lerp_``; batches gathered
-by index from preallocated tensors (buffer.py).
+actor step (its parameters enter detached); one backward pass for the actor and the temperature (their losses share
+no parameter); the policy's log-probability from the drawn noise (no (u - mu) / std round trip); no autocast
+context at all in float32; the target update as one ``torch._foreach_lerp_``; batches gathered by index from
+preallocated tensors (buffer.py). docs/benchmarks.md has the profile these choices come from.
 """
 
 from __future__ import annotations
 
+import contextlib
 import math
 from dataclasses import dataclass
 from typing import Any, NamedTuple
@@ -16,7 +19,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from trainer.buffer import Batch
-from trainer.nets import EnsembleMLP, mlp
+from trainer.nets import EnsembleMLP, mlp, orthogonal_init_
 
 
 @dataclass
@@ -47,9 +50,15 @@ class SACConfig:
     """Upper bound of the policy's log standard deviation."""
     precision: str = "float32"
     """Matmul precision of the update: float32, or bfloat16 (autocast; weights, losses and optimiser stay float32)."""
+    init: str = "orthogonal"
+    """Initial weights of actor and critic: orthogonal (gain 1, zero biases, as B-Pref initialises them) or torch
+    (torch's default uniform init of each layer, what every run before the option used)."""
     device: str = "cpu"
     """Where the networks, optimiser state and each update's batch live (cpu or cuda); batches come from the
     host-memory replay buffer and are moved here in :meth:`SAC.update`."""
+
+
+INITS = ("orthogonal", "torch")
 
 
 class UpdateStats(NamedTuple):
@@ -69,19 +78,22 @@ class Actor(nn.Module):
 
     def dist_params(self, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         mu, log_std = self.net(obs).float().chunk(2, dim=-1)
-        log_std = torch.tanh(log_std)
-        log_std = self.log_std_min + 0.5 * (self.log_std_max - self.log_std_min) * (log_std + 1.0)
+        # tanh into (-1, 1), then affinely onto (log_std_min, log_std_max)
+        half = 0.5 * (self.log_std_max - self.log_std_min)
+        log_std = torch.tanh(log_std).mul(half).add_(self.log_std_min + half)
         return mu, log_std
 
     def sample(self, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """Reparameterised action in (-1, 1) and its log-probability [B, 1]."""
         mu, log_std = self.dist_params(obs)
-        std = log_std.exp()
-        u = mu + std * torch.randn_like(mu)
-        # log N(u; mu, std) - log|d tanh(u)/du|, the latter as 2 (log 2 - u - softplus(-2u)) for stability.
-        log_prob = -0.5 * ((u - mu) / std).pow(2) - log_std - 0.5 * math.log(2 * math.pi)
-        log_prob = log_prob - 2.0 * (math.log(2.0) - u - F.softplus(-2.0 * u))
-        return torch.tanh(u), log_prob.sum(-1, keepdim=True)
+        eps = torch.randn_like(mu)
+        u = torch.addcmul(mu, log_std.exp(), eps)  # u = mu + std * eps
+        # log N(u; mu, std) = -eps^2 / 2 - log std - log(2 pi) / 2 (as (u - mu) / std is eps), minus
+        # log|d tanh(u)/du| = 2 (log 2 - u - softplus(-2u)) (the stable form); constants summed once per action.
+        log_prob = 2.0 * (u + F.softplus(-2.0 * u)) - log_std - 0.5 * eps.square()
+        return torch.tanh(u), log_prob.sum(-1, keepdim=True) - self._log_prob_const * mu.shape[-1]
+
+    _log_prob_const = 0.5 * math.log(2 * math.pi) + 2.0 * math.log(2.0)
 
     def mean_action(self, obs: torch.Tensor) -> torch.Tensor:
         return torch.tanh(self.dist_params(obs)[0])
@@ -95,7 +107,12 @@ class SAC:
         self.obs_dim, self.act_dim = obs_dim, act_dim
         self.target_entropy = -float(act_dim)
         self.device = torch.device(self.cfg.device)
-        self.actor = Actor(obs_dim, act_dim, self.cfg).to(self.device)
+        if self.cfg.init not in INITS:
+            raise ValueError(f"SAC init must be one of {', '.join(INITS)}, got {self.cfg.init!r}")
+        actor = Actor(obs_dim, act_dim, self.cfg)
+        if self.cfg.init == "orthogonal":
+            orthogonal_init_(actor)
+        self.actor = actor.to(self.device)
         self.actor_opt = torch.optim.Adam(self.actor.parameters(), lr=self.cfg.lr, betas=(0.9, 0.999), fused=True)
         self.log_alpha = torch.tensor(math.log(self.cfg.init_temperature), device=self.device, requires_grad=True)
         self.alpha_opt = torch.optim.Adam([self.log_alpha], lr=self.cfg.alpha_lr, betas=(0.9, 0.999), fused=True)
@@ -105,7 +122,10 @@ class SAC:
     def reset_critic(self) -> None:
         """Fresh critics, target and critic optimiser (PEBBLE does this after pre-training; the actor is kept)."""
         c = self.cfg
-        self.critic = EnsembleMLP(2, self.obs_dim + self.act_dim, 1, c.hidden, c.depth).to(self.device)
+        critic = EnsembleMLP(2, self.obs_dim + self.act_dim, 1, c.hidden, c.depth)
+        if c.init == "orthogonal":
+            orthogonal_init_(critic)
+        self.critic = critic.to(self.device)
         self.critic_target = EnsembleMLP(2, self.obs_dim + self.act_dim, 1, c.hidden, c.depth).to(self.device)
         self.critic_target.load_state_dict(self.critic.state_dict())
         self.critic_target.requires_grad_(False)
@@ -117,50 +137,53 @@ class SAC:
     def alpha(self) -> torch.Tensor:
         return self.log_alpha.exp()
 
-    @torch.no_grad()
+    @torch.inference_mode()
     def act(self, obs, deterministic: bool = False):
         """One action for one observation (numpy in, numpy out)."""
         o = torch.as_tensor(obs, dtype=torch.float32, device=self.device).unsqueeze(0)
         a = self.actor.mean_action(o) if deterministic else self.actor.sample(o)[0]
         return a[0].cpu().numpy()
 
+    def _autocast(self) -> contextlib.AbstractContextManager[Any]:
+        """bfloat16 autocast for the update's forward passes; nothing at all in float32."""
+        if self.cfg.precision == "bfloat16":
+            return torch.autocast(self.device.type, dtype=torch.bfloat16)
+        return contextlib.nullcontext()
+
     def update(self, batch: Batch) -> UpdateStats:
         """One critic step, one actor step, one temperature step; target EMA every ``target_update_every``."""
         cfg = self.cfg
         if batch.obs.device != self.device:
             batch = Batch(*(t.to(self.device, non_blocking=True) for t in batch))
-        alpha = self.alpha.detach()
-        low = cfg.precision == "bfloat16"
-        dev = self.device.type
+        alpha = self.log_alpha.detach().exp()
 
         # ---- critic: y = r + gamma * not_done * (min_k Q'_k(s', a') - alpha log pi(a'|s'))
-        with torch.no_grad(), torch.autocast(dev, dtype=torch.bfloat16, enabled=low):
+        with torch.no_grad(), self._autocast():
             next_a, next_logp = self.actor.sample(batch.next_obs)
             q_next, _ = self.critic_target(torch.cat([batch.next_obs, next_a.to(batch.obs.dtype)], -1))
-            v_next = q_next.float().min(0).values - alpha * next_logp.float()
-            y = batch.reward + cfg.discount * batch.not_done * v_next
-        with torch.autocast(dev, dtype=torch.bfloat16, enabled=low):
+            v_next = q_next.float().amin(0) - alpha * next_logp
+            y = torch.addcmul(batch.reward, batch.not_done, v_next, value=cfg.discount)
+        with self._autocast():
             q, _ = self.critic(torch.cat([batch.obs, batch.act], -1))  # [2, B, 1]
-        critic_loss = (q.float() - y).pow(2).mean(dim=(1, 2)).sum()
+        # the sum over both critics of their mean squared error
+        critic_loss = F.mse_loss(q.float(), y.expand(q.shape), reduction="sum") / y.shape[0]
         self.critic_opt.zero_grad(set_to_none=True)
         critic_loss.backward()
         self.critic_opt.step()
 
-        # ---- actor: E[alpha log pi(a|s) - min_k Q_k(s, a)], critic parameters detached (no weight grads)
-        with torch.autocast(dev, dtype=torch.bfloat16, enabled=low):
+        # ---- actor: E[alpha log pi(a|s) - min_k Q_k(s, a)], critic parameters detached (no weight grads);
+        # ---- temperature: E[alpha (-log pi - target_entropy)] on the detached log-probabilities.
+        # The two losses share no parameter, so one backward pass gives each its own gradient.
+        with self._autocast():
             a, logp = self.actor.sample(batch.obs)
             q_pi, _ = self.critic(torch.cat([batch.obs, a.to(batch.obs.dtype)], -1), detach_params=True)
-        logp = logp.float()
         actor_loss = (alpha * logp - q_pi.float().min(0).values).mean()
-        self.actor_opt.zero_grad(set_to_none=True)
-        actor_loss.backward()
-        self.actor_opt.step()
-
-        # ---- temperature: E[alpha (-log pi - target_entropy)]
         logp_d = logp.detach()
-        alpha_loss = (self.alpha * (-logp_d - self.target_entropy)).mean()
+        alpha_loss = self.log_alpha.exp() * (-logp_d - self.target_entropy).mean()
+        self.actor_opt.zero_grad(set_to_none=True)
         self.alpha_opt.zero_grad(set_to_none=True)
-        alpha_loss.backward()
+        (actor_loss + alpha_loss).backward()
+        self.actor_opt.step()
         self.alpha_opt.step()
 
         self.updates += 1

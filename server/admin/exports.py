@@ -31,9 +31,11 @@ from server.labels.models import Label
 from server.participants.models import Participant
 from server.queries.models import BehaviourClip, FeedbackSession, QueryPair
 from server.runs.models import Run
+from server.studies import arms, controls, placement
+from server.studies.controls import ParticipantQuality
 from server.studies.models import Study
 
-KINDS = ("counts", "labels", "consent", "sessions")
+KINDS = ("counts", "labels", "consent", "sessions", "quality")
 FORMATS = ("csv", "json")
 STD_CONVENTION = "sample standard deviation (ddof=1, divisor n-1), as in the paper's Table 6"
 FORMULA_START = ("=", "+", "-", "@", "\t", "\r")
@@ -56,6 +58,8 @@ class CountCell:
     participant: str
     study: str
     labels: int
+    quality: ParticipantQuality | None = None
+    """The participant's control-pair figures (studies with control pairs)."""
 
 
 @dataclass
@@ -63,6 +67,8 @@ class CountsRow:
     env: str
     algo: str
     cells: list[CountCell]
+    arm: str | None = None
+    """The study condition (studies with arms: a row per arm)."""
 
     @property
     def values(self) -> list[int]:
@@ -78,25 +84,38 @@ class CountsRow:
 
 
 def counts_rows(*, session: Session, study: Study | None) -> list[CountsRow]:
-    """One row per (env, algo); one cell per participant with a run (consented): the labels they gave. The server
-    refuses labels once a participant has ended the study, so every label counts as given before they ended
-    training. Over all studies (``study`` None) a participant id that has runs in two studies of one (env, algo)
-    gets a column per study, named ``id@slug``."""
-    n_labels = select(Label.participant_id, func.count(Label.id).label("n")).group_by(Label.participant_id).subquery()
+    """One row per (env, algo, arm); one cell per run of a participant who consented: the labels given in it (control
+    pairs are not labels and never count). The server refuses labels once a participant has ended the study, so every
+    label counts as given before they ended training. A study with arms has a row per arm (its algo and env), a
+    within-subject participant a cell in each of their arms' rows. Over all studies (``study`` None) a participant id
+    that has runs in two studies of one row gets a column per study, named ``id@slug``."""
+    n_labels = (
+        select(QueryPair.run_id, func.count(Label.id).label("n"))
+        .join(Label, Label.query_id == QueryPair.id)
+        .group_by(QueryPair.run_id)
+        .subquery()
+    )
     q = (
-        select(Study.env_id, Study.algo, Study.slug, Participant.external_id, func.coalesce(n_labels.c.n, 0))
+        select(Study, Run.arm, Participant.id, Participant.external_id, func.coalesce(n_labels.c.n, 0))
         .select_from(Run)
         .join(Participant, Participant.id == Run.participant_id)
         .join(Study, Study.id == Run.study_id)
-        .outerjoin(n_labels, n_labels.c.participant_id == Participant.id)
-        .order_by(Study.id, Participant.id)
+        .outerjoin(n_labels, n_labels.c.run_id == Run.id)
+        .order_by(Study.id, Participant.id, Run.sequence)
     )
     if study is not None:
         q = q.where(Study.id == study.id)
-    rows: dict[tuple[str, str], CountsRow] = {}
-    for env, algo, slug, pid, n in session.execute(q):
-        row = rows.setdefault((env, algo), CountsRow(env, algo, []))
-        row.cells.append(CountCell(column=pid, participant=pid, study=slug, labels=int(n)))
+    found = session.execute(q).all()
+    quality = controls.quality_by_participant(session=session, participant_ids={r[2] for r in found})
+    rows: dict[tuple[str, str, str | None], CountsRow] = {}
+    for st, arm_name, p_id, pid, n in found:
+        arm = arms.arm_of(st, arm_name)
+        env = (arm.get("env_id") or st.env_id) if arm else st.env_id
+        algo = arm["algo"] if arm else st.algo
+        row = rows.setdefault((env, algo, arm_name), CountsRow(env, algo, [], arm_name))
+        row.cells.append(
+            CountCell(column=pid, participant=pid, study=st.slug, labels=int(n), quality=quality.get(p_id))
+        )
     for row in rows.values():
         seen: dict[str, int] = {}
         for c in row.cells:
@@ -108,28 +127,38 @@ def counts_rows(*, session: Session, study: Study | None) -> list[CountsRow]:
 
 
 def counts_table(*, session: Session, study: Study | None) -> Table:
+    """Table 6: a row per (env, algo[, arm]), a column per participant, the mean and sample std. With arms the
+    ``arm`` column follows ``algo``; where the study has control pairs the JSON rows carry each participant's
+    control-pair figures beside their count (``quality``), and the ``quality`` export has them as a table."""
     rows = counts_rows(session=session, study=study)
+    with_arm = any(r.arm is not None for r in rows)
     participants: list[str] = []
     for r in rows:
         participants += [c.column for c in r.cells if c.column not in participants]
     table_rows = []
     for r in rows:
         by_col = {c.column: c.labels for c in r.cells}
-        table_rows.append([r.env, r.algo, *(by_col.get(p) for p in participants), r.mean, r.std])
-    json_rows = [
-        {
-            "env": r.env,
-            "algo": r.algo,
-            "counts": {c.column: c.labels for c in r.cells},
-            "studies": sorted({c.study for c in r.cells}),
-            "n": len(r.cells),
-            "mean": r.mean,
-            "std": r.std,
-        }
-        for r in rows
-    ]
+        lead = [r.env, r.algo, r.arm] if with_arm else [r.env, r.algo]
+        table_rows.append([*lead, *(by_col.get(p) for p in participants), r.mean, r.std])
+    json_rows = []
+    for r in rows:
+        out: dict[str, Any] = {"env": r.env, "algo": r.algo}
+        if with_arm:
+            out["arm"] = r.arm
+        out.update(
+            {
+                "counts": {c.column: c.labels for c in r.cells},
+                "studies": sorted({c.study for c in r.cells}),
+                "n": len(r.cells),
+                "mean": r.mean,
+                "std": r.std,
+            }
+        )
+        if any(c.quality is not None for c in r.cells):
+            out["quality"] = {c.column: c.quality.as_dict() for c in r.cells if c.quality is not None}
+        json_rows.append(out)
     return Table(
-        columns=["env", "algo", *participants, "mean", "std"],
+        columns=["env", "algo", *(["arm"] if with_arm else []), *participants, "mean", "std"],
         rows=table_rows,
         meta={"std": STD_CONVENTION, "participants": participants, "rows": json_rows},
     )
@@ -148,6 +177,8 @@ LABEL_COLUMNS = [
     "segment0",
     "segment1",
     "choice",
+    "swapped",
+    "choice_meant",
     "y",
     "response_ms",
     "goal_answer",
@@ -155,16 +186,23 @@ LABEL_COLUMNS = [
     "query_created_at",
     "label_created_at",
     "session_completed_at",
+    "arm",
+    "run_sequence",
+    "definition_hash",
 ]
 
 
 def labels_table(*, session: Session, study: Study | None) -> Table:
-    """Every label with its participant, run, session, query, the pair's segment ids, the choice, y (the
-    probability that the right clip is preferred; empty for can't tell), response time, the goal answer given at
-    the session's last query, the participant's decision at the session's end, and the times."""
+    """Every label with its participant, run, session, query, the pair's segment ids, the choice as pressed (what
+    was shown: ``choice``), whether the pair was shown swapped (segment 1 on the left) and the choice as meant
+    (``choice_meant``: left = segment 0), y (the probability that segment 1 is preferred, as the trainer reads it;
+    empty for can't tell), response time, the goal answer given at the session's last query, the participant's
+    decision at the session's end, the times, the run's condition (``arm``) and its place in the participant's order
+    (``run_sequence``), and the hash of the study definition the label was given under."""
     q = (
-        select(Label, QueryPair, FeedbackSession, Participant, Study)
+        select(Label, QueryPair, FeedbackSession, Participant, Study, Run)
         .join(QueryPair, QueryPair.id == Label.query_id)
+        .join(Run, Run.id == QueryPair.run_id)
         .join(FeedbackSession, FeedbackSession.id == QueryPair.session_id)
         .join(Participant, Participant.id == Label.participant_id)
         .join(Study, Study.id == Participant.study_id)
@@ -186,6 +224,8 @@ def labels_table(*, session: Session, study: Study | None) -> Table:
             qp.segment0,
             qp.segment1,
             lab.choice,
+            qp.swapped,
+            placement.meant(lab.choice, qp.swapped),
             lab.y,
             lab.response_ms,
             lab.goal_answer,
@@ -193,8 +233,11 @@ def labels_table(*, session: Session, study: Study | None) -> Table:
             qp.created_at,
             lab.created_at,
             fs.completed_at,
+            run.arm,
+            run.sequence,
+            lab.definition_hash,
         ]
-        for lab, qp, fs, p, st in session.execute(q)
+        for lab, qp, fs, p, st, run in session.execute(q)
     ]
     return Table(columns=list(LABEL_COLUMNS), rows=rows)
 
@@ -262,6 +305,8 @@ SESSION_COLUMNS = [
     "loop",
     "answered_step",
     "trained_step",
+    "page_ms",
+    "arm",
 ]
 
 
@@ -292,6 +337,7 @@ def sessions_table(*, session: Session, study: Study | None) -> Table:
         select(
             FeedbackSession,
             Run.id,
+            Run.arm,
             Participant.external_id,
             Study,
             func.coalesce(n_labels.c.n, 0),
@@ -310,7 +356,7 @@ def sessions_table(*, session: Session, study: Study | None) -> Table:
         q = q.where(Study.id == study.id)
     rows = []
     so_far: dict[int, int] = {}
-    for fs, run_id, pid, st, labels, clips, known, reached in session.execute(q):
+    for fs, run_id, arm, pid, st, labels, clips, known, reached in session.execute(q):
         so_far[run_id] = so_far.get(run_id, 0) + int(labels)
         rows.append(
             [
@@ -333,9 +379,65 @@ def sessions_table(*, session: Session, study: Study | None) -> Table:
                 fs.loop,
                 fs.answered_step,
                 fs.trained_step,
+                fs.page_ms,
+                arm,
             ]
         )
     return Table(columns=list(SESSION_COLUMNS), rows=rows)
+
+
+# ---- quality (control pairs)
+
+
+QUALITY_COLUMNS = [
+    "study",
+    "participant",
+    "arm",
+    "arm_order",
+    "labels",
+    "gold_answered",
+    "gold_agreement",
+    "repeat_answered",
+    "consistency",
+    "flagged",
+]
+
+
+def quality_table(*, session: Session, study: Study | None) -> Table:
+    """One row per participant who consented: their arm (and within-subject order), the labels they gave, and their
+    control-pair figures (:mod:`server.studies.controls`): gold pairs answered with a side and the share agreeing
+    with gold, repeated pairs answered with a side and the share consistent with the first answer, and whether the
+    study's threshold flags them (flagged participants are kept in every export; the researcher decides)."""
+    n_labels = select(Label.participant_id, func.count(Label.id).label("n")).group_by(Label.participant_id).subquery()
+    q = (
+        select(Participant, Study, func.coalesce(n_labels.c.n, 0))
+        .join(Study, Study.id == Participant.study_id)
+        .outerjoin(n_labels, n_labels.c.participant_id == Participant.id)
+        .where(Participant.consent_at.is_not(None))
+        .order_by(Participant.id)
+    )
+    if study is not None:
+        q = q.where(Study.id == study.id)
+    found = session.execute(q).all()
+    quality = controls.quality_by_participant(session=session, participant_ids={p.id for p, _, _ in found})
+    rows = []
+    for p, st, n in found:
+        qa = quality.get(p.id, controls.ParticipantQuality())
+        rows.append(
+            [
+                st.slug,
+                p.external_id,
+                p.arm,
+                "-".join(p.arm_order) if p.arm_order else None,
+                int(n),
+                qa.gold_answered,
+                qa.gold_agreement,
+                qa.repeat_answered,
+                qa.consistency,
+                qa.flagged,
+            ]
+        )
+    return Table(columns=list(QUALITY_COLUMNS), rows=rows)
 
 
 # ---- rendering
@@ -350,6 +452,8 @@ def export_table(*, session: Session, kind: str, study: Study | None) -> Table:
         return consent_table(session=session, study=study)
     if kind == "sessions":
         return sessions_table(session=session, study=study)
+    if kind == "quality":
+        return quality_table(session=session, study=study)
     raise ValueError(f"unknown export {kind!r}: one of {', '.join(KINDS)}")
 
 

@@ -11,8 +11,9 @@ from server.admin.pages import AdminPageRoute
 from server.core.deps import AdminBrowserDep, AdminDep, SessionDep
 from server.core.params import PathId
 from server.core.responses import EADMIN
+from server.core.routing import OneHopRoute
 
-router = APIRouter(tags=["admin"])
+router = APIRouter(route_class=OneHopRoute, tags=["admin"])
 forms = APIRouter(route_class=AdminPageRoute, tags=["admin pages"], include_in_schema=False)
 
 

@@ -11,12 +11,12 @@ from urllib.parse import parse_qs
 
 from fastapi import APIRouter, HTTPException, Request, Response, status
 from fastapi.responses import FileResponse, HTMLResponse, RedirectResponse
-from fastapi.routing import APIRoute
 
 from server.admin import exports, service
 from server.admin.auth import ADMIN_COOKIE, clear_admin_cookie, cookie_is_valid, set_admin_cookie, token_matches
 from server.core.deps import AdminBrowserDep, SessionDep, SettingsDep
 from server.core.params import PathId
+from server.core.routing import OneHopRoute
 from server.core.templates import STATIC_DIR, templates
 
 REFRESH_S = 10
@@ -48,7 +48,7 @@ def safe_next(path: str | None) -> str:
     return path
 
 
-class AdminPageRoute(APIRoute):
+class AdminPageRoute(OneHopRoute):
     """An admin page whose 401/403 answer is the login form (with that status), not a JSON body."""
 
     def get_route_handler(self) -> Callable[[Request], Coroutine[Any, Any, Response]]:

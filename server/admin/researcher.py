@@ -13,14 +13,15 @@ from server.admin.plots import success_curve_png
 from server.core.deps import AdminBrowserDep, SessionDep
 from server.core.params import PathId
 from server.core.responses import EADMIN
+from server.core.routing import OneHopRoute
 from server.studies.models import Study
 
-router = APIRouter(tags=["admin"])
+router = APIRouter(route_class=OneHopRoute, tags=["admin"])
 
 
 # ---- researcher tools: exports and run curves (bearer token, or the admin area's cookie)
 
-ExportKind = Literal["counts", "labels", "consent", "sessions"]
+ExportKind = Literal["counts", "labels", "consent", "sessions", "quality"]
 ExportFormat = Annotated[Literal["csv", "json"], Query(alias="format", description="csv or json")]
 MEDIA = {"csv": "text/csv; charset=utf-8", "json": "application/json"}
 EXPORT_DOC = (

@@ -8,6 +8,11 @@ class QueryTruth(BaseModel):
     true_return0: float | None
     true_return1: float | None
     segment_length: int | None = None
+    swapped: bool = False
+    """Shown with segment 1 on the left (randomised placement)."""
+    true_return_left: float | None = None
+    """The true return of the clip shown on the left (what a simulated participant compares)."""
+    true_return_right: float | None = None
 
 
 class BehaviourTruth(BaseModel):

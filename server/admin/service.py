@@ -20,6 +20,7 @@ from server.labels.models import Label
 from server.participants.models import Participant, new_session_nonce
 from server.queries.models import BehaviourClip, FeedbackSession, QueryPair
 from server.runs.models import Run, RunMetric
+from server.studies import controls, wording
 from server.studies.models import Study
 
 
@@ -127,14 +128,23 @@ def study_detail(*, session: Session, study: Study) -> dict[str, Any]:
     runs = run_rows(session, study.id)
     run_of = {r["participant"].id: r["run"] for r in runs}
     counts = exports.counts_table(session=session, study=study)
+    quality = controls.quality_by_participant(session=session, participant_ids={p.id for p in participants})
     end_read(session)
     return {
         "participants": [
-            {"p": p, "status": exports.consent_status(p), "labels": labels.get(p.id, 0), "run": run_of.get(p.id)}
+            {
+                "p": p,
+                "status": exports.consent_status(p),
+                "labels": labels.get(p.id, 0),
+                "run": run_of.get(p.id),
+                "quality": quality.get(p.id),
+            }
             for p in participants
         ],
         "runs": runs,
         "counts": counts,
+        "has_controls": bool(study.controls),
+        "versions": wording.versions(session=session, study=study),
     }
 
 
@@ -189,7 +199,15 @@ def query_truth(*, session: Session, query_id: int) -> QueryTruth:
     pair = session.get(QueryPair, query_id)
     if pair is None:
         raise HTTPException(status.HTTP_404_NOT_FOUND, f"no query {query_id}")
-    return QueryTruth(query_id=pair.id, true_return0=pair.true_return0, true_return1=pair.true_return1)
+    left, right = (pair.true_return1, pair.true_return0) if pair.swapped else (pair.true_return0, pair.true_return1)
+    return QueryTruth(
+        query_id=pair.id,
+        true_return0=pair.true_return0,
+        true_return1=pair.true_return1,
+        swapped=pair.swapped,
+        true_return_left=left,
+        true_return_right=right,
+    )
 
 
 def behaviour_truth(*, session: Session, slug: str, pid: str) -> BehaviourTruth:

@@ -5,12 +5,13 @@ from server.labels.models import Label
 from server.participants.models import Participant
 from server.queries.models import BehaviourClip, Clip, FeedbackSession, QueryPair
 from server.runs.models import Run, RunMetric
-from server.studies.models import Study
+from server.studies.models import ControlPair, Study, StudyVersion
 
 __all__ = [
     "Base",
     "BehaviourClip",
     "Clip",
+    "ControlPair",
     "FeedbackSession",
     "Label",
     "Participant",
@@ -18,4 +19,5 @@ __all__ = [
     "Run",
     "RunMetric",
     "Study",
+    "StudyVersion",
 ]

@@ -10,14 +10,24 @@ from collections.abc import Callable
 from typing import ParamSpec, TypeVar
 
 from sqlalchemy import Engine, create_engine, event
+from sqlalchemy.exc import DBAPIError
 from sqlalchemy.orm import DeclarativeBase, Session
 
 P = ParamSpec("P")
 R = TypeVar("R")
 
-# At least as many connections as request threads (anyio's default of 40): a sync dependency holds its connection
-# while the endpoint waits for a thread, so a smaller pool can deadlock under load until the pool times out.
-POOL_SIZE = 48
+REQUEST_THREADS = 12
+"""Threads that run requests' database work (anyio's limiter, set by the app at startup; anyio's default is 40). The
+database, not the thread count, bounds the throughput: SQLite has one writer at a time and a small PostgreSQL server a
+few busy connections per core; more threads only queue inside the database and steal the event loop's CPU."""
+TRAINER_THREADS = 4
+"""Threads for workers' requests, apart from the participants' (:mod:`server.core.routing`)."""
+POOL_SIZE = REQUEST_THREADS + TRAINER_THREADS + 4
+"""Connections: one per thread (a request holds at most one, only inside its thread: :mod:`server.core.routing`),
+plus a few spare."""
+POOL_RECYCLE_S = 1800
+"""PostgreSQL connections are replaced after this long (no pre-ping per checkout: a connection the server dropped
+fails its first statement, the pool is invalidated, and :func:`retry_dropped` runs the work again once)."""
 
 
 SQLITE_SYNCHRONOUS = "FULL"
@@ -100,13 +110,37 @@ def make_engine(url: str) -> Engine:
         event.listen(engine, "rollback", lambda conn: end_write(conn, "ROLLBACK"))
 
         return engine
-    return create_engine(url, pool_size=POOL_SIZE, max_overflow=0, pool_pre_ping=True)
+    return create_engine(url, pool_size=POOL_SIZE, max_overflow=0, pool_recycle=POOL_RECYCLE_S)
+
+
+def retry_dropped(fn: Callable[P, R]) -> Callable[P, R]:
+    """Run a service function again, once, when its database connection turned out to be dropped (the PostgreSQL
+    server restarted, a proxy closed an idle connection): SQLAlchemy has then invalidated the pool, so the second try
+    gets a fresh connection. Only for work that is safe to repeat: reads, and writes that are idempotent (a label's
+    insert is: the repeat finds the first one's row)."""
+
+    @functools.wraps(fn)
+    def wrapper(*args: P.args, **kwargs: P.kwargs) -> R:
+        try:
+            return fn(*args, **kwargs)
+        except DBAPIError as e:
+            if not e.connection_invalidated:
+                raise
+            session = kwargs.get("session")
+            if isinstance(session, Session):
+                session.rollback()
+            return fn(*args, **kwargs)
+
+    return wrapper
 
 
 def begin_write(session: Session) -> None:
-    """Start the session's next transaction as a write transaction (SQLite: BEGIN IMMEDIATE). Ends an open read
-    transaction first; loaded objects stay usable (sessions do not expire on commit)."""
+    """Start the session's next transaction as a write transaction (SQLite: BEGIN IMMEDIATE, after ending an open
+    read transaction; loaded objects stay usable, sessions do not expire on commit). On PostgreSQL an open read
+    transaction simply goes on as the write transaction: no COMMIT and BEGIN round trips between the two."""
     if session.in_transaction():
+        if session.get_bind().dialect.name != "sqlite":
+            return
         session.commit()
     session.connection(execution_options={"write": True})
 

@@ -13,7 +13,8 @@ from sqlalchemy.orm import Session, sessionmaker
 
 from server.admin.auth import ADMIN_COOKIE, cookie_is_valid, token_matches
 from server.core.params import PathId
-from server.core.security import COOKIE_NAME, bearer, check_bearer
+from server.core.routing import in_trainer_thread
+from server.core.security import COOKIE_NAME, ParticipantCookie, bearer, check_bearer, participant_session_from_cookie
 from server.core.settings import Settings
 from server.participants.models import Participant
 from server.participants.ratelimit import check_entry_rate
@@ -42,7 +43,7 @@ async def get_session(request: Request) -> AsyncIterator[Session]:
 SessionDep = Annotated[Session, Depends(get_session, scope="function")]
 
 
-def get_app_settings(request: Request) -> Settings:
+async def get_app_settings(request: Request) -> Settings:
     return request.app.state.settings
 
 
@@ -53,15 +54,18 @@ BearerDep = Annotated[HTTPAuthorizationCredentials | None, Depends(bearer)]
 # ---- admins and workers
 
 
-def require_admin(creds: BearerDep, settings: SettingsDep) -> None:
+# Pure dependencies are async: FastAPI runs a sync dependency in the thread pool, one hop per dependency per request.
+
+
+async def require_admin(creds: BearerDep, settings: SettingsDep) -> None:
     check_bearer(creds, settings.admin_token, "admin")
 
 
-def require_worker(creds: BearerDep, settings: SettingsDep) -> None:
+async def require_worker(creds: BearerDep, settings: SettingsDep) -> None:
     check_bearer(creds, settings.worker_token, "worker")
 
 
-def require_admin_browser(request: Request, creds: BearerDep, settings: SettingsDep) -> None:
+async def require_admin_browser(request: Request, creds: BearerDep, settings: SettingsDep) -> None:
     """Admin access by bearer token or admin cookie. Nothing offered: 401; a wrong token or a bad cookie: 403.
     A bearer header, when present, decides alone (a script's wrong token is not rescued by a browser cookie)."""
     if creds is not None:  # HTTPBearer hands over only a Bearer header
@@ -87,8 +91,17 @@ WorkerDep = Annotated[None, Depends(require_worker)]
 """Claiming a run: the worker token."""
 
 
-def current_run(run_id: PathId, creds: BearerDep, session: SessionDep) -> Run:
-    return authenticate_run(session=session, run_id=run_id, token=creds.credentials if creds else None)
+def _authenticate_run(session: Session, run_id: int, token: str | None) -> Run:
+    try:
+        return authenticate_run(session=session, run_id=run_id, token=token)
+    finally:
+        # the read transaction ends here, giving its connection back: the endpoint may wait for a thread (or for an
+        # upload's body), and a connection held meanwhile could leave the pool empty for the threads that run
+        session.commit()
+
+
+async def current_run(run_id: PathId, creds: BearerDep, session: SessionDep) -> Run:
+    return await in_trainer_thread(_authenticate_run, session, run_id, creds.credentials if creds else None)
 
 
 RunDep = Annotated[Run, Depends(current_run)]
@@ -106,6 +119,17 @@ CurrentParticipant = Annotated[Participant, Depends(current_participant)]
 """The participant whose session cookie the request carries; 401 without a valid one."""
 
 
+async def participant_cookie(request: Request, settings: SettingsDep) -> ParticipantCookie:
+    participant_id, nonce = participant_session_from_cookie(request.cookies.get(COOKIE_NAME), settings)
+    return ParticipantCookie(participant_id, nonce)
+
+
+ParticipantCookieDep = Annotated[ParticipantCookie, Depends(participant_cookie)]
+"""The hot path's participant: the signed cookie's participant id and session nonce, checked without the database
+(401 for a missing, forged or expired cookie). The endpoint checks the nonce in its own first statement
+(:func:`server.queries.service.load_participant`), so the request makes one trip to the thread pool."""
+
+
 def cookie_participant(request: Request, session: SessionDep, settings: SettingsDep) -> Participant | None:
     try:
         return current_participant(request, session, settings)
@@ -117,7 +141,7 @@ CookieParticipant = Annotated[Participant | None, Depends(cookie_participant)]
 """The participant whose session cookie the request carries, or None (no cookie, or an invalid one)."""
 
 
-def limit_entry(request: Request, settings: SettingsDep) -> None:
+async def limit_entry(request: Request, settings: SettingsDep) -> None:
     check_entry_rate(request, settings)
 
 

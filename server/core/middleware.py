@@ -1,9 +1,10 @@
-"""The app's two middlewares (plain ASGI): the request-body size limit, the one place where request sizes are
-bounded, and the refusal of cross-site writes."""
+"""The app's middlewares (plain ASGI): the request-body size limit, the one place where request sizes are bounded,
+the refusal of cross-site writes, and the Server-Timing header."""
 
 from __future__ import annotations
 
 import re
+import time
 from dataclasses import dataclass
 from urllib.parse import urlsplit
 
@@ -126,3 +127,29 @@ def cross_site(headers: Headers, public_origin: str = "") -> bool:
         except ValueError:
             return True
     return urlsplit(origin).netloc != headers.get("host")
+
+
+class ServerTiming:
+    """A ``Server-Timing: app;dur=<ms>`` header on every response: how long the app took from receiving the request
+    to starting the answer (the browser's developer tools show it; bench/server_load.py separates it from the time
+    a request waited before the app saw it)."""
+
+    def __init__(self, app: ASGIApp) -> None:
+        self.app = app
+
+    async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
+        if scope["type"] != "http":
+            await self.app(scope, receive, send)
+            return
+        start = time.perf_counter()
+
+        async def timed(message: Message) -> None:
+            if message["type"] == "http.response.start":
+                ms = (time.perf_counter() - start) * 1000
+                message = {
+                    **message,
+                    "headers": [*message.get("headers", []), (b"server-timing", b"app;dur=%.1f" % ms)],
+                }
+            await send(message)
+
+        await self.app(scope, receive, timed)

@@ -6,6 +6,7 @@ from __future__ import annotations
 import hashlib
 import hmac
 import secrets
+from typing import NamedTuple
 
 from fastapi import HTTPException, Response, status
 from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
@@ -14,6 +15,15 @@ from itsdangerous import BadSignature, SignatureExpired, URLSafeTimedSerializer
 from server.core.settings import Settings
 
 COOKIE_NAME = "prefstudy_participant"
+
+
+class ParticipantCookie(NamedTuple):
+    """What a valid participant cookie says: who, and the session nonce the participant's row must still hold."""
+
+    participant_id: int
+    nonce: str
+
+
 bearer = HTTPBearer(auto_error=False)
 
 
@@ -83,3 +93,35 @@ def link_signature(settings: Settings, slug: str, pid: str) -> str:
 
 def link_signature_ok(settings: Settings, slug: str, pid: str, sig: str | None) -> bool:
     return bool(sig) and hmac.compare_digest(link_signature(settings, slug, pid).encode(), (sig or "").encode())
+
+
+# ---- signed clip URLs: a clip is served on its URL's signature, without a database round trip
+
+CLIP_URL_WINDOW_S = 3600
+"""A signed clip URL expires at the end of the next full window of this many seconds after it was made (so 1 to 2
+windows later). The expiry is rounded to the window so that a clip's URL stays the same for a window: the browser's
+cache, keyed by URL, keeps serving it without a download."""
+
+
+def clip_url_expiry(now: float) -> int:
+    return (int(now) // CLIP_URL_WINDOW_S + 2) * CLIP_URL_WINDOW_S
+
+
+def clip_signature(settings: Settings, sha: str, participant_id: int, expires: int) -> str:
+    """The HMAC that lets participant ``participant_id`` fetch clip ``sha`` until ``expires`` (Unix time)."""
+    msg = f"prefstudy-clip\0{sha}\0{participant_id}\0{expires}".encode()
+    return hmac.new(settings.secret_key.encode(), msg, hashlib.sha256).hexdigest()[:32]
+
+
+def signed_clip_url(settings: Settings, sha: str, participant_id: int, now: float) -> str:
+    """``/api/clips/<sha>.mp4?p=..&e=..&s=..``: the clip for this participant, servable without a database lookup
+    until its expiry (after it, the same path asks for the participant's cookie and checks ownership again)."""
+    e = clip_url_expiry(now)
+    return f"/api/clips/{sha}.mp4?p={participant_id}&e={e}&s={clip_signature(settings, sha, participant_id, e)}"
+
+
+def clip_signature_ok(settings: Settings, sha: str, p: str, e: str, s: str, now: float) -> bool:
+    """Whether a clip URL's ``p``, ``e`` and ``s`` are a signature for ``sha`` that has not expired."""
+    if not (p.isdigit() and e.isdigit()) or int(e) < now or len(p) > 12 or len(e) > 12:
+        return False
+    return hmac.compare_digest(clip_signature(settings, sha, int(p), int(e)).encode(), s.encode())

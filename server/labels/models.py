@@ -22,4 +22,6 @@ class Label(Base):
     y: Mapped[float | None] = mapped_column(Float, nullable=True)
     response_ms: Mapped[int] = mapped_column(Integer)
     goal_answer: Mapped[str | None] = mapped_column(String(16), nullable=True)
+    definition_hash: Mapped[str | None] = mapped_column(String(64), nullable=True)
+    """The study definition (its wording) the participant answered under (issue 17)."""
     created_at: Mapped[datetime] = mapped_column(UTCDateTime, default=utcnow)

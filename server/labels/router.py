@@ -2,12 +2,13 @@ from __future__ import annotations
 
 from fastapi import APIRouter, Depends, Response, status
 
-from server.core.deps import CurrentParticipant, CurrentStudy, SessionDep
+from server.core.deps import ParticipantCookieDep, SessionDep
+from server.core.routing import OneHopRoute
 from server.labels import service
 from server.labels.ratelimit import rate_limit
 from server.labels.schemas import LabelAck, LabelIn
 
-router = APIRouter(tags=["labels"])
+router = APIRouter(route_class=OneHopRoute, tags=["labels"])
 
 
 @router.post(
@@ -25,10 +26,10 @@ router = APIRouter(tags=["labels"])
     },
     dependencies=[Depends(rate_limit)],
 )
-def submit_label(
-    data: LabelIn, participant: CurrentParticipant, study: CurrentStudy, session: SessionDep, response: Response
-) -> LabelAck:
-    ack = service.submit(session=session, participant=participant, study=study, data=data)
+def submit_label(data: LabelIn, cookie: ParticipantCookieDep, session: SessionDep, response: Response) -> LabelAck:
+    """Store a label (committed before the answer). The handler's one trip to the thread pool does the whole request:
+    the participant's row is read and checked there (:func:`server.labels.service.submit`)."""
+    ack = service.submit(session=session, participant_id=cookie.participant_id, nonce=cookie.nonce, data=data)
     if ack.duplicate:
         response.status_code = status.HTTP_200_OK
     return ack

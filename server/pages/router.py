@@ -12,6 +12,7 @@ from fastapi.concurrency import run_in_threadpool
 from fastapi.responses import HTMLResponse, RedirectResponse
 
 from server.core.deps import SessionDep, SettingsDep
+from server.core.routing import OneHopRoute
 from server.core.security import set_participant_cookie
 from server.core.templates import NO_STORE, error_page, templates
 from server.pages import service
@@ -19,10 +20,11 @@ from server.participants import service as participants
 from server.participants.models import Participant
 from server.participants.ratelimit import check_entry_rate
 from server.participants.schemas import EnterRequest
+from server.studies import outcomes
 from server.studies.models import Study
 from server.studies.service import get_study
 
-router = APIRouter(tags=["pages"], include_in_schema=False)
+router = APIRouter(route_class=OneHopRoute, tags=["pages"], include_in_schema=False)
 
 
 def _page(request: Request, name: str, status_code: int = 200, **context: Any) -> HTMLResponse:
@@ -39,6 +41,8 @@ def _show(request: Request, session: SessionDep, participant: Participant, study
     ctx: dict[str, Any] = {"study": study, "participant": participant}
     if page == "completion":
         ctx.update(service.completion_info(session=session, participant=participant, study=study))
+    if page == "declined":  # screened out by consent: the study's screened-out code, if it has one
+        ctx["completion_url"] = outcomes.redirect_url(study, "screened_out")
     if page == "study":
         ctx["config"] = {
             "slug": study.slug,
@@ -46,7 +50,9 @@ def _show(request: Request, session: SessionDep, participant: Participant, study
             "allowed_answers": study.allowed_answers,
             "queries_per_session": study.queries_per_session,
             "feedback_budget": study.feedback_budget,
+            **service.design_config(study=study, participant=participant),
         }
+        ctx["wording"] = ctx["config"]["wording"]
     return _page(request, f"{page}.html", **ctx)
 
 

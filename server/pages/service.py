@@ -4,7 +4,6 @@ study's completion link. (A study's texts are rendered by the ``simple_text`` fi
 from __future__ import annotations
 
 from typing import Literal
-from urllib.parse import parse_qsl, urlencode, urlsplit, urlunsplit
 
 from fastapi import HTTPException, Request
 from pydantic import ValidationError
@@ -16,6 +15,7 @@ from server.participants import service as participants
 from server.participants.models import Participant
 from server.participants.schemas import EnterRequest
 from server.queries.service import next_for
+from server.studies import outcomes
 from server.studies.models import Study
 
 ID_PARAMS = ("PROLIFIC_PID", "STUDY_ID", "SESSION_ID", "pid", "sig")
@@ -71,20 +71,40 @@ def page_for(*, session: Session, participant: Participant, study: Study) -> Pag
 
 
 def completion_info(*, session: Session, participant: Participant, study: Study) -> dict[str, object]:
+    """The completion page's facts: the labels given, the outcome (:mod:`server.studies.outcomes`) and where its
+    completion code sends the participant."""
     view = next_for(session=session, participant=participant, study=study)
     run = participants.run_of(session=session, participant=participant)
-    url = (
-        study.completion_url
-        if study.completion_url and study.completion_url.startswith(("https://", "http://"))
-        else None
-    )
-    if url and study.completion_code:
-        parts = urlsplit(url)
-        query = urlencode([*parse_qsl(parts.query), ("cc", study.completion_code)])
-        url = urlunsplit(parts._replace(query=query))
+    outcome = outcomes.outcome_of(participant=participant, run=run, labels_given=view.labels_given)
     return {
         "labels_given": view.labels_given,
-        "completion_url": url,
+        "completion_url": outcomes.redirect_url(study, outcome),
         "run_failed": run is not None and run.status == "failed",
         "reason": participant.finish_reason,
+        "outcome": outcome,
+    }
+
+
+WORDING_DEFAULTS = {
+    "question": "Which video shows the robot doing the task better?",
+    "left": "Left is better",
+    "right": "Right is better",
+    "equal": "Equally good",
+    "cant_tell": "Can\u2019t tell",
+    "watch_hint": "Please watch both videos to the end before answering.",
+}
+WATCH_DONE = "Both videos have played: you can answer now."
+
+
+def design_config(*, study: Study, participant: Participant) -> dict[str, object]:
+    """What the study page needs of the study's design: its wording (the labelling page's texts), whether keys count
+    only after both clips played once, and the comprehension check (question and options, never its answer) while
+    the participant has not answered it."""
+    wording = {**WORDING_DEFAULTS, **(study.wording or {}), "watch_done": WATCH_DONE}
+    check = study.comprehension
+    pending = check is not None and participant.comprehension_passed is None
+    return {
+        "wording": wording,
+        "watch_before_answer": study.watch_before_answer,
+        "comprehension": {"question": check["question"], "options": check["options"]} if pending and check else None,
     }

@@ -11,12 +11,14 @@ from server.core.deps import (
     SettingsDep,
 )
 from server.core.responses import EPARTICIPANT
+from server.core.routing import OneHopRoute
 from server.core.security import set_participant_cookie
 from server.participants import service
 from server.participants.schemas import ConsentRequest, EnterRequest, FinishRequest, ParticipantState
+from server.queries.service import wake_run_of
 from server.studies.service import get_study
 
-router = APIRouter(tags=["participants"])
+router = APIRouter(route_class=OneHopRoute, tags=["participants"])
 
 
 @router.post(
@@ -82,4 +84,5 @@ def finish(
 ) -> ParticipantState:
     """End the study now: 'complete' (the agent is done) or 'stop' (I need to stop). The run stops."""
     service.finish(session=session, participant=participant, reason=data.reason)
+    wake_run_of(session=session, participant_id=participant.id)  # the worker's long-poll answers at once
     return service.state(session=session, participant=participant, study=study)

@@ -14,6 +14,7 @@ from server.core.settings import Settings
 from server.participants.models import Participant
 from server.participants.schemas import EnterRequest, ParticipantState
 from server.runs.models import Run
+from server.studies import arms
 from server.studies.models import Study
 
 
@@ -98,7 +99,8 @@ def enter(
 
 
 def run_of(*, session: Session, participant: Participant) -> Run | None:
-    return session.scalar(select(Run).where(Run.participant_id == participant.id))
+    """The participant's current run (within-subject studies: the latest condition's)."""
+    return session.scalar(arms.current_run_query(participant.id))
 
 
 @writes
@@ -134,7 +136,8 @@ def consent(*, session: Session, participant: Participant, study: Study, agree: 
                 "few minutes",
                 headers={"Retry-After": "120"},
             )
-        session.add(Run(study_id=study.id, participant_id=participant.id))
+        arms.assign(session=session, study=study, participant=participant)
+        session.add(arms.first_run(study=study, participant=participant))
     try:
         session.commit()
     except IntegrityError:  # two consent requests raced: the other one made the run
@@ -145,15 +148,18 @@ def consent(*, session: Session, participant: Participant, study: Study, agree: 
 
 @writes
 def finish(*, session: Session, participant: Participant, reason: str) -> None:
-    """The participant ends the study (training complete, or they need to stop): the run stops too."""
-    if participant.finished_at is None:
-        participant.finished_at = utcnow()
-        participant.finish_reason = reason
+    """The participant ends the study (training complete, or they need to stop): the run stops too. In a
+    within-subject study "complete" ends only the current condition's run; the next condition's run starts."""
     run = run_of(session=session, participant=participant)
+    next_arm = False
     if run is not None and run.status in ("pending", "running"):
         run.status = "finished"
         run.phase = "ended by participant"
         run.finished_at = utcnow()
+        next_arm = reason == "complete" and arms.next_condition(session=session, run=run)
+    if participant.finished_at is None and not next_arm:
+        participant.finished_at = utcnow()
+        participant.finish_reason = reason
     session.commit()
 
 

@@ -2,7 +2,7 @@ from __future__ import annotations
 
 from datetime import datetime
 
-from sqlalchemy import Float, ForeignKey, Integer, String, UniqueConstraint
+from sqlalchemy import Boolean, Float, ForeignKey, Integer, String, UniqueConstraint
 from sqlalchemy.orm import Mapped, mapped_column
 
 from server.core.db import Base
@@ -30,6 +30,9 @@ class FeedbackSession(Base):
     size: Mapped[int] = mapped_column(Integer)
     # open: pairs being labelled; labelled: every pair answered; decided: the participant chose what comes next
     status: Mapped[str] = mapped_column(String(16), default="open")
+    labelled: Mapped[int] = mapped_column(Integer, default=0, server_default="0")
+    """Labels of the session's pairs: incremented in each label's write transaction, which sets ``status`` to
+    labelled when it reaches ``size`` (migration 0005)."""
     decision: Mapped[str | None] = mapped_column(String(16), nullable=True)
     created_at: Mapped[datetime] = mapped_column(UTCDateTime, default=utcnow)
     completed_at: Mapped[datetime | None] = mapped_column(UTCDateTime, nullable=True)
@@ -38,6 +41,8 @@ class FeedbackSession(Base):
     loop: Mapped[str | None] = mapped_column(String(16), nullable=True)
     answered_step: Mapped[int | None] = mapped_column(Integer, nullable=True)
     trained_step: Mapped[int | None] = mapped_column(Integer, nullable=True)
+    page_ms: Mapped[int | None] = mapped_column(Integer, nullable=True)
+    """Milliseconds the session's page was visible (reported by the participant's page)."""
 
 
 class QueryPair(Base):
@@ -56,6 +61,8 @@ class QueryPair(Base):
     true_return0: Mapped[float | None] = mapped_column(Float, nullable=True)
     true_return1: Mapped[float | None] = mapped_column(Float, nullable=True)
     created_at: Mapped[datetime] = mapped_column(UTCDateTime, default=utcnow)
+    swapped: Mapped[bool] = mapped_column(Boolean, default=False, server_default="0")
+    """Shown with segment 1 on the left (randomised placement): the participant's left means segment 1."""
 
 
 class BehaviourClip(Base):

@@ -1,6 +1,5 @@
 from __future__ import annotations
 
-import asyncio
 import re
 import time
 from typing import Annotated
@@ -9,19 +8,32 @@ from fastapi import APIRouter, HTTPException, Query, Request, Response, status
 from fastapi.concurrency import run_in_threadpool
 from fastapi.responses import FileResponse
 
-from server.core.deps import CurrentParticipant, CurrentStudy, RunDep, SessionDep, SettingsDep
+from server.core.deps import (
+    CurrentParticipant,
+    CurrentStudy,
+    ParticipantCookieDep,
+    RunDep,
+    SessionDep,
+    SettingsDep,
+)
+from server.core.notify import notifier, run_key, session_key, woken
 from server.core.params import PathId
 from server.core.responses import ERUN
+from server.core.routing import OneHopRoute, in_trainer_thread
+from server.core.security import COOKIE_NAME, ParticipantCookie, clip_signature_ok, participant_session_from_cookie
 from server.participants.schemas import DecisionRequest
 from server.participants.service import require_consent
 from server.queries import service
 from server.queries.schemas import BehaviourIn, NextView, PairIn, SessionIn, SessionLabels, SessionOut, TrainedIn
 from server.runs.service import authenticate_run
 
-router = APIRouter()
+router = APIRouter(route_class=OneHopRoute)
 CLIP_CACHE_CONTROL = "private, max-age=31536000, immutable"
 """Clips are named by their content: cached by the participant's browser (not shared caches) and never revalidated."""
 SHA_RE = re.compile(r"^[0-9a-f]{64}$")
+LONG_POLL_RECHECK_S = 5.0
+"""A long-poll is woken by this process's label and decision requests (:mod:`server.core.notify`); it looks at the
+database again this often anyway, for changes another server process made."""
 
 
 # ---- trainer side
@@ -44,7 +56,7 @@ async def put_clip(sha: str, request: Request, run: RunDep, session: SessionDep,
     if not SHA_RE.match(sha):
         raise HTTPException(status.HTTP_422_UNPROCESSABLE_CONTENT, "clip name must be a lowercase hex sha256")
     body = await request.body()
-    await run_in_threadpool(
+    await in_trainer_thread(
         service.store_clip, session=session, run=run, clip_dir=settings.clip_dir, sha=sha, body=body
     )
 
@@ -101,7 +113,9 @@ async def session_labels(
     wait: Annotated[float, Query(allow_inf_nan=False)] = 0.0,
 ) -> SessionLabels:
     """The session's labels; with ``wait`` > 0 the request is held (long poll) until the session is complete or
-    ``wait`` seconds (at most the server's long-poll limit) have passed."""
+    ``wait`` seconds (at most the server's long-poll limit) have passed. The held request is woken by the session's
+    last label or the participant's decision (in this process; others' changes are seen within
+    :data:`LONG_POLL_RECHECK_S`), not by asking the database over and over."""
     factory = request.app.state.sessionmaker
     creds = request.headers.get("authorization", "")
     token = creds[7:] if creds.lower().startswith("bearer ") else None
@@ -112,11 +126,14 @@ async def session_labels(
             run = authenticate_run(session=s, run_id=run_id, token=token)
             return service.session_labels(session=s, run=run, index=index)
 
-    while True:
-        out = await run_in_threadpool(check)
-        if out.complete or time.monotonic() >= deadline:
-            return out
-        await asyncio.sleep(0.2)
+    with notifier.listening((session_key(run_id, index), run_key(run_id))) as event:
+        while True:
+            event.clear()  # before looking: a wake-up from now on is not lost
+            out = await in_trainer_thread(check)
+            left = deadline - time.monotonic()
+            if out.complete or left <= 0:
+                return out
+            await woken(event, min(left, LONG_POLL_RECHECK_S))
 
 
 # ---- participant side
@@ -128,10 +145,10 @@ async def session_labels(
     tags=["participants"],
     responses={401: {"description": "no participant session"}, 403: {"description": "no consent"}},
 )
-def next_view(participant: CurrentParticipant, study: CurrentStudy, session: SessionDep) -> NextView:
-    """The next pair to label, the end-of-session choice, the waiting state with the run's progress, or the end."""
-    require_consent(participant)
-    return service.next_for(session=session, participant=participant, study=study)
+def next_view(cookie: ParticipantCookieDep, session: SessionDep, settings: SettingsDep) -> NextView:
+    """The next pair to label, the end-of-session choice, the waiting state with the run's progress, or the end.
+    Clips come with signed URLs (``left_url``, ``right_url``, ``behaviour_urls``) served without a database lookup."""
+    return service.next_for_cookie(session=session, cookie=cookie, settings=settings)
 
 
 @router.post(
@@ -146,12 +163,17 @@ def next_view(participant: CurrentParticipant, study: CurrentStudy, session: Ses
     },
 )
 def decide(
-    data: DecisionRequest, participant: CurrentParticipant, study: CurrentStudy, session: SessionDep
+    data: DecisionRequest,
+    participant: CurrentParticipant,
+    study: CurrentStudy,
+    session: SessionDep,
+    settings: SettingsDep,
 ) -> NextView:
     """At the end of a session: continue training, or training is complete, or I need to stop."""
     require_consent(participant)
     service.decide(session=session, participant=participant, decision=data.decision)
-    return service.next_for(session=session, participant=participant, study=study)
+    view = service.next_for(session=session, participant=participant, study=study)
+    return service.sign_clips(view, settings=settings, participant_id=participant.id)
 
 
 @router.get(
@@ -160,17 +182,31 @@ def decide(
     response_class=FileResponse,
     responses={401: {"description": "no participant session"}, 404: {"description": "no such clip for you"}},
 )
-def get_clip(
-    sha: str, request: Request, participant: CurrentParticipant, session: SessionDep, settings: SettingsDep
+async def get_clip(
+    sha: str,
+    request: Request,
+    session: SessionDep,
+    settings: SettingsDep,
+    p: Annotated[str, Query(max_length=12, description="signed URL: the participant")] = "",
+    e: Annotated[str, Query(max_length=12, description="signed URL: expiry (Unix time)")] = "",
+    s: Annotated[str, Query(max_length=64, description="signed URL: signature")] = "",
 ) -> Response:
     """A clip of one of the participant's own queries (or their agent's behaviour clips); 404 for anything else.
 
+    A signed URL (``?p=..&e=..&s=..`` from GET /api/me/next) is served on its signature alone, in the event loop,
+    without the database, until it expires. Without one (or after it expired) the participant's cookie and their
+    ownership of the clip are checked in the database.
+
     A clip's name is its content hash, so it never changes: its ETag is the hash, it may be cached for a year
     (``immutable``: a browser does not even revalidate it), and a conditional GET with that ETag gets a 304 without
-    the bytes (after the same ownership check, so a 304 reveals nothing a 404 would hide)."""
-    require_consent(participant)
-    if not SHA_RE.match(sha) or not service.clip_owned_by(session=session, participant=participant, sha=sha):
-        raise HTTPException(status.HTTP_404_NOT_FOUND, "no such clip")
+    the bytes (after the same authorisation, so a 304 reveals nothing a 404 would hide)."""
+    if not (p and clip_signature_ok(settings, sha, p, e, s, time.time())):
+        cookie = ParticipantCookie(*participant_session_from_cookie(request.cookies.get(COOKIE_NAME), settings))
+        owned = SHA_RE.match(sha) is not None and await run_in_threadpool(
+            service.clip_owned_by, session=session, participant_id=cookie.participant_id, nonce=cookie.nonce, sha=sha
+        )
+        if not owned:
+            raise HTTPException(status.HTTP_404_NOT_FOUND, "no such clip")
     etag = f'"{sha}"'
     headers = {"Cache-Control": CLIP_CACHE_CONTROL, "ETag": etag}
     if etag in [t.strip() for t in request.headers.get("if-none-match", "").split(",")]:

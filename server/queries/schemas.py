@@ -80,6 +80,12 @@ class QueryView(BaseModel):
     right_clip: str
     ask_goal: bool
     """The last query of a session also asks whether the preferred clip is close to the goal."""
+    control: bool = False
+    """A control pair (server/studies/controls.py): its answer goes to /api/me/controls/{query_id}."""
+    left_url: str | None = None
+    """The left clip's signed URL: served without a database lookup until it expires (then the cookie is asked)."""
+    right_url: str | None = None
+    """The right clip's signed URL."""
 
 
 class RunProgressView(BaseModel):
@@ -103,5 +109,7 @@ class NextView(BaseModel):
     """The pair after this one (for prefetching its clips)."""
     progress: RunProgressView | None = None
     behaviour_clips: list[str] = Field(default_factory=list)
+    behaviour_urls: list[str] = Field(default_factory=list)
+    """The behaviour clips' signed URLs, in the same order."""
     labels_given: int = 0
     completion_url: str | None = None

@@ -3,18 +3,26 @@
 from __future__ import annotations
 
 import hashlib
+import hmac
 import os
 import tempfile
+import time
+from dataclasses import dataclass
 from datetime import timedelta
 from pathlib import Path
+from typing import Any
 
 from fastapi import HTTPException, status
-from sqlalchemy import func, select
+from sqlalchemy import and_, exists, func, or_, select
 from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session
 
-from server.core.db import begin_write, writes
+from server.core.cache import studies
+from server.core.db import begin_write, retry_dropped, writes
 from server.core.models_base import utcnow
+from server.core.notify import notifier, run_key
+from server.core.security import ParticipantCookie, signed_clip_url
+from server.core.settings import Settings
 from server.labels.models import Label
 from server.participants.models import Participant
 from server.queries.models import BehaviourClip, Clip, FeedbackSession, QueryPair
@@ -32,6 +40,7 @@ from server.queries.schemas import (
 )
 from server.runs.models import Run
 from server.runs.service import hold, run_writes
+from server.studies import controls, placement
 from server.studies.models import Study
 
 MP4_MAGIC = b"ftyp"
@@ -130,6 +139,7 @@ def create_session(*, session: Session, run: Run, data: SessionIn) -> SessionOut
         existing = FeedbackSession(run_id=run.id, index=data.index, step=data.step, size=data.size)
         session.add(existing)
         run.phase = "preparing queries"
+        run.session_count = data.index + 1  # the current session (server/queries/service.py: load_participant)
         try:
             session.commit()
             created = True
@@ -167,7 +177,8 @@ def add_pair(*, session: Session, run: Run, index: int, data: PairIn) -> bool:
             raise HTTPException(status.HTTP_422_UNPROCESSABLE_CONTENT, f"clip {sha} was not uploaded")
     stored = session.scalar(select(QueryPair).where(QueryPair.session_id == fs.id, QueryPair.position == data.position))
     if stored is None:
-        session.add(QueryPair(session_id=fs.id, run_id=run.id, **data.model_dump()))
+        swapped = placement.is_swapped(session=session, run=run, session_index=index, position=data.position)
+        session.add(QueryPair(session_id=fs.id, run_id=run.id, swapped=swapped, **data.model_dump()))
         run.phase = "waiting for labels"
         try:
             session.commit()
@@ -257,14 +268,85 @@ def session_labels(*, session: Session, run: Run, index: int) -> SessionLabels:
 # ---- the participant's side
 
 
+def current_run_id(participant_id_column: Any) -> Any:
+    """The id of a participant's current run (their latest condition), as a scalar subquery of the given column."""
+    return (
+        select(Run.id)
+        .where(Run.participant_id == participant_id_column)
+        .order_by(Run.sequence.desc())
+        .limit(1)
+        .correlate_except(Run)  # its own runs, even inside a query that joins runs
+        .scalar_subquery()
+    )
+
+
+@dataclass
+class ParticipantState:
+    """What a participant's request needs, read in one statement: the participant, their current run and its
+    current feedback session."""
+
+    participant: Participant
+    run: Run | None
+    fs: FeedbackSession | None
+    pair: QueryPair | None = None
+    """The pair asked for (``query_id``), when it is one of the current run's."""
+
+
+def check_session_nonce(participant: Participant | None, nonce: str) -> Participant:
+    """401 unless the cookie's participant exists and its session nonce is theirs (not revoked)."""
+    if participant is None:
+        raise HTTPException(status.HTTP_401_UNAUTHORIZED, "participant session refers to no participant")
+    if not participant.session_nonce or not hmac.compare_digest(participant.session_nonce.encode(), nonce.encode()):
+        raise HTTPException(status.HTTP_401_UNAUTHORIZED, "participant session was ended: open the study link again")
+    return participant
+
+
+def load_participant(
+    *, session: Session, participant_id: int, nonce: str | None = None, query_id: int | None = None
+) -> ParticipantState:
+    """The participant (their cookie's nonce checked when given: 401), their current run and its current session,
+    and with ``query_id`` that pair if it is the run's, in one statement (the run's ``session_count`` names the
+    current session: no ORDER BY over the sessions)."""
+    q = (
+        select(Participant, Run, FeedbackSession)
+        .outerjoin(Run, Run.id == current_run_id(Participant.id))
+        .outerjoin(
+            FeedbackSession,
+            and_(FeedbackSession.run_id == Run.id, FeedbackSession.index == Run.session_count - 1),
+        )
+        .where(Participant.id == participant_id)
+    )
+    if query_id is not None:
+        q = q.add_columns(QueryPair).outerjoin(QueryPair, and_(QueryPair.id == query_id, QueryPair.run_id == Run.id))
+    row = session.execute(q).first()
+    if row is None:
+        raise HTTPException(status.HTTP_401_UNAUTHORIZED, "participant session refers to no participant")
+    parts: tuple[Any, ...] = tuple(row)
+    participant, run, fs = parts[0], parts[1], parts[2]
+    if nonce is not None:
+        check_session_nonce(participant, nonce)
+    return ParticipantState(participant=participant, run=run, fs=fs, pair=parts[3] if query_id is not None else None)
+
+
+def sign_clips(view: NextView, *, settings: Settings, participant_id: int) -> NextView:
+    """Fill in the signed URLs of the clips a view shows (its pairs' and the behaviour clips)."""
+    now = time.time()
+    for q in (view.query, view.next_query):
+        if q is not None:
+            q.left_url = signed_clip_url(settings, q.left_clip, participant_id, now)
+            q.right_url = signed_clip_url(settings, q.right_clip, participant_id, now)
+    view.behaviour_urls = [signed_clip_url(settings, sha, participant_id, now) for sha in view.behaviour_clips]
+    return view
+
+
 def _view(pair: QueryPair, fs: FeedbackSession) -> QueryView:
     return QueryView(
         query_id=pair.id,
         session_index=fs.index,
         position=pair.position,
         session_size=fs.size,
-        left_clip=pair.clip0,
-        right_clip=pair.clip1,
+        left_clip=pair.clip1 if pair.swapped else pair.clip0,  # randomised placement (server/studies/placement.py)
+        right_clip=pair.clip0 if pair.swapped else pair.clip1,
         ask_goal=pair.position == fs.size - 1,
     )
 
@@ -297,19 +379,24 @@ def _progress(session: Session, run: Run) -> RunProgressView:
     )
 
 
-def next_for(*, session: Session, participant: Participant, study: Study) -> NextView:
-    """What the participant's page shows now: a pair, the end-of-session choice, the waiting page, or the end."""
-    labels_given = (
-        session.scalar(select(func.count()).select_from(Label).where(Label.participant_id == participant.id)) or 0
-    )
-    run = session.scalar(select(Run).where(Run.participant_id == participant.id))
+def next_for(
+    *, session: Session, participant: Participant, study: Study, state: ParticipantState | None = None
+) -> NextView:
+    """What the participant's page shows now: a pair, the end-of-session choice, the waiting page, or the end.
+    ``state``: the participant's run and current session when the caller has read them (:func:`load_participant`)."""
+    if state is None:
+        state = load_participant(session=session, participant_id=participant.id)
+    labels_given = participant.labels_given  # a counter (migration 0005), not a COUNT over the labels
+    run = state.run
     if participant.finished_at is not None or run is None or run.status in ("finished", "failed"):
         return NextView(state="finished", labels_given=labels_given, completion_url=study.completion_url)
-    fs = session.scalar(
-        select(FeedbackSession).where(FeedbackSession.run_id == run.id).order_by(FeedbackSession.index.desc()).limit(1)
-    )
+    fs = state.fs
     if fs is None or fs.status == "decided":
         return NextView(state="waiting", progress=_progress(session, run), labels_given=labels_given)
+    if study.controls and (
+        ctl := controls.pending_view(session=session, participant=participant, fs=fs, labels_given=labels_given)
+    ):
+        return ctl  # a control pair due (issue 17: server/studies/controls.py)
     if fs.status == "labelled":
         clips = list(
             session.scalars(
@@ -336,12 +423,34 @@ def next_for(*, session: Session, participant: Participant, study: Study) -> Nex
     )
 
 
+def wake_run_of(*, session: Session, participant_id: int) -> None:
+    """Wake the long-polls of the participant's current run (they ended the study or decided)."""
+    run_id = session.scalar(select(current_run_id(participant_id)))
+    session.commit()
+    if run_id is not None:
+        notifier.wake(run_key(run_id))
+
+
+@retry_dropped
+def next_for_cookie(*, session: Session, cookie: ParticipantCookie, settings: Settings) -> NextView:
+    """GET /api/me/next in one go: the participant's row with their run and session (the cookie's nonce checked), the
+    study from the process's cache, the view, its clips' signed URLs."""
+    state = load_participant(session=session, participant_id=cookie.participant_id, nonce=cookie.nonce)
+    if state.participant.consent_at is None:
+        raise HTTPException(status.HTTP_403_FORBIDDEN, "consent is required before anything else")
+    study = studies.get(session, state.participant.study_id)
+    view = next_for(session=session, participant=state.participant, study=study, state=state)
+    # end the read here, in the thread: the session's close in the event loop then has no ROLLBACK to send
+    session.commit()
+    return sign_clips(view, settings=settings, participant_id=cookie.participant_id)
+
+
 @writes
 def decide(*, session: Session, participant: Participant, decision: str) -> None:
     """The participant's choice at the end of a session: continue, or end the study."""
     from server.participants.service import finish
 
-    run = session.scalar(select(Run).where(Run.participant_id == participant.id))
+    run = session.scalar(select(Run).where(Run.participant_id == participant.id).order_by(Run.sequence.desc()).limit(1))
     if run is None:
         raise HTTPException(status.HTTP_409_CONFLICT, "no run: consent first")
     fs = session.scalar(
@@ -353,19 +462,25 @@ def decide(*, session: Session, participant: Participant, decision: str) -> None
     session.commit()
     if decision != "continue":
         finish(session=session, participant=participant, reason="complete" if decision == "complete" else "stop")
+    notifier.wake(run_key(run.id))  # the worker's long-poll answers with the decision at once
 
 
-def clip_owned_by(*, session: Session, participant: Participant, sha: str) -> bool:
-    """A clip is served only to the participant whose run's queries or behaviour clips use it."""
-    run_id = session.scalar(select(Run.id).where(Run.participant_id == participant.id))
-    if run_id is None:
-        return False
-    q = select(QueryPair.id).where(QueryPair.run_id == run_id, (QueryPair.clip0 == sha) | (QueryPair.clip1 == sha))
-    if session.scalar(q.limit(1)) is not None:
-        return True
-    b = (
-        select(BehaviourClip.id)
-        .join(FeedbackSession, FeedbackSession.id == BehaviourClip.session_id)
+@retry_dropped
+def clip_owned_by(*, session: Session, participant_id: int, nonce: str, sha: str) -> bool:
+    """A clip is served only to the participant whose current run's queries or behaviour clips use it: the
+    participant's cookie (its nonce: 401 when revoked), consent (403) and ownership in two statements."""
+    participant = session.scalar(select(Participant).where(Participant.id == participant_id))
+    check_session_nonce(participant, nonce)
+    assert participant is not None
+    if participant.consent_at is None:
+        raise HTTPException(status.HTTP_403_FORBIDDEN, "consent is required before anything else")
+    run_id = current_run_id(participant_id)
+    pairs = exists().where(QueryPair.run_id == run_id, or_(QueryPair.clip0 == sha, QueryPair.clip1 == sha))
+    behaviour = (
+        exists()
+        .where(FeedbackSession.id == BehaviourClip.session_id)
         .where(FeedbackSession.run_id == run_id, BehaviourClip.clip == sha)
     )
-    return session.scalar(b.limit(1)) is not None
+    owned = bool(session.scalar(select(or_(pairs, behaviour))))
+    session.commit()
+    return owned

@@ -12,7 +12,8 @@ from server.core.models_base import UTCDateTime, utcnow
 
 class Run(Base):
     __tablename__ = "runs"
-    __table_args__ = (UniqueConstraint("study_id", "participant_id"),)
+    # one run per condition a participant does (sequence 0, 1, ...: a within-subject study's second arm is sequence 1)
+    __table_args__ = (UniqueConstraint("study_id", "participant_id", "sequence", name="uq_runs_participant_sequence"),)
 
     id: Mapped[int] = mapped_column(Integer, primary_key=True)
     study_id: Mapped[int] = mapped_column(ForeignKey("studies.id", ondelete="CASCADE"), index=True)
@@ -30,7 +31,13 @@ class Run(Base):
     claims: Mapped[int] = mapped_column(Integer, default=0)
     created_at: Mapped[datetime] = mapped_column(UTCDateTime, default=utcnow)
     updated_at: Mapped[datetime] = mapped_column(UTCDateTime, default=utcnow, onupdate=utcnow)
-    finished_at: Mapped[datetime | None] = mapped_column(UTCDateTime, nullable=True)
+    finished_at: Mapped[datetime | None] = mapped_column(UTCDateTime, nullable=True, index=True)
+    session_count: Mapped[int] = mapped_column(Integer, default=0, server_default="0")
+    """Feedback sessions opened: the current one has index ``session_count - 1`` (migration 0005)."""
+    arm: Mapped[str | None] = mapped_column(String(64), nullable=True)
+    """The study condition this run trains (None: a study without arms)."""
+    sequence: Mapped[int] = mapped_column(Integer, default=0, server_default="0")
+    """The participant's nth condition (within-subject studies run 0, then 1, ...)."""
 
 
 class RunMetric(Base):

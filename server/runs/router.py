@@ -4,11 +4,12 @@ from fastapi import APIRouter, Response, status
 
 from server.core.deps import AdminDep, RunDep, SessionDep, SettingsDep, WorkerDep
 from server.core.responses import EADMIN, ERUN
+from server.core.routing import OneHopRoute
 from server.runs import service
 from server.runs.models import Run
 from server.runs.schemas import ClaimRequest, ClaimResponse, FinishIn, HeartbeatResponse, MetricIn, Progress, RunAdmin
 
-router = APIRouter(tags=["trainer"])
+router = APIRouter(route_class=OneHopRoute, tags=["trainer"])
 
 
 @router.post(

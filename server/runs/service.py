@@ -21,6 +21,7 @@ from server.participants.models import Participant
 from server.queries.models import FeedbackSession, QueryPair
 from server.runs.models import Run, RunMetric
 from server.runs.schemas import ClaimResponse, FinishIn, MetricIn, Progress
+from server.studies import arms
 from server.studies.models import Study
 
 P = ParamSpec("P")
@@ -31,6 +32,7 @@ TRAIN_FIELDS = ("env_id", "algo", "feedback_budget", "queries_per_session", "fee
 def run_config(study: Study, run: Run) -> dict:
     cfg = {("env" if k == "env_id" else k): getattr(study, k) for k in TRAIN_FIELDS}
     cfg.update(study.trainer_options or {})
+    cfg.update(arms.run_options(study, run))  # the run's condition: its algo, env and options
     cfg["seed"] = int(cfg.get("seed", 0)) + run.id
     return cfg
 
@@ -222,6 +224,7 @@ def finish(*, session: Session, run: Run, data: FinishIn) -> None:
         run.phase = reason
         run.finished_at = now
     participant = session.get(Participant, run.participant_id)
-    if participant is not None and participant.finished_at is None:
+    next_arm = not data.failed and arms.next_condition(session=session, run=run)  # within-subject: the next arm
+    if participant is not None and participant.finished_at is None and not next_arm:
         participant.finished_at, participant.finish_reason = now, reason
     session.commit()

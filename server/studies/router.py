@@ -2,13 +2,26 @@ from __future__ import annotations
 
 from fastapi import APIRouter, status
 
-from server.core.deps import AdminDep, SessionDep
-from server.core.responses import E404_STUDY, EADMIN
-from server.studies import service
+from server.core.deps import AdminDep, CurrentParticipant, CurrentStudy, SessionDep
+from server.core.params import PathId
+from server.core.responses import E404_STUDY, EADMIN, EPARTICIPANT
+from server.core.routing import OneHopRoute
+from server.participants.service import require_consent
+from server.studies import controls, outcomes, service, wording
 from server.studies.models import Study
-from server.studies.schemas import StudyAdmin, StudyCreate, StudyPublic
+from server.studies.schemas import (
+    ComprehensionAnswerIn,
+    ComprehensionOut,
+    ControlAnswerIn,
+    ControlAnswerOut,
+    PageTimeIn,
+    StudyAdmin,
+    StudyCreate,
+    StudyPublic,
+    StudyUpdateOut,
+)
 
-router = APIRouter(tags=["studies"])
+router = APIRouter(route_class=OneHopRoute, tags=["studies"])
 
 
 @router.get("/api/studies/{slug}", response_model=StudyPublic, responses=E404_STUDY)
@@ -26,6 +39,81 @@ def create_study(data: StudyCreate, session: SessionDep, _: AdminDep) -> Study:
     return service.create_study(session=session, data=data)
 
 
+@router.put(
+    "/api/admin/studies/{slug}",
+    response_model=StudyUpdateOut,
+    responses={
+        **EADMIN,
+        404: {"description": "no such study"},
+        409: {"description": "the study has participants and the change is not only wording"},
+        422: {"description": "invalid study"},
+    },
+)
+def update_study(slug: str, data: StudyCreate, session: SessionDep, _: AdminDep) -> StudyUpdateOut:
+    """Change a study's definition: once participants have entered, only its wording, as a new version (the
+    labels given so far keep the hash of the version they were given under)."""
+    study = service.get_study(session=session, slug=slug)
+    study, new = wording.update_study(session=session, study=study, data=data, new=service.study_values(data))
+    return StudyUpdateOut(
+        slug=study.slug,
+        definition_version=study.definition_version,
+        definition_hash=study.definition_hash,
+        new_version=new,
+    )
+
+
 @router.get("/api/admin/studies", response_model=list[StudyAdmin], responses=EADMIN)
 def list_studies(session: SessionDep, _: AdminDep) -> list[Study]:
     return service.list_studies(session=session)
+
+
+@router.post(
+    "/api/me/controls/{control_id}",
+    response_model=ControlAnswerOut,
+    tags=["participants"],
+    responses={**EPARTICIPANT, 404: {"description": "no such control pair for you"}, 409: {"description": "ended"}},
+)
+def answer_control(
+    control_id: PathId, data: ControlAnswerIn, participant: CurrentParticipant, study: CurrentStudy, session: SessionDep
+) -> ControlAnswerOut:
+    """The answer to a control pair (a next view with ``control: true``); once per pair."""
+    require_consent(participant)
+    ack = controls.answer(
+        session=session,
+        participant=participant,
+        study=study,
+        control_id=control_id,
+        choice=data.choice,
+        ms=data.response_ms,
+    )
+    return ControlAnswerOut(control_id=ack.control_id, choice=ack.choice, duplicate=ack.duplicate)
+
+
+@router.post(
+    "/api/me/comprehension",
+    response_model=ComprehensionOut,
+    tags=["participants"],
+    responses={**EPARTICIPANT, 409: {"description": "no comprehension check, or already answered"}},
+)
+def comprehension(
+    data: ComprehensionAnswerIn, participant: CurrentParticipant, study: CurrentStudy, session: SessionDep
+) -> ComprehensionOut:
+    """Answer the study's comprehension check (once). A wrong answer screens the participant out: their run ends
+    and they are sent back with the screened-out completion code."""
+    require_consent(participant)
+    passed = outcomes.comprehension(session=session, participant=participant, study=study, answer=data.answer)
+    return ComprehensionOut(
+        passed=passed, redirect_url=None if passed else outcomes.redirect_url(study, "screened_out")
+    )
+
+
+@router.post(
+    "/api/me/page-time",
+    status_code=status.HTTP_204_NO_CONTENT,
+    tags=["participants"],
+    responses={**EPARTICIPANT, 404: {"description": "no such session"}},
+)
+def page_time(data: PageTimeIn, participant: CurrentParticipant, session: SessionDep) -> None:
+    """How long the study page has been visible during a feedback session (the export's ``page_ms``)."""
+    require_consent(participant)
+    outcomes.page_time(session=session, participant=participant, index=data.session_index, ms=data.ms)

@@ -3,12 +3,99 @@ from __future__ import annotations
 import re
 from typing import Any, Literal
 
-from pydantic import BaseModel, ConfigDict, Field, field_validator
+from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
 
 from server.core.params import INT_MAX, Input
 
 ANSWERS = ("left", "right", "equal", "cant_tell")
 SLUG_RE = re.compile(r"^[a-z0-9][a-z0-9-]{0,63}$")
+
+
+ARM_RE = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_-]{0,63}$")
+
+
+class ArmIn(Input):
+    """One condition of a study: what its runs train (the study's env and options unless the arm says otherwise)."""
+
+    name: str = Field(description="the condition's name in every record and export, e.g. pebble or adloss")
+    algo: str = Field(description="pebble or adloss")
+    env_id: str | None = Field(None, max_length=100, description="default: the study's env_id")
+    trainer_options: dict[str, Any] = Field(
+        default_factory=dict, description="`prefstudy train` options of this arm, over the study's trainer_options"
+    )
+    cap: int | None = Field(
+        None, gt=0, le=INT_MAX, description="at most this many participants (blocked assignment); then the others"
+    )
+    gold_margin: float | None = Field(
+        None, gt=0.0, description="this arm's gold-pair margin (its env's returns may have another scale)"
+    )
+
+    @field_validator("name")
+    @classmethod
+    def _name(cls, v: str) -> str:
+        if not ARM_RE.match(v):
+            raise ValueError("an arm's name is 1 to 64 letters, digits, dashes and underscores")
+        return v
+
+    @field_validator("algo")
+    @classmethod
+    def _algo(cls, v: str) -> str:
+        if v not in ("pebble", "adloss"):
+            raise ValueError("an arm trains pebble or adloss")
+        return v
+
+
+class ControlsIn(Input):
+    """Control pairs mixed into a participant's sessions: never trained on, never counted against the budget."""
+
+    gold_rate: float = Field(0.0, ge=0.0, le=1.0, description="gold pairs per answered pair (0.1: one in ten)")
+    gold_margin: float = Field(
+        100.0, gt=0.0, description="a gold pair's two clips' true returns differ by at least this much"
+    )
+    repeat_rate: float = Field(0.0, ge=0.0, le=1.0, description="repeated pairs (sides swapped) per answered pair")
+    flag_below: float | None = Field(
+        None, ge=0.0, le=1.0, description="flag a participant whose gold agreement or self-consistency is below this"
+    )
+    flag_min_answers: int = Field(
+        3, ge=1, le=INT_MAX, description="flag only once a participant has answered this many control pairs of a kind"
+    )
+
+
+class ComprehensionIn(Input):
+    """One question after the instructions (Prolific: a comprehension check, not an attention check; a participant
+    who fails it is screened out with the screened_out code)."""
+
+    question: str = Field(max_length=500)
+    options: list[str] = Field(min_length=2, max_length=6)
+    answer: str
+
+    @model_validator(mode="after")
+    def _answer_is_an_option(self) -> ComprehensionIn:
+        if self.answer not in self.options:
+            raise ValueError(f"comprehension answer {self.answer!r} is not one of its options")
+        return self
+
+
+class OutcomeCodesIn(Input):
+    """Prolific completion codes, one per outcome; each redirects to completion_url with ?cc=CODE."""
+
+    completed: str | None = Field(None, max_length=64, description="trained to the end, or judged the agent done")
+    stopped: str | None = Field(None, max_length=64, description="stopped early after giving labels")
+    screened_out: str | None = Field(
+        None, max_length=64, description="declined consent, or failed the comprehension check"
+    )
+    technical: str | None = Field(None, max_length=64, description="the run failed (not the participant's doing)")
+
+
+class WordingIn(Input):
+    """Texts of the labelling page (with the consent and task texts: the study's versioned wording)."""
+
+    question: str = Field("Which video shows the robot doing the task better?", max_length=500)
+    left: str = Field("Left is better", max_length=60)
+    right: str = Field("Right is better", max_length=60)
+    equal: str = Field("Equally good", max_length=60)
+    cant_tell: str = Field("Can\u2019t tell", max_length=60)
+    watch_hint: str = Field("Please watch both videos to the end before answering.", max_length=300)
 
 
 class StudyCreate(Input):
@@ -52,6 +139,43 @@ class StudyCreate(Input):
         description="a participant who owes an answer or a decision for this many seconds is marked abandoned and "
         "their run ends, freeing its worker (0: never)",
     )
+
+    arms: list[ArmIn] = Field(
+        default_factory=list, max_length=16, description="the study's conditions; none: one, the study's algo and env"
+    )
+    assignment: Literal["blocked", "within"] = Field(
+        "blocked",
+        description="blocked: each participant does one arm, balanced in seeded blocks; within: every participant "
+        "does every arm, one run after the other, in an order counterbalanced across participants",
+    )
+    assignment_seed: int = Field(0, ge=0, le=INT_MAX, description="seed of the assignment sequence and placement")
+    block_size: int | None = Field(
+        None, gt=0, le=INT_MAX, description="participants per block (default: twice the arms; within: the orders)"
+    )
+    randomise_placement: bool = Field(
+        False, description="show each pair's two clips left/right in a random order, seeded per participant"
+    )
+    controls: ControlsIn | None = None
+    watch_before_answer: bool = Field(False, description="an answer key counts only after both clips played once")
+    comprehension: ComprehensionIn | None = None
+    outcome_codes: OutcomeCodesIn | None = None
+    wording: WordingIn | None = None
+
+    @model_validator(mode="after")
+    def _design(self) -> StudyCreate:
+        names = [a.name for a in self.arms]
+        if len(set(names)) != len(names):
+            raise ValueError("arm names must be distinct")
+        if self.assignment == "within":
+            if len(self.arms) < 2:
+                raise ValueError("within-subject assignment needs at least two arms")
+            if any(a.cap is not None for a in self.arms):
+                raise ValueError("arm caps apply to blocked assignment (within: every participant does every arm)")
+        n = len(self.arms)  # within: a Williams design's orders (n, or 2n for an odd n: server/studies/arms.py)
+        units = n if self.assignment == "blocked" or n % 2 == 0 else 2 * n
+        if self.arms and self.block_size is not None and self.block_size % units:
+            raise ValueError(f"block_size must be a multiple of {units} (the arms, or their orders)")
+        return self
 
     @field_validator("slug")
     @classmethod
@@ -104,3 +228,49 @@ class StudyAdmin(StudyPublic):
     require_signed_links: bool
     max_pending_runs: int
     inactive_after_s: int
+    arms: list[dict[str, Any]] | None
+    assignment: str
+    assignment_seed: int
+    block_size: int | None
+    randomise_placement: bool
+    controls: dict[str, Any] | None
+    watch_before_answer: bool
+    comprehension: dict[str, Any] | None
+    outcome_codes: dict[str, Any] | None
+    wording: dict[str, Any] | None
+    definition_version: int
+    definition_hash: str | None
+
+
+class ControlAnswerIn(Input):
+    choice: Literal["left", "right", "equal", "cant_tell"]
+    response_ms: int = Field(ge=0, le=3_600_000)
+
+
+class ControlAnswerOut(BaseModel):
+    control_id: int
+    choice: str
+    duplicate: bool
+
+
+class ComprehensionAnswerIn(Input):
+    answer: str = Field(max_length=500)
+
+
+class ComprehensionOut(BaseModel):
+    passed: bool
+    redirect_url: str | None
+    """Failed: where the participant goes (the screened-out completion code), if the study has one."""
+
+
+class PageTimeIn(Input):
+    session_index: int = Field(ge=0, le=INT_MAX)
+    ms: int = Field(ge=0, le=INT_MAX)
+    """Milliseconds the page was visible during this session so far (the largest report is kept)."""
+
+
+class StudyUpdateOut(BaseModel):
+    slug: str
+    definition_version: int
+    definition_hash: str | None
+    new_version: bool

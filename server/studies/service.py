@@ -1,6 +1,7 @@
 from __future__ import annotations
 
 import re
+from typing import Any
 
 from fastapi import HTTPException, status
 from sqlalchemy import select
@@ -8,6 +9,7 @@ from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session
 
 from server.core.db import writes
+from server.studies import wording
 from server.studies.models import Study
 from server.studies.schemas import SLUG_RE, StudyCreate
 
@@ -15,13 +17,19 @@ from server.studies.schemas import SLUG_RE, StudyCreate
 ENV_ID_RE = re.compile(r"^(metaworld|dmc)/[a-z0-9-]+$")
 
 
-@writes
-def create_study(*, session: Session, data: StudyCreate) -> Study:
+def study_values(data: StudyCreate) -> dict[str, Any]:
+    """The study row's values of a definition (422 for an env id no worker can have)."""
     if not ENV_ID_RE.match(data.env_id):
         raise HTTPException(
             status.HTTP_422_UNPROCESSABLE_CONTENT,
             f"env_id {data.env_id!r} is not of the form metaworld/<task> or dmc/<task>",
         )
+    for arm in data.arms:
+        if arm.env_id is not None and not ENV_ID_RE.match(arm.env_id):
+            raise HTTPException(
+                status.HTTP_422_UNPROCESSABLE_CONTENT,
+                f"arm {arm.name!r}: env_id {arm.env_id!r} is not of the form metaworld/<task> or dmc/<task>",
+            )
     # the loop settings and clips=false travel to the worker with the trainer options (they are options of its run)
     values = data.model_dump(exclude={"loop", "max_steps_ahead", "clips"})
     options = {"loop": data.loop, **values["trainer_options"]}
@@ -30,7 +38,15 @@ def create_study(*, session: Session, data: StudyCreate) -> Study:
     if not data.clips:
         options["clips"] = False
     values["trainer_options"] = options
+    values["arms"] = values["arms"] or None
+    return values
+
+
+@writes
+def create_study(*, session: Session, data: StudyCreate) -> Study:
+    values = study_values(data)
     study = Study(**values)
+    wording.stamp(study)
     session.add(study)
     try:
         session.commit()
@@ -38,6 +54,7 @@ def create_study(*, session: Session, data: StudyCreate) -> Study:
         session.rollback()
         raise HTTPException(status.HTTP_409_CONFLICT, f"a study with slug {data.slug!r} exists") from None
     session.refresh(study)
+    wording.record_version(session=session, study=study)
     return study
 
 

@@ -367,7 +367,61 @@ def case_task_page(w: World) -> None:
         assert w.a.get("/study/demo/task").status_code == 200
 
 
+def case_controls(w: World) -> None:
+    """POST /api/me/controls/{control_id} (issue 17): B's control pair is 404 to A, exactly like one that does not
+    exist, and stays unanswered."""
+    from server.core.all_models import ControlPair
+    from server.core.models_base import utcnow
+
+    with w.app.state.sessionmaker() as s:
+        run_b = s.scalar(select(Run).where(Run.participant_id == w.pid_b))
+        fs_b = s.scalar(select(FeedbackSession).where(FeedbackSession.run_id == run_b.id))
+        ctl = ControlPair(
+            participant_id=w.pid_b,
+            run_id=run_b.id,
+            session_id=fs_b.id,
+            after_labels=1,
+            kind="gold",
+            clip0=w.clips_b[0],
+            clip1=w.clips_b[1],
+            swapped=False,
+            expected="right",
+            created_at=utcnow(),
+        )
+        s.add(ctl)
+        s.commit()
+        ctl_id = ctl.id
+    body = {"choice": "left", "response_ms": 5}
+    api_needs_a_cookie(w, lambda c: c.post(f"/api/me/controls/{ctl_id}", json=body), "POST a control answer")
+    with w.unchanged("A answering B's control pair"):
+        missing = w.a.post("/api/me/controls/999999", json=body)
+        r = w.a.post(f"/api/me/controls/{ctl_id}", json=body)
+    assert missing.status_code == r.status_code == 404
+    assert r.json()["detail"].replace(str(ctl_id), "N") == missing.json()["detail"].replace("999999", "N")
+
+
+def case_comprehension(w: World) -> None:
+    """POST /api/me/comprehension (issue 17): A's own answer only (this study has no check: 409, nothing changes)."""
+    body = {"answer": "left"}
+    api_needs_a_cookie(w, lambda c: c.post("/api/me/comprehension", json=body), "POST /api/me/comprehension")
+    with w.unchanged("A answering a check the study does not have"):
+        assert w.a.post("/api/me/comprehension", json=body).status_code == 409
+
+
+def case_page_time(w: World) -> None:
+    """POST /api/me/page-time (issue 17): A's own session's time on page; B's rows stay as they were."""
+    body = {"session_index": 0, "ms": 1234}
+    api_needs_a_cookie(w, lambda c: c.post("/api/me/page-time", json=body), "POST /api/me/page-time")
+    with w.unchanged("A's time for a session A does not have"):
+        assert w.a.post("/api/me/page-time", json={**body, "session_index": 7}).status_code == 404
+    with w.b_unchanged("A's time on page"):
+        assert w.a.post("/api/me/page-time", json=body).status_code == 204
+
+
 SWEEP: dict[tuple[str, str], Callable[[World], None]] = {
+    ("POST", "/api/me/controls/{control_id}"): case_controls,
+    ("POST", "/api/me/comprehension"): case_comprehension,
+    ("POST", "/api/me/page-time"): case_page_time,
     ("GET", "/api/studies/{slug}"): case_study,
     ("POST", "/api/studies/{slug}/enter"): case_enter,
     ("GET", "/api/me"): case_me,
@@ -383,7 +437,12 @@ SWEEP: dict[tuple[str, str], Callable[[World], None]] = {
     ("POST", "/study/{slug}/enter"): case_switch_form,
     ("POST", "/api/me/finish"): case_finish,  # last: it ends A's study
 }
-TAKES_IDS = {("GET", "/api/clips/{sha}.mp4"), ("POST", "/api/me/labels")}
+TAKES_IDS = {
+    ("GET", "/api/clips/{sha}.mp4"),
+    ("POST", "/api/me/labels"),
+    ("POST", "/api/me/controls/{control_id}"),
+    ("POST", "/api/me/page-time"),
+}
 """The participant routes that take ids of stored objects; their cases try B's."""
 
 

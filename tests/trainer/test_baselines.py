@@ -11,15 +11,20 @@ import numpy as np
 import pytest
 import torch
 
-import trainer.pebble as pebble
+import trainer.aux_terms as aux_terms
 from tests.trainer.test_pebble import rows
 from tests.trainer.test_pebble import tiny as pebble_tiny
 from trainer.aux_terms import (
     BisimulationTerm,
     ForwardDynamicsTerm,
     L2EmbeddingTerm,
+    PersistentPairPool,
     SemiSupervisedTerm,
+    TermState,
     TripletTerm,
+    reward_schedule,
+    reward_update,
+    shared_gradient_norms,
     temporal_crop_masks,
     terms_for,
 )
@@ -328,7 +333,7 @@ def test_aux_terms_is_the_one_place_and_flags_reach_the_terms():
     assert terms_for(small_cfg("bisim", bisim_gamma=0.5), w)[0].gamma == 0.5
     surf = terms_for(small_cfg("surf", surf_mu=2, surf_tau=0.9, surf_lambda=0.5, surf_crop=True), w)[0]
     assert (surf.mu, surf.tau, surf.weight, surf.crop, surf.stored) == (2, 0.9, 0.5, True, 18)
-    assert surf.pool.n == 2 * 6  # --unlabelled-ratio x --queries-per-session
+    assert surf.pool_pairs == 2 * 6  # --unlabelled-ratio x --queries-per-session
     _, tl = terms_for(small_cfg("adloss-tloss", tloss_margin=2.0, tloss_lambda=0.3, tloss_batch=32), w)
     assert (tl.margin, tl.weight, tl.batch_size) == (2.0, 0.3, 32)
     # --segment-length sets the unlabelled segments' length
@@ -399,10 +404,10 @@ def tiny(algo: str, out: Path, **kw) -> TrainConfig:
 def spy(monkeypatch):
     """Record the terms ``train`` builds at each session and every loss they return."""
     seen: list[tuple[str, float]] = []
-    original = pebble.terms_for
+    original = aux_terms.terms_for
 
-    def recording(cfg, window):
-        terms = original(cfg, window)
+    def recording(cfg, window, state=None):
+        terms = original(cfg, window, state)
         for t in terms:
 
             def loss(model, generator, labelled=None, _inner=t.loss, _name=t.name):
@@ -413,7 +418,7 @@ def spy(monkeypatch):
             t.loss = loss  # type: ignore[method-assign]
         return terms
 
-    monkeypatch.setattr(pebble, "terms_for", recording)
+    monkeypatch.setattr(aux_terms, "terms_for", recording)
     return seen
 
 
@@ -457,3 +462,199 @@ def test_tiny_bisim_run_resumes_with_its_head(tmp_path, spy):
     assert len(rows(ref / "feedback.csv")) == 5
     assert (tmp_path / "cut" / "feedback.csv").read_text() == (ref / "feedback.csv").read_text()
     assert (tmp_path / "cut" / "metrics.csv").read_text() == (ref / "metrics.csv").read_text()
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# Fair baselines: SURF's own schedule and kept pool, gradient norms of Eq. 8's parts, Meta-World observation modes
+# ---------------------------------------------------------------------------------------------------------------
+
+
+def labelled_data(w, n=12, length=8, seed=0):
+    """Oracle labels of ``n`` uniform pairs of the synthetic window."""
+    rng = np.random.default_rng(seed)
+    s0, s1 = w.sample_segments(n, length, rng), w.sample_segments(n, length, rng)
+    data = PreferenceData(n, length, 3, 2)
+    data.add(s0, s1, (s1.true_reward.sum(1) > s0.true_reward.sum(1)).astype(np.float32))
+    return data
+
+
+def test_surf_runs_its_own_schedule_without_the_accuracy_stop():
+    assert reward_schedule(small_cfg("pebble")) == (10, 0.97)
+    assert reward_schedule(small_cfg("adloss", reward_epochs=4)) == (4, 0.97)
+    assert reward_schedule(small_cfg("surf")) == (20, math.inf)  # reward_update 20 on Meta-World, every epoch
+    assert reward_schedule(small_cfg("surf", surf_reward_update=3)) == (3, math.inf)
+    w = make_window()
+    data = labelled_data(w)
+    for algo, expect in (("pebble", lambda e: e < 30), ("surf", lambda e: e == 30)):
+        torch.manual_seed(0)
+        model = RewardModel(3, 2, ensemble=2, hidden=32, lr=3e-3, batch_size=8)
+        cfg = small_cfg(algo, reward_epochs=30, surf_reward_update=30)
+        stats = reward_update(cfg, model, data, w, TermState(), torch.Generator().manual_seed(1))
+        # 12 pairs whose reward is 2 + s[0]: PEBBLE's 97% stop ends it early, SURF runs all 30 epochs anyway
+        assert stats.accuracy > 0.97 and expect(stats.epochs), (algo, stats.epochs)
+
+
+def test_surf_pool_is_kept_across_sessions_and_drops_the_oldest():
+    w = make_window()
+    state = TermState()
+    cfg = small_cfg("surf", unlabelled_ratio=2, surf_pool_size=20)  # 2 x 6 queries = 12 new pairs a session
+    model = RewardModel(3, 2, ensemble=2, hidden=16, batch_size=8)
+    gen = torch.Generator().manual_seed(0)
+    (t1,) = terms_for(cfg, w, state)
+    assert state.surf_pool is t1.pool and t1.pool.size == 0  # drawn at the session's first use
+    t1.loss(model, gen)
+    t1.loss(model, gen)  # a second step of the same session adds nothing
+    first = state.surf_pool.get().clone()
+    assert state.surf_pool.size == 12 and state.surf_pool.sessions == 1 and first.shape == (2, 12, 8, 5)
+    (t2,) = terms_for(cfg, w, state)
+    assert t2.pool is state.surf_pool
+    t2.loss(model, gen)
+    kept = state.surf_pool.get()
+    # 24 pairs exceed the 20 kept: the 4 oldest go, the other 8 of session 1 stay in front of session 2's 12
+    assert state.surf_pool.size == 20 and state.surf_pool.sessions == 2
+    assert torch.equal(kept[:, :8], first[:, 4:])
+    assert not torch.equal(kept[:, 8:20], torch.cat([first, first])[:, :12])  # a fresh draw
+    # without a state (tests, tools) a term keeps only its own session's pairs
+    (alone,) = terms_for(cfg, w)
+    alone.loss(model, gen)
+    assert alone.pool.size == 12 and alone.pool is not state.surf_pool
+    with pytest.raises(ValueError, match="at least one pair"):
+        PersistentPairPool(0, 8)
+
+
+def test_surf_unlabelled_minibatch_is_mu_times_the_configured_labelled_batch(monkeypatch):
+    w = make_window()
+    model = RewardModel(3, 2, ensemble=2, hidden=16, batch_size=8)
+    (term,) = terms_for(small_cfg("surf", surf_mu=3), w, TermState())
+    shapes = []
+    original = model.segment_rewards
+    monkeypatch.setattr(model, "segment_rewards", lambda x: shapes.append(tuple(x.shape)) or original(x))
+    data = labelled_data(w, n=3)  # 3 labelled pairs in the step's minibatch, fewer than the batch of 8
+    x0, x1 = torch.from_numpy(data.x0).expand(2, -1, -1, -1), torch.from_numpy(data.x1).expand(2, -1, -1, -1)
+    term.loss(model, torch.Generator().manual_seed(0), LabelledBatch(x0, x1, torch.from_numpy(data.y).expand(2, -1)))
+    assert shapes == [(2, 24, 8, 5), (2, 24, 8, 5)]  # mu 3 x batch 8 pairs per member, as SURF's reference
+
+
+class BiasTerm:
+    """A hand-made term: ``weight`` x the sum of the first hidden layer's biases (d/d bias = weight everywhere)."""
+
+    name = "bias"
+
+    def __init__(self, weight):
+        self.weight = weight
+
+    def loss(self, model, generator, labelled=None):
+        return model.net.hidden[0].bias.sum((1, 2))
+
+
+class OutputTerm(BiasTerm):
+    """Reaches only the output layer: no gradient on the shared layers."""
+
+    name = "out"
+
+    def loss(self, model, generator, labelled=None):
+        return model.net.head.bias.sum((1, 2))
+
+
+def test_shared_gradient_norms_by_hand():
+    torch.manual_seed(0)
+    w = make_window()
+    data = labelled_data(w)
+    model = RewardModel(3, 2, ensemble=2, hidden=16, batch_size=8)
+    before = [p.detach().clone() for p in model.net.parameters()]
+    gen = torch.Generator().manual_seed(5)
+    state = gen.get_state().clone()
+    norms = shared_gradient_norms(model, data, [BiasTerm(3.0), OutputTerm(2.0)], gen)
+    # d(3 x sum of 2 x 16 biases)/d bias = 3 each: norm 3 sqrt(32); the output layer is not shared: 0
+    assert norms["grad_bias"] == pytest.approx(3.0 * math.sqrt(32))
+    assert norms["grad_out"] == 0.0
+    assert norms["grad_ce"] > 0
+    # measured on the copied generator: the training stream is not advanced, the parameters are not moved
+    assert torch.equal(gen.get_state(), state)
+    assert all(torch.equal(a, b) for a, b in zip(before, model.net.parameters(), strict=True))
+    assert all(p.grad is None for p in model.net.parameters())
+    # the cross-entropy part: the same minibatch by hand (each member's first 8 of its permutation)
+    g = torch.Generator().set_state(state)
+    idx = torch.stack([torch.randperm(12, generator=g)[:8] for _ in range(2)])
+    x0, x1, y = (torch.from_numpy(a)[idx] for a in (data.x0, data.x1, data.y))
+    r0, r1 = model.predicted_returns(x0), model.predicted_returns(x1)
+    ce = -((1 - y) * torch.log_softmax(torch.stack([r0, r1], -1), -1)[..., 0]).sum()
+    ce = ce - (y * torch.log_softmax(torch.stack([r0, r1], -1), -1)[..., 1]).sum()
+    grads = torch.autograd.grad(ce / 8, [p for layer in model.net.hidden for p in layer.parameters()])
+    assert norms["grad_ce"] == pytest.approx(math.sqrt(sum(float(gr.pow(2).sum()) for gr in grads)), rel=1e-5)
+
+
+def test_reward_update_logs_gradient_norms_of_adloss_raw_and_normalised():
+    w = make_window()
+    data = labelled_data(w)
+    got = {}
+    for target in ("raw", "normalized"):
+        torch.manual_seed(0)
+        model = RewardModel(3, 2, ensemble=2, hidden=16, batch_size=8)
+        cfg = small_cfg("adloss", ad_target=target, reward_epochs=1)
+        stats = reward_update(cfg, model, data, w, TermState(), torch.Generator().manual_seed(1))
+        assert set(stats.aux) == {"ad", "grad_ce", "grad_ad"}
+        got[target] = stats.aux
+    # raw targets |j - i| up to 19 against normalised ones in (0, 1]: the raw term's gradient is far larger
+    assert got["raw"]["grad_ad"] > 10 * got["normalized"]["grad_ad"]
+
+
+def test_metaworld_observation_modes():
+    import metaworld
+
+    from trainer.envs import make_env
+
+    seen = make_env("metaworld/window-open", seed=1)
+    hidden = make_env("metaworld/window-open", seed=1, obs_mode="goal-hidden")
+    fixed = {tuple(np.round(pickle_rand_vec(t), 6)) for t in metaworld.MT1("window-open-v3", seed=1).train_tasks}
+    for _ in range(3):
+        o, _ = seen.reset()
+        assert np.allclose(o[36:39], seen._env._target_pos, atol=1e-6)  # the goal is observed
+        assert tuple(np.round(seen.episode_context(), 6)) in fixed  # one of MT1's 50 variations
+        h, _ = hidden.reset()
+        assert np.all(h[36:39] == 0) and np.any(hidden._env._target_pos != 0)  # the goal is hidden
+        assert tuple(np.round(hidden.episode_context(), 6)) not in fixed  # drawn continuously, not from the 50
+        h2, *_ = hidden.step(np.zeros(4, np.float32))
+        assert np.all(h2[36:39] == 0)
+    # a restore (for rendering) leaves the continuous draw on
+    ctx = hidden.episode_context()
+    hidden.restore(ctx, hidden.physics_state())
+    hidden.reset()
+    assert not np.allclose(hidden.episode_context(), ctx)
+    with pytest.raises(ValueError, match="goal-observable, goal-hidden"):
+        make_env("metaworld/window-open", obs_mode="hidden")
+    with pytest.raises(ValueError, match="--metaworld-obs must be one of goal-observable, goal-hidden"):
+        resolve(TrainConfig(metaworld_obs="partial"))
+
+
+def pickle_rand_vec(task) -> np.ndarray:
+    import pickle
+
+    return np.asarray(pickle.loads(task.data)["rand_vec"], dtype=np.float64)
+
+
+def test_tiny_goal_hidden_surf_run_records_its_mode_schedule_and_gradients(tmp_path, spy):
+    run = train(tiny("surf", tmp_path / "gh", metaworld_obs="goal-hidden", surf_reward_update=3))
+    assert json.loads((run / "config.json").read_text())["metaworld_obs"] == "goal-hidden"
+    fb = rows(run / "feedback.csv")
+    assert [int(r["epochs"]) for r in fb] == [3, 3, 3]  # SURF's fixed epochs, no accuracy stop
+    for r in fb:
+        aux = json.loads(r["aux_losses"])
+        assert set(aux) == {"surf", "grad_ce", "grad_surf"} and aux["grad_ce"] > 0
+    ckpt = torch.load(run / "checkpoint.pt", weights_only=False)
+    assert np.all(ckpt["window"]["obs"][..., 36:39] == 0)
+
+
+def test_report_says_which_observation_mode_its_runs_used(tmp_path):
+    from trainer.lab.report import observation_modes
+
+    for name, cfg in [
+        ("a", {"env": "metaworld/window-open", "metaworld_obs": "goal-hidden"}),
+        ("b", {"env": "metaworld/door-open", "metaworld_obs": "goal-hidden"}),
+        ("c", {"env": "metaworld/door-open"}),  # a config.json from before the option: goal-observable
+        ("d", {"env": "dmc/quadruped-lift-front-right-leg"}),  # no goal: not counted
+    ]:
+        (tmp_path / name).mkdir()
+        (tmp_path / name / "config.json").write_text(json.dumps(cfg))
+        (tmp_path / name / "metrics.csv").write_text("step\n")
+    assert observation_modes(tmp_path) == "goal-hidden (2 runs), goal-observable (1 runs)"

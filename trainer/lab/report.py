@@ -287,6 +287,18 @@ def write_summary_csv(
             w.writerow(row)
 
 
+def observation_modes(results: Path) -> str:
+    """The Meta-World observation modes of the runs under ``results`` with how many runs each ("" without
+    Meta-World runs); a config.json from before the option existed counts as goal-observable, as those runs were."""
+    counts: dict[str, int] = {}
+    for d, _ in run_dirs(results):
+        cfg = json.loads((d / "config.json").read_text())
+        if str(cfg.get("env", "")).startswith("metaworld/"):
+            mode = str(cfg.get("metaworld_obs", "goal-observable"))
+            counts[mode] = counts.get(mode, 0) + 1
+    return ", ".join(f"{m} ({n} runs)" for m, n in sorted(counts.items()))
+
+
 def report_command(results_dir: str | Path, opts: ReportOptions) -> Path:
     results = Path(results_dir)
     out = Path(opts.out) if opts.out else results
@@ -311,6 +323,9 @@ def report_command(results_dir: str | Path, opts: ReportOptions) -> Path:
             f"Run time summed over runs (sweep-log.csv): {wall / 3600:.2f} h over {len(rows)} run executions.",
             "",
         ]
+    modes = observation_modes(results)
+    if modes:
+        lines += [f"Meta-World observation mode: {modes} (`--metaworld-obs`, from each run's config.json).", ""]
     lines += [
         "Success (percent) and true-reward return over each run's evaluation episodes (deterministic actions); "
         "mean ± sample standard deviation over seeds. Feedback columns: queries used when a seed first reached that "

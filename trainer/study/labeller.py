@@ -68,6 +68,8 @@ class ParticipantResult:
     """Seconds from the last answer of each session to the next session's first pair (the participant's wait)."""
     labelling_s: float = 0.0
     """Seconds spent on pairs (from a pair appearing to its answer), all sessions."""
+    controls: int = 0
+    """Control pairs answered (gold and repeated pairs; not labels)."""
 
 
 def answer_times(spec: str) -> tuple[float, float]:
@@ -83,13 +85,29 @@ def answer_times(spec: str) -> tuple[float, float]:
     return parts[0], parts[1]
 
 
+def answer(teacher: Any, left: float, right: float) -> str:
+    """The teacher's choice between the clip shown on the left and the one on the right (by their true returns)."""
+    y = float(teacher.label(np.array([[left]]), np.array([[right]])).labels[0])
+    return "equal" if y == 0.5 else ("right" if y == 1.0 else "left")
+
+
+def comprehension_answer(http: httpx.Client, slug: str, admin: dict[str, str]) -> str | None:
+    """The right answer to the study's comprehension check, if it has one (read from the admin API)."""
+    r = http.get("/api/admin/studies", headers=admin)
+    r.raise_for_status()
+    for study in r.json():
+        if study["slug"] == slug and study.get("comprehension"):
+            return str(study["comprehension"]["answer"])
+    return None
+
+
 def play(cfg: LabellerConfig, n: int, admin: dict[str, str]) -> ParticipantResult:
     pid = f"{cfg.pid_prefix}-{n}"
     teacher = make_teacher(cfg.teacher, np.random.default_rng(cfg.seed * 1000 + n))
     rnd = random.Random(cfg.seed * 1000 + n)
     pace = random.Random(cfg.seed * 1000 + n + 500)
     lo, hi = answer_times(cfg.answer_s)
-    labels = sessions = 0
+    labels = sessions = controls = 0
     waits: list[float] = []
     labelling = 0.0
     last_answer: float | None = None  # when the last pair of a session was answered (None: within a session)
@@ -105,6 +123,9 @@ def play(cfg: LabellerConfig, n: int, admin: dict[str, str]) -> ParticipantResul
         http.post(
             "/api/me/consent", json={"agree": True, "consent_version": study["consent_version"]}
         ).raise_for_status()
+        check = comprehension_answer(http, cfg.study, admin)
+        if check is not None:  # the study's comprehension check (a simulated participant knows the keys)
+            http.post("/api/me/comprehension", json={"answer": check}).raise_for_status()
         while time.monotonic() < deadline:
             try:
                 nxt = http.get("/api/me/next").json()
@@ -113,7 +134,7 @@ def play(cfg: LabellerConfig, n: int, admin: dict[str, str]) -> ParticipantResul
                 continue
             state = nxt["state"]
             if state == "finished":
-                return ParticipantResult(pid, labels, sessions, "finished", waits, labelling)
+                return ParticipantResult(pid, labels, sessions, "finished", waits, labelling, controls)
             if state == "query":
                 q = nxt["query"]
                 appeared = time.monotonic()
@@ -122,10 +143,22 @@ def play(cfg: LabellerConfig, n: int, admin: dict[str, str]) -> ParticipantResul
                     last_answer = None
                 shown.add(q["session_index"])
                 time.sleep(pace.uniform(lo, hi))
+                if q.get("control"):  # a control pair (gold or repeated): answered like any pair, never trained on
+                    truth = http.get(f"/api/admin/controls/{q['query_id']}/truth", headers=admin).json()
+                    choice = answer(teacher, truth["true_return_left"], truth["true_return_right"])
+                    r = http.post(
+                        f"/api/me/controls/{q['query_id']}",
+                        json={"choice": choice, "response_ms": rnd.randint(400, 2500)},
+                    )
+                    if r.status_code != 200:
+                        raise RuntimeError(f"control answer refused: {r.status_code} {r.text}")
+                    controls += 1
+                    continue
                 truth = http.get(f"/api/admin/queries/{q['query_id']}/truth", headers=admin).json()
-                ans = teacher.label(np.array([[truth["true_return0"]]]), np.array([[truth["true_return1"]]]))
-                y = float(ans.labels[0])
-                choice = "equal" if y == 0.5 else ("right" if y == 1.0 else "left")
+                # the returns as shown (a study may show a pair's segments swapped): left, right
+                left = truth.get("true_return_left", truth["true_return0"])
+                right = truth.get("true_return_right", truth["true_return1"])
+                choice = answer(teacher, left, right)
                 body: dict[str, Any] = {
                     "query_id": q["query_id"],
                     "choice": choice,
@@ -151,7 +184,7 @@ def play(cfg: LabellerConfig, n: int, admin: dict[str, str]) -> ParticipantResul
                 http.post("/api/me/decision", json={"decision": decision}).raise_for_status()
             else:
                 time.sleep(cfg.poll_s)
-    return ParticipantResult(pid, labels, sessions, "timeout", waits, labelling)
+    return ParticipantResult(pid, labels, sessions, "timeout", waits, labelling, controls)
 
 
 def run_labeller(cfg: LabellerConfig) -> list[ParticipantResult]:

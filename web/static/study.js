@@ -18,7 +18,9 @@
   const $ = (id) => document.getElementById(id);
   const body = document.body;
   const CLIP_TIMEOUT_MS = 30000;
-  const POLL_MS = 1000;
+  const POLL_MS = 3000; // the waiting page asks again this often, give or take POLL_JITTER (spreads many pages out)
+  const POLL_JITTER = 0.3;
+  const pollDelay = () => POLL_MS * (1 - POLL_JITTER + 2 * POLL_JITTER * Math.random());
   const LOOK_AHEAD_MS = 700; // while the next pair is still being uploaded, ask again this often to prefetch it
   const END_KEY_GUARD_MS = 400; // keys on the end-of-session screen count only once it has been visible this long
 
@@ -147,20 +149,22 @@
     });
   }
 
-  const pairs = new Map(); // query_id -> {q, promise, pair}
+  const pairs = new Map(); // qkey(q) -> {q, promise, pair}
+  /** A pair's key: its query id, or "c" and the id of a control pair (their ids are counted apart). */
+  const qkey = (q) => (q.control ? `c${q.query_id}` : String(q.query_id));
 
   /** Start (or join) loading both clips of query ``q``. */
   function loadPair(q) {
-    let e = pairs.get(q.query_id);
+    let e = pairs.get(qkey(q));
     if (!e) {
       e = { q, pair: null, promise: null };
       e.promise = Promise.all([videoFor(q.left_clip), videoFor(q.right_clip)]).then(([left, right]) => {
         e.pair = { q, left, right };
-        if (pairs.get(q.query_id) !== e) { left.remove(); right.remove(); } // pruned meanwhile
+        if (pairs.get(qkey(q)) !== e) { left.remove(); right.remove(); } // pruned meanwhile
         return e.pair;
       });
-      e.promise.catch(() => pairs.delete(q.query_id));
-      pairs.set(q.query_id, e);
+      e.promise.catch(() => pairs.delete(qkey(q)));
+      pairs.set(qkey(q), e);
     }
     return e;
   }
@@ -283,9 +287,16 @@
       v.play().catch(() => {}); // muted autoplay is allowed; if not, the Replay button starts them
     }
     setPaused(false);
-    cur = { q: pair.q, left: pair.left, right: pair.right, shownAt: performance.now(), choice: null, rt: null };
+    const watched = !cfg.watch_before_answer;
+    cur = {
+      q: pair.q, left: pair.left, right: pair.right, shownAt: performance.now(), choice: null, rt: null,
+      watched: { left: watched, right: watched },
+    };
+    if (cfg.watch_before_answer) watchOnce(pair);
+    timeSession(pair.q.session_index);
     lastSession = pair.q.session_index;
-    body.dataset.queryId = String(pair.q.query_id);
+    body.dataset.queryId = qkey(pair.q);
+    body.dataset.control = pair.q.control ? "true" : "false";
     body.dataset.ready = "true";
     setCounts(pair.q);
     requestAnimationFrame(() => {
@@ -293,10 +304,91 @@
     });
   }
 
+  /** Watching before answering (the study's watch_before_answer): each clip plays through once, without looping,
+   * before it loops on; an answer key counts only once both have ended once (the hint says so). */
+  function watchOnce(pair) {
+    const c = cur;
+    setWatchHint(false);
+    for (const [side, v] of [["left", pair.left], ["right", pair.right]]) {
+      v.loop = false;
+      v.onended = () => {
+        if (cur !== c) return;
+        c.watched[side] = true;
+        v.onended = null;
+        v.loop = true;
+        v.play().catch(() => {});
+        if (c.watched.left && c.watched.right) setWatchHint(true);
+      };
+    }
+  }
+
+  function setWatchHint(done) {
+    const h = $("watch-hint");
+    h.hidden = false;
+    h.classList.remove("nudge");
+    h.textContent = done ? cfg.wording.watch_done : cfg.wording.watch_hint;
+    body.dataset.watched = done ? "true" : "false";
+  }
+
+  /** An answer key before both clips played through: ignored, and the hint stands out. */
+  function nudgeWatch() {
+    const h = $("watch-hint");
+    h.hidden = false;
+    h.textContent = cfg.wording.watch_hint;
+    h.classList.remove("nudge");
+    void h.offsetWidth; // restart the highlight
+    h.classList.add("nudge");
+    body.dataset.nudged = String(Number(body.dataset.nudged || "0") + 1);
+  }
+
+  // ---- time on page per session (the sessions export's page_ms): visible time while the session's pairs are shown
+
+  let timedSession = null;
+  let visibleMs = 0;
+  let visibleSince = null;
+
+  function pageMs() {
+    return visibleMs + (visibleSince !== null ? performance.now() - visibleSince : 0);
+  }
+
+  function reportTime() {
+    if (timedSession === null) return;
+    const payload = JSON.stringify({ session_index: timedSession, ms: Math.round(pageMs()) });
+    fetch("/api/me/page-time", {
+      method: "POST", credentials: "same-origin", keepalive: true, headers: { "content-type": "application/json" }, body: payload,
+    }).catch(() => {});
+  }
+
+  function timeSession(index) {
+    if (timedSession === index) return;
+    reportTime();
+    timedSession = index;
+    visibleMs = 0;
+    visibleSince = document.visibilityState === "visible" ? performance.now() : null;
+  }
+
+  function stopTiming() {
+    reportTime();
+    timedSession = null;
+    visibleSince = null;
+  }
+
+  document.addEventListener("visibilitychange", () => {
+    if (timedSession === null) return;
+    if (document.visibilityState === "visible") {
+      visibleSince = performance.now();
+    } else {
+      if (visibleSince !== null) visibleMs += performance.now() - visibleSince;
+      visibleSince = null;
+      reportTime();
+    }
+  });
+  window.addEventListener("pagehide", reportTime);
+
   async function showQuery(v) {
     setScreen("label");
     const q = v.query;
-    if (!cur || cur.q.query_id !== q.query_id || !$("frame-left").contains(cur.left)) {
+    if (!cur || qkey(cur.q) !== qkey(q) || !$("frame-left").contains(cur.left)) {
       cur = null;
       body.dataset.ready = "false";
       const e = loadPair(q);
@@ -321,10 +413,10 @@
     busy = false;
     clearTimeout(lookAhead);
     if (!v.next_query && !q.ask_goal) lookAhead = setTimeout(() => { if (!busy && view === v) refresh(); }, LOOK_AHEAD_MS);
-    const keep = new Set([q.query_id]);
+    const keep = new Set([qkey(q)]);
     if (v.next_query) {
-      keep.add(v.next_query.query_id);
-      const nextId = String(v.next_query.query_id);
+      keep.add(qkey(v.next_query));
+      const nextId = qkey(v.next_query);
       loadPair(v.next_query).promise
         .then(() => { if (view === v) body.dataset.prefetched = nextId; }) // the next pair is ready to show
         .catch(() => {}); // prefetch; a failure shows when it is needed
@@ -340,7 +432,11 @@
   }
 
   function choose(choice) {
-    if (screen !== "label" || !cur || busy || !allowed.has(choice) || sent.has(cur.q.query_id)) return;
+    if (screen !== "label" || !cur || busy || !allowed.has(choice) || sent.has(qkey(cur.q))) return;
+    if (cfg.watch_before_answer && !(cur.watched.left && cur.watched.right)) {
+      nudgeWatch(); // the key does not count yet: both clips play through once first
+      return;
+    }
     const rt = Math.max(1, Math.round(performance.now() - cur.shownAt));
     if (cur.q.ask_goal && (choice === "left" || choice === "right")) {
       cur.choice = choice;
@@ -380,7 +476,9 @@
     setStatus(`Your answer: ${WORDS[choice]}. Saving…`);
     let ack;
     try {
-      ack = await api("POST", "/api/me/labels", { query_id: q.query_id, choice, response_ms: rt, goal_answer: goal });
+      ack = q.control // a control pair (never trained on): answered at its own endpoint
+        ? await api("POST", `/api/me/controls/${q.query_id}`, { choice, response_ms: rt })
+        : await api("POST", "/api/me/labels", { query_id: q.query_id, choice, response_ms: rt, goal_answer: goal });
     } catch (err) {
       busy = false;
       if (err.status === 409 || err.status === 404) {
@@ -394,12 +492,12 @@
       showNotice(`your answer was not saved: ${err.message}. Press Try again, or answer again`, () => send(choice, rt, goal));
       return;
     }
-    sent.add(q.query_id);
+    sent.add(qkey(q));
     hideNotice();
-    if (!ack.duplicate) labelsGiven += 1;
+    if (!ack.duplicate && !q.control) labelsGiven += 1;
     const ackAt = performance.now();
-    const nq = view && view.query && view.query.query_id === q.query_id ? view.next_query : null;
-    const e = !q.ask_goal && nq ? pairs.get(nq.query_id) : null;
+    const nq = view && view.query && qkey(view.query) === qkey(q) ? view.next_query : null;
+    const e = !q.ask_goal && nq ? pairs.get(qkey(nq)) : null;
     if (e) {
       const prefetched = Boolean(e.pair);
       let pair = null;
@@ -445,6 +543,7 @@
   // ---- end of a session
 
   async function showEnd(v) {
+    stopTiming();
     setScreen("end");
     busy = false;
     const n = lastSession === null ? "" : ` ${lastSession + 1}`;
@@ -563,7 +662,7 @@
     $("wait-elapsed").textContent = `${Math.floor(el / 60)}:${String(el % 60).padStart(2, "0")}`;
     if (first) $("wait-title").focus();
     if (pollTimer) clearTimeout(pollTimer);
-    pollTimer = setTimeout(poll, POLL_MS);
+    pollTimer = setTimeout(poll, pollDelay());
   }
 
   async function poll() {
@@ -574,7 +673,7 @@
     } catch (err) {
       pollFailures += 1;
       showNotice(`${err.message}; trying again…`);
-      if (screen === "wait") pollTimer = setTimeout(poll, Math.min(POLL_MS * 2 ** pollFailures, 10000));
+      if (screen === "wait") pollTimer = setTimeout(poll, Math.min(pollDelay() * 2 ** pollFailures, 10000));
       return;
     }
     pollFailures = 0;
@@ -648,5 +747,43 @@
     if (document.visibilityState === "visible" && !busy && (screen === "label" || screen === "end")) refresh();
   });
 
-  refresh();
+  // ---- the comprehension check (the study's comprehension): one question after the instructions, before any pair
+
+  function showCheck() {
+    setScreen("check");
+    const box = $("check-options");
+    box.replaceChildren(...cfg.comprehension.options.map((text) => {
+      const b = document.createElement("button");
+      b.type = "button";
+      b.className = "choice";
+      b.textContent = text;
+      b.addEventListener("click", () => answerCheck(text));
+      return b;
+    }));
+    $("check-title").focus();
+  }
+
+  async function answerCheck(answer) {
+    if (busy) return;
+    busy = true;
+    let res;
+    try {
+      res = await api("POST", "/api/me/comprehension", { answer });
+    } catch (err) {
+      busy = false;
+      showNotice(err, () => answerCheck(answer));
+      return;
+    }
+    if (res.passed) {
+      busy = false;
+      cfg.comprehension = null;
+      refresh();
+    } else {
+      busy = true;
+      location.replace(cfg.page_url); // screened out: the end page sends them back with that outcome's code
+    }
+  }
+
+  if (cfg.comprehension) showCheck();
+  else refresh();
 })();

@@ -1,0 +1,94 @@
+"""Migration 0006 (the study design) on a database holding a study's data: nothing is lost (on SQLite a changed
+constraint recreates the table, which with foreign keys on would cascade to its children: migrations/env.py turns
+them off for the migrations and checks them after), existing rows get the defaults, and downgrade then upgrade
+again keeps every row. SQLite and PostgreSQL."""
+
+from __future__ import annotations
+
+import uuid
+from collections.abc import Iterator
+
+import pytest
+from alembic import command
+from alembic.config import Config
+from sqlalchemy import create_engine, text
+
+from tests.server.conftest import PG_ADMIN_URL, ROOT, _pg_url
+
+TABLES = ("studies", "participants", "runs", "feedback_sessions", "query_pairs", "labels")
+T = "2026-01-01 00:00:00+00:00"
+
+
+@pytest.fixture(params=["sqlite", "postgresql"])
+def empty_url(request, tmp_path) -> Iterator[str]:
+    if request.param == "sqlite":
+        yield f"sqlite:///{tmp_path / 'm.db'}"
+        return
+    if not PG_ADMIN_URL:
+        pytest.skip("PostgreSQL not configured (set PREFSTUDY_TEST_POSTGRES)")
+    name = f"prefstudy_m_{uuid.uuid4().hex[:10]}"
+    admin = create_engine(PG_ADMIN_URL, isolation_level="AUTOCOMMIT")
+    with admin.connect() as c:
+        c.execute(text(f'CREATE DATABASE "{name}"'))
+    yield _pg_url(name)
+    with admin.connect() as c:
+        c.execute(text(f'DROP DATABASE IF EXISTS "{name}" WITH (FORCE)'))
+    admin.dispose()
+
+
+def counts(engine) -> dict[str, int]:
+    with engine.connect() as c:
+        return {t: c.execute(text(f"SELECT count(*) FROM {t}")).scalar_one() for t in TABLES}
+
+
+def test_0006_keeps_every_row_and_gives_old_rows_the_defaults(empty_url):
+    cfg = Config(str(ROOT / "alembic.ini"))
+    cfg.set_main_option("sqlalchemy.url", empty_url)
+    command.upgrade(cfg, "0005")
+    engine = create_engine(empty_url)
+    sha = "a" * 64
+    with engine.begin() as c:
+        for sql in (
+            "INSERT INTO studies (id, slug, title, env_id, algo, feedback_budget, queries_per_session, feedback_every,"
+            " segment_length, steps, allowed_answers, consent_text, consent_version, task_text, trainer_options,"
+            " require_signed_links, max_pending_runs, inactive_after_s, created_at) VALUES (1, 's', 't',"
+            " 'metaworld/window-open', 'adloss', 4, 2, 500, 10, 2000, '[\"left\", \"right\"]', 'c', '1', 't', '{}',"
+            f" false, 50, 1800, '{T}')",
+            "INSERT INTO participants (id, study_id, external_id, session_nonce, created_at, consent_at,"
+            f" consent_version) VALUES (1, 1, 'a', 'n', '{T}', '{T}', '1')",
+            "INSERT INTO runs (id, study_id, participant_id, status, phase, step, feedback_used, progress, claims,"
+            f" created_at, updated_at) VALUES (1, 1, 1, 'running', 'training', 0, 0, '{{}}', 1, '{T}', '{T}')",
+            'INSERT INTO feedback_sessions (id, run_id, "index", step, size, status, created_at)'
+            f" VALUES (1, 1, 0, 100, 2, 'open', '{T}')",
+            f"INSERT INTO clips (sha256, size, created_at) VALUES ('{sha}', 1, '{T}')",
+            "INSERT INTO query_pairs (id, session_id, run_id, position, segment0, segment1, clip0, clip1, created_at)"
+            f" VALUES (1, 1, 1, 0, 'x', 'y', '{sha}', '{sha}', '{T}')",
+            "INSERT INTO labels (id, query_id, participant_id, choice, y, response_ms, created_at)"
+            f" VALUES (1, 1, 1, 'left', 0.0, 5, '{T}')",
+        ):
+            c.execute(text(sql))
+    before = counts(engine)
+    assert before == dict.fromkeys(TABLES, 1)
+    command.upgrade(cfg, "head")
+    assert counts(engine) == before
+    with engine.connect() as c:
+        assert c.execute(text("SELECT arm, sequence FROM runs")).one() == (None, 0)
+        assert c.execute(text("SELECT swapped FROM query_pairs")).scalar_one() in (False, 0)
+        study = c.execute(text("SELECT assignment, randomise_placement, definition_version FROM studies")).one()
+        assert (study[0], bool(study[1]), study[2]) == ("blocked", False, 1)
+        assert c.execute(text("SELECT definition_hash FROM labels")).scalar_one() is None
+        # a second run of the same participant (a within-subject study's next arm) is allowed now
+        c.execute(
+            text(
+                "INSERT INTO runs (id, study_id, participant_id, status, phase, step, feedback_used, progress, claims,"
+                f" created_at, updated_at, sequence) VALUES (2, 1, 1, 'pending', 'queued', 0, 0, '{{}}', 0, '{T}',"
+                f" '{T}', 1)"
+            )
+        )
+        c.execute(text("DELETE FROM runs WHERE id = 2"))  # (before 0006 a participant has one run)
+        c.commit()
+    command.downgrade(cfg, "0005")
+    assert counts(engine) == before
+    command.upgrade(cfg, "head")
+    assert counts(engine) == before
+    engine.dispose()

@@ -1,0 +1,159 @@
+"""The participant hot path's SQL statements, counted (SQLAlchemy's before_cursor_execute event) and held to a budget
+written here, on SQLite and PostgreSQL, with 10 and with 10,000 labels in the tables: a request's cost must not grow
+with the tables (no COUNT over a participant's labels, no scan of a session's pairs per label).
+
+Each statement is a round trip on PostgreSQL and a step under SQLite's writer lock: a new one in GET next, POST
+label or GET clip is a decision to take knowingly (raise the budget here, say why)."""
+
+from __future__ import annotations
+
+from collections.abc import Iterator
+from contextlib import contextmanager
+
+import pytest
+from sqlalchemy import bindparam, event, text
+
+from server.core.cache import studies
+from server.core.models_base import UTCDateTime, utcnow
+from tests.server.conftest import ADMIN, study_body
+from tests.server.test_api import claim, enter, upload_session
+
+BUDGET = {
+    # database: {request: statements}
+    "sqlite": {"next": 3, "label": 6, "clip_signed": 0, "clip_cookie": 3},
+    "postgresql": {"next": 2, "label": 4, "clip_signed": 0, "clip_cookie": 2},
+}
+"""SQLite's extra statements are its BEGINs (a read's, and a write's BEGIN IMMEDIATE), which psycopg sends itself.
+
+- next: the participant with their run and current session in one statement; the first two unlabelled pairs.
+- label: the participant, run and pair in one read; the write: INSERT ... SELECT ... ON CONFLICT DO NOTHING
+  RETURNING, the session's counter UPDATE ... RETURNING, the participant's counter.
+- clip with its signed URL: none. Clip by cookie only: the participant; ownership (one EXISTS)."""
+
+
+@contextmanager
+def counting(app) -> Iterator[list[str]]:
+    """The SQL statements the app's engine sends while the block runs."""
+    seen: list[str] = []
+
+    def before(_conn, _cursor, statement, _params, _context, _many) -> None:
+        seen.append(statement)
+
+    engine = app.state.engine
+    event.listen(engine, "before_cursor_execute", before)
+    try:
+        yield seen
+    finally:
+        event.remove(engine, "before_cursor_execute", before)
+
+
+def fill(app, labels: int) -> None:
+    """``labels`` labels in the tables, of another study's participants (100 each, in one labelled session), and as
+    many again of a tenth of that number for the measured participant's own run (an earlier session): both the
+    tables and the participant's own history grow."""
+    engine = app.state.engine
+    now = bindparam("now", utcnow(), type_=UTCDateTime())
+    pg = engine.dialect.name == "postgresql"
+
+    def nums(n: int) -> str:
+        if pg:
+            return f"(SELECT g AS n FROM generate_series(0, {n - 1}) AS g)"
+        return f"(WITH RECURSIVE s(n) AS (SELECT 0 UNION ALL SELECT n + 1 FROM s WHERE n < {n - 1}) SELECT n FROM s)"
+
+    per = min(100, labels)
+    people = max(1, labels // per)
+    with engine.begin() as c:
+        alice_run = c.execute(text("SELECT id FROM runs")).scalar_one()
+        alice = c.execute(text("SELECT participant_id FROM runs")).scalar_one()
+        c.execute(text("INSERT INTO clips (sha256, size, created_at) VALUES (:sha, 1, :now)").bindparams(now),
+                  {"sha": "f" * 64})  # fmt: skip
+        c.execute(
+            text(
+                "INSERT INTO studies (slug, title, env_id, algo, feedback_budget, queries_per_session, feedback_every,"
+                " segment_length, steps, allowed_answers, consent_text, consent_version, task_text, trainer_options,"
+                " created_at) VALUES ('filler', 'f', 'e', 'pebble', 100, 100, 1, 1, 1, '[\"left\"]', 'c', '1', 't',"
+                " '{}', :now)"
+            ).bindparams(now)
+        )
+        sid = c.execute(text("SELECT id FROM studies WHERE slug = 'filler'")).scalar_one()
+        c.execute(
+            text(
+                "INSERT INTO participants (study_id, external_id, consent_at, finished_at, session_nonce, "
+                f"labels_given, created_at) SELECT :sid, 'f' || n, :now, :now, 'x', {per}, :now FROM {nums(people)} q"
+            ).bindparams(now),
+            {"sid": sid},
+        )
+        c.execute(
+            text(
+                "INSERT INTO runs (study_id, participant_id, status, phase, step, feedback_used, progress, claims, "
+                f"session_count, created_at, updated_at) SELECT :sid, id, 'finished', 'done', 0, {per}, '{{}}', 1, 1, "
+                ":now, :now FROM participants WHERE study_id = :sid"
+            ).bindparams(now),
+            {"sid": sid},
+        )
+        c.execute(
+            text(
+                'INSERT INTO feedback_sessions (run_id, "index", step, size, status, labelled, created_at) '
+                f"SELECT id, 0, 0, {per}, 'decided', {per}, :now FROM runs WHERE study_id = :sid OR id = :alice_run"
+            ).bindparams(now),
+            {"sid": sid, "alice_run": alice_run},
+        )
+        c.execute(
+            text(
+                "INSERT INTO query_pairs (session_id, run_id, position, segment0, segment1, clip0, clip1, created_at) "
+                "SELECT fs.id, fs.run_id, q.n, 'a', 'b', :sha, :sha, :now FROM feedback_sessions fs "
+                f"CROSS JOIN {nums(per)} q"
+            ).bindparams(now),
+            {"sha": "f" * 64},
+        )
+        c.execute(
+            text(
+                "INSERT INTO labels (query_id, participant_id, choice, y, response_ms, created_at) "
+                "SELECT qp.id, r.participant_id, 'left', 0.0, 500, :now FROM query_pairs qp JOIN runs r "
+                "ON r.id = qp.run_id"
+            ).bindparams(now)
+        )
+        c.execute(text("UPDATE runs SET session_count = 1 WHERE id = :r"), {"r": alice_run})
+        c.execute(text("UPDATE participants SET labels_given = :n WHERE id = :p"), {"n": per, "p": alice})
+        assert c.execute(text("SELECT count(*) FROM labels")).scalar_one() >= labels
+
+
+@pytest.mark.parametrize("labels", [10, 10_000])
+def test_hot_path_statements_stay_within_budget_whatever_the_tables_hold(client, app, db_url, labels, monkeypatch):
+    monkeypatch.setattr(studies, "ttl_s", 3600.0)  # the study is read once per process, not per request
+    db = "sqlite" if db_url.startswith("sqlite") else "postgresql"
+    budget = BUDGET[db]
+    assert client.post("/api/admin/studies", json=study_body(feedback_budget=100_000), headers=ADMIN).status_code == 201
+    enter(client, "alice")
+    run = claim(client)
+    fill(app, labels)
+    upload_session(client, run, index=1, size=3)
+
+    nxt = client.get("/api/me/next").json()  # warms the study cache
+    assert nxt["state"] == "query" and nxt["labels_given"] == min(100, labels)
+    with counting(app) as seen:
+        r = client.get("/api/me/next")
+    assert r.status_code == 200 and r.json()["query"]["position"] == 0
+    assert len(seen) <= budget["next"], seen
+    q = r.json()["query"]
+
+    with counting(app) as seen:
+        r = client.post("/api/me/labels", json={"query_id": q["query_id"], "choice": "left", "response_ms": 700})
+    assert r.status_code == 201, r.text
+    assert len(seen) <= budget["label"], seen
+    assert client.get("/api/me/next").json()["labels_given"] == min(100, labels) + 1
+
+    with counting(app) as seen:
+        r = client.get(q["left_url"])
+    assert r.status_code == 200 and r.headers["etag"] == f'"{q["left_clip"]}"'
+    assert len(seen) <= budget["clip_signed"], seen
+
+    with counting(app) as seen:
+        r = client.get(f"/api/clips/{q['right_clip']}.mp4")
+    assert r.status_code == 200
+    assert len(seen) <= budget["clip_cookie"], seen
+
+    with counting(app) as seen:  # the hot path never counts rows
+        client.get("/api/me/next")
+        client.post("/api/me/labels", json={"query_id": q["query_id"] + 1, "choice": "right", "response_ms": 700})
+    assert not [s for s in seen if "count(" in s.lower()], seen

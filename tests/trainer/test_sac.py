@@ -1,0 +1,157 @@
+"""SAC: the initialisations (orthogonal as B-Pref, torch's default) checked on hand-made layers, and the fast fused
+update checked against a plain SAC update written from the equations, member by member, on the same weights and
+noise."""
+
+import copy
+import math
+
+import pytest
+import torch
+import torch.nn.functional as F
+from torch import nn
+from torch.distributions import Normal
+
+from trainer.buffer import Batch
+from trainer.config import TrainConfig, resolve
+from trainer.nets import EnsembleLinear, orthogonal_init_
+from trainer.sac import SAC, SACConfig
+
+
+def layer_matrices(module: nn.Module) -> list[tuple[torch.Tensor, torch.Tensor]]:
+    """(weight as nn.Linear holds it [out, in], bias [out]) of every layer, ensemble members one by one."""
+    out = []
+    for m in module.modules():
+        if isinstance(m, nn.Linear):
+            out.append((m.weight.detach(), m.bias.detach()))
+        elif isinstance(m, EnsembleLinear):
+            out += [(m.weight[e].detach().t(), m.bias[e, 0].detach()) for e in range(m.weight.shape[0])]
+    return out
+
+
+def assert_orthogonal(w: torch.Tensor) -> None:
+    out_dim, in_dim = w.shape
+    gram = w @ w.t() if out_dim <= in_dim else w.t() @ w  # orthonormal rows (wide) or columns (tall)
+    torch.testing.assert_close(gram, torch.eye(min(out_dim, in_dim)), atol=1e-5, rtol=0)
+
+
+def test_orthogonal_init_on_hand_made_layers():
+    torch.manual_seed(0)
+    net = nn.Sequential(nn.Linear(5, 3), nn.ReLU(), nn.Linear(3, 7), EnsembleLinear(2, 7, 4), EnsembleLinear(2, 4, 6))
+    orthogonal_init_(net)
+    mats = layer_matrices(net)
+    assert [tuple(w.shape) for w, _ in mats] == [(3, 5), (7, 3), (4, 7), (4, 7), (6, 4), (6, 4)]
+    for w, b in mats:
+        assert_orthogonal(w)
+        assert torch.count_nonzero(b) == 0
+    ens = net[3].weight.detach()
+    assert not torch.allclose(ens[0], ens[1])  # each member its own draw
+
+
+def test_sac_initialisations():
+    torch.manual_seed(0)
+    cfg = SACConfig(hidden=16, depth=2)
+    ortho = SAC(6, 2, cfg)
+    assert cfg.init == "orthogonal"  # the default, as B-Pref initialises SAC
+    for w, b in layer_matrices(ortho.actor) + layer_matrices(ortho.critic):
+        assert_orthogonal(w)
+        assert torch.count_nonzero(b) == 0
+    for p, q in zip(ortho.critic.parameters(), ortho.critic_target.parameters(), strict=True):
+        assert torch.equal(p, q)
+    ortho.reset_critic()  # PEBBLE's critic reset keeps the init
+    for w, _ in layer_matrices(ortho.critic):
+        assert_orthogonal(w)
+
+    plain = SAC(6, 2, SACConfig(hidden=16, depth=2, init="torch"))
+    for w, b in layer_matrices(plain.actor) + layer_matrices(plain.critic):
+        bound = 1.0 / math.sqrt(w.shape[1])  # torch's default: uniform in +-1/sqrt(fan_in), biases too
+        assert w.abs().max() <= bound and b.abs().max() <= bound
+        assert torch.count_nonzero(b) == b.numel()
+
+    with pytest.raises(ValueError, match="SAC init must be one of orthogonal, torch, got 'xavier'"):
+        SAC(6, 2, SACConfig(init="xavier"))
+    with pytest.raises(ValueError, match="--sac-init must be one of orthogonal, torch, got 'xavier'"):
+        resolve(TrainConfig(sac_init="xavier"))
+
+
+# ---- the update against SAC written from the equations
+
+
+def member_q(critic, k: int, x: torch.Tensor) -> torch.Tensor:
+    """Critic member k as a plain MLP: relu(x W + b) per hidden layer, then the linear head. [B, 1]."""
+    h = x
+    for layer in critic.hidden:
+        h = torch.relu(h @ layer.weight[k] + layer.bias[k])
+    return h @ critic.head.weight[k] + critic.head.bias[k]
+
+
+def policy(agent: SAC, obs: torch.Tensor, eps: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """a = tanh(u), u ~ N(mu, std) by reparameterisation; log pi(a|s) = log N(u) - sum log(1 - tanh(u)^2)."""
+    mu, raw = agent.actor.net(obs).chunk(2, dim=-1)
+    c = agent.cfg
+    log_std = c.log_std_min + 0.5 * (c.log_std_max - c.log_std_min) * (torch.tanh(raw) + 1)
+    std = log_std.exp()
+    u = mu + std * eps
+    logp = Normal(mu, std).log_prob(u).sum(-1, keepdim=True) - torch.log1p(-(torch.tanh(u) ** 2)).sum(-1, keepdim=True)
+    return torch.tanh(u), logp
+
+
+def reference_update(agent: SAC, b: Batch, eps_next: torch.Tensor, eps_pi: torch.Tensor) -> tuple[float, float]:
+    c = agent.cfg
+    alpha = agent.log_alpha.exp().detach()
+    with torch.no_grad():
+        a2, logp2 = policy(agent, b.next_obs, eps_next)
+        x2 = torch.cat([b.next_obs, a2], -1)
+        q_next = torch.min(member_q(agent.critic_target, 0, x2), member_q(agent.critic_target, 1, x2))
+        y = b.reward + c.discount * b.not_done * (q_next - alpha * logp2)
+    x = torch.cat([b.obs, b.act], -1)
+    critic_loss = F.mse_loss(member_q(agent.critic, 0, x), y) + F.mse_loss(member_q(agent.critic, 1, x), y)
+    agent.critic_opt.zero_grad()
+    critic_loss.backward()
+    agent.critic_opt.step()
+
+    a, logp = policy(agent, b.obs, eps_pi)
+    xa = torch.cat([b.obs, a], -1)
+    q_pi = torch.min(member_q(agent.critic, 0, xa), member_q(agent.critic, 1, xa))
+    actor_loss = (alpha * logp - q_pi).mean()
+    agent.actor_opt.zero_grad()
+    actor_loss.backward()  # also fills the critic's grads, which the next critic step clears
+    agent.actor_opt.step()
+    alpha_loss = (agent.log_alpha.exp() * (-logp.detach() - agent.target_entropy)).mean()
+    agent.alpha_opt.zero_grad()
+    alpha_loss.backward()
+    agent.alpha_opt.step()
+
+    agent.updates += 1
+    if agent.updates % c.target_update_every == 0:
+        with torch.no_grad():
+            for t, p in zip(agent.critic_target.parameters(), agent.critic.parameters(), strict=True):
+                t += c.tau * (p - t)
+    return float(critic_loss.detach()), float(actor_loss.detach())
+
+
+def test_update_matches_sac_written_from_the_equations():
+    torch.manual_seed(0)
+    obs_dim, act_dim, n = 7, 3, 64
+    fast = SAC(obs_dim, act_dim, SACConfig(hidden=32, depth=2, init="torch"))
+    ref = copy.deepcopy(fast)
+    g = torch.Generator().manual_seed(1)
+    for step in range(4):
+        b = Batch(
+            torch.randn(n, obs_dim, generator=g),
+            torch.rand(n, act_dim, generator=g) * 2 - 1,
+            torch.randn(n, 1, generator=g),
+            torch.randn(n, obs_dim, generator=g),
+            (torch.rand(n, 1, generator=g) > 0.2).float(),
+        )
+        torch.manual_seed(100 + step)  # the update draws its noise from the global RNG: next actions, then actions
+        eps_next, eps_pi = torch.randn(n, act_dim), torch.randn(n, act_dim)
+        torch.manual_seed(100 + step)
+        stats = fast.update(b)
+        critic_loss, actor_loss = reference_update(ref, b, eps_next, eps_pi)
+        assert stats.critic_loss == pytest.approx(critic_loss, rel=1e-5)
+        assert stats.actor_loss == pytest.approx(actor_loss, rel=1e-5, abs=1e-6)
+    for name in ("actor", "critic", "critic_target"):
+        for p, q in zip(getattr(fast, name).parameters(), getattr(ref, name).parameters(), strict=True):
+            torch.testing.assert_close(p, q, atol=1e-5, rtol=1e-4)
+    torch.testing.assert_close(fast.log_alpha, ref.log_alpha)
+    assert fast.updates == ref.updates == 4

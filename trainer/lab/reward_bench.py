@@ -1,0 +1,744 @@
+"""``prefstudy reward-bench``: how well each method's reward model learns the task's reward from a number of labels,
+offline, with many seeds: ADLoss's claim is about the reward model, and that part needs no agent.
+
+For each task and seed (data: ``trainer/lab/reward_data.py``, cached) and each method, on the SAME code path as the
+online trainer (``trainer.aux_terms.reward_update``: the algorithm's terms, its schedule, ``RewardModel.fit``):
+
+1. the trajectories go into an :class:`~trainer.buffer.EpisodeWindow` in the order train pool, then the
+   action-distance policy's ``k`` rollouts (so they are the window's most recent episodes, what ADLoss reads);
+2. feedback sessions: pairs drawn by ``trainer.queries.select_queries`` (uniform, or disagreement after the first
+   session, as PEBBLE draws them), labelled by a scripted teacher (``trainer.teachers``: oracle, mistake, ...),
+   added to D_h, then one reward update; the sessions end exactly at each budget (``--budgets``), each session at
+   most ``--queries-per-session`` pairs (default: one session per budget step);
+3. after the session that reaches a budget, the reward model (ensemble mean) is scored on held-out pairs drawn from
+   the test trajectories (never queried): preference accuracy against the true return, Spearman rank correlation
+   of predicted and true segment returns, and the AUC of the predicted return for segments that reach success
+   (at any step) against those that do not.
+
+Every method of a seed starts from the same reward-model weights, sees the same pool, the same uniform pairs and
+the same teacher draws, so differences are paired by seed. ``report.md`` gives per task and budget the mean and a
+95% t interval over seeds, paired differences against PEBBLE and SURF, and the labels each method needs to reach
+PEBBLE's mean accuracy at the largest budget; ``summary.csv`` has one row per (task, method, seed, budget);
+``curves-<task>.png`` the three metrics against labels.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import math
+import platform
+import sys
+import time
+from dataclasses import asdict, dataclass, replace
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from trainer.aux_terms import TermState, reward_update
+from trainer.buffer import EpisodeWindow
+from trainer.config import ALGOS, TrainConfig
+from trainer.lab.reward_data import BenchData, DataSpec, load_or_generate
+from trainer.queries import SAMPLINGS, select_queries, take
+from trainer.reward_model import PreferenceData, RewardModel
+from trainer.teachers import PRESETS, make_teacher
+
+
+@dataclass
+class RewardBenchOptions:
+    """``prefstudy reward-bench``: offline reward learning from a scripted teacher's labels on Meta-World trajectories
+    of graded quality (scripted experts with noise and random actions), each method on the online trainer's code
+    path, scored on held-out pairs over many seeds."""
+
+    out: str = "runs/reward-bench"
+    """Directory for report.md, summary.csv, curves-<task>.png and bench.json."""
+    cache: str = "runs/reward-bench-cache"
+    """Directory of the generated trajectories (one npz per task, seed and data settings; reused when present)."""
+    tasks: str = "window-open,door-open,button-press,drawer-open"
+    """Comma-separated Meta-World tasks."""
+    methods: str = "pebble,adloss,adloss-norm,surf"
+    """Comma-separated methods: an --algo of prefstudy train (not sac), optionally with -norm (ADLoss's normalised
+    Eq. 7 targets) and -l<lambda> (the weight of its auxiliary term), e.g. adloss-norm-l3."""
+    seeds: int = 10
+    """Seeds 0..seeds-1 per task (each its own data, initial weights, pairs and teacher draws)."""
+    first_seed: int = 0
+    """Seed the range starts at."""
+    budgets: str = "25,50,100,200,400"
+    """Comma-separated label budgets, increasing; scored after the session that reaches each."""
+    queries_per_session: int = 0
+    """Largest feedback session (0: one session per budget step, e.g. 25, 25, 50, 100, 200)."""
+    sampling: str = "uniform"
+    """Query selection after the first (uniform) session: uniform, disagreement or entropy."""
+    teacher: str = "oracle"
+    """Scripted teacher preset: oracle, mistake (Appendix H), noisy, skip, myopic, equal."""
+    obs_mode: str = "goal-observable"
+    """Meta-World observation mode of the data: goal-observable or goal-hidden (see prefstudy train)."""
+    segment_length: int = 25
+    """Steps per queried (and held-out) segment."""
+    episode_length: int = 250
+    """Steps per generated trajectory (Meta-World's experts succeed within about 100)."""
+    per_level: int = 3
+    """Training-pool trajectories per behaviour level (expert, noise 0.5, noise 2, mix 0.5, mix 0.85, random)."""
+    test_per_level: int = 2
+    """Held-out trajectories per behaviour level."""
+    ad_window: int = 5
+    """k: rollouts of the action-distance policy (the window's most recent episodes, Table 5)."""
+    ad_level: str = "noise-0.5"
+    """Behaviour level whose rollouts stand for the agent's current policy (ADLoss's trajectories)."""
+    eval_pairs: int = 1000
+    """Held-out pairs per seed (2 x as many held-out segments for the rank correlation and AUC)."""
+    ensemble: int = 3
+    """Reward-model ensemble members."""
+    reward_epochs: int = 10
+    """Maximum reward-model epochs per session for every method but SURF (97% accuracy stop)."""
+    surf_reward_update: int = 20
+    """SURF's epochs per session (no accuracy stop)."""
+    reward_batch: int = 128
+    """Reward-model minibatch of labelled pairs."""
+    lambda_ad: float = 20.0
+    """ADLoss's weight (Table 5) where a method name gives none."""
+    ad_batch: int = 256
+    """State pairs per member per step for ADLoss and the other embedding terms."""
+    threads: int = 1
+    """torch threads."""
+    progress: bool = True
+    """Print a line per (task, seed) with the time left."""
+
+
+@dataclass(frozen=True)
+class Method:
+    """A method of the bench: an algorithm with its options (the name is what the tables show)."""
+
+    name: str
+    algo: str
+    ad_target: str = "raw"
+    weight: float | None = None
+
+
+def parse_method(name: str) -> Method:
+    """``ALGO[-norm][-l<lambda>]`` -> :class:`Method`; raises ValueError naming what is wrong."""
+    rest, weight, target = name, None, "raw"
+    head, _, tail = rest.rpartition("-l")
+    if head and tail and tail.replace(".", "", 1).isdigit():
+        rest, weight = head, float(tail)
+    if rest.endswith("-norm"):
+        rest, target = rest[: -len("-norm")], "normalized"
+    if rest not in ALGOS or rest == "sac":
+        algos = ", ".join(a for a in ALGOS if a != "sac")
+        raise ValueError(f"unknown reward-bench method {name!r}: the algorithm must be one of {algos}")
+    if target == "normalized" and rest not in ("adloss", "adloss-tloss"):
+        raise ValueError(f"method {name!r}: -norm applies only to adloss's action-distance targets")
+    return Method(name, rest, target, weight)
+
+
+def parse_ints(text: str, what: str) -> list[int]:
+    try:
+        values = [int(v) for v in text.split(",") if v.strip()]
+    except ValueError:
+        raise ValueError(f"{what} must be comma-separated integers, got {text!r}") from None
+    if not values or any(v <= 0 for v in values) or values != sorted(set(values)):
+        raise ValueError(f"{what} must be positive and strictly increasing, got {text!r}")
+    return values
+
+
+def check_options(o: RewardBenchOptions) -> tuple[list[str], list[Method], list[int]]:
+    tasks = [t.strip() for t in o.tasks.split(",") if t.strip()]
+    if not tasks:
+        raise ValueError("--tasks names no task")
+    methods = [parse_method(m.strip()) for m in o.methods.split(",") if m.strip()]
+    if not methods:
+        raise ValueError("--methods names no method")
+    if len({m.name for m in methods}) != len(methods):
+        raise ValueError(f"--methods names a method twice: {o.methods!r}")
+    budgets = parse_ints(o.budgets, "--budgets")
+    if o.sampling not in SAMPLINGS:
+        raise ValueError(f"--sampling must be one of {', '.join(SAMPLINGS)}, got {o.sampling!r}")
+    if o.sampling != "uniform" and o.ensemble < 2:
+        raise ValueError(f"--sampling {o.sampling} needs an ensemble of at least 2 members")
+    if o.teacher not in PRESETS:
+        raise ValueError(f"--teacher must be one of {', '.join(PRESETS)}, got {o.teacher!r}")
+    for name in ("seeds", "segment_length", "eval_pairs", "ensemble", "reward_epochs", "reward_batch", "ad_batch"):
+        if getattr(o, name) <= 0:
+            raise ValueError(f"--{name.replace('_', '-')} must be positive, got {getattr(o, name)}")
+    if o.segment_length > o.episode_length:
+        raise ValueError(f"--segment-length {o.segment_length} exceeds --episode-length {o.episode_length}")
+    if o.queries_per_session < 0 or o.first_seed < 0 or o.threads < 0:
+        raise ValueError("--queries-per-session, --first-seed and --threads must be >= 0")
+    for t in tasks:
+        data_spec(o, t, 0).check()
+    return tasks, methods, budgets
+
+
+def data_spec(o: RewardBenchOptions, task: str, seed: int) -> DataSpec:
+    return DataSpec(
+        task=task,
+        seed=seed,
+        obs_mode=o.obs_mode,
+        episode_length=o.episode_length,
+        per_level=o.per_level,
+        test_per_level=o.test_per_level,
+        k=o.ad_window,
+        ad_level=o.ad_level,
+    )
+
+
+def train_config(o: RewardBenchOptions, m: Method, task: str, seed: int) -> TrainConfig:
+    """The TrainConfig whose reward-learning fields the online trainer would use for this method."""
+    cfg = TrainConfig(
+        algo=m.algo,
+        env=f"metaworld/{task}",
+        metaworld_obs=o.obs_mode,
+        teacher=o.teacher,
+        seed=seed,
+        segment_length=o.segment_length,
+        sampling=o.sampling,
+        reward_epochs=o.reward_epochs,
+        reward_batch=o.reward_batch,
+        ensemble=o.ensemble,
+        lambda_ad=o.lambda_ad,
+        ad_window=o.ad_window,
+        ad_target=m.ad_target,
+        ad_batch=o.ad_batch,
+        surf_reward_update=o.surf_reward_update,
+        queries_per_session=o.queries_per_session or None,
+    )
+    if m.weight is not None:
+        if m.algo in ("adloss", "adloss-tloss"):
+            cfg = replace(cfg, lambda_ad=m.weight)
+        elif m.algo == "surf":
+            cfg = replace(cfg, surf_lambda=m.weight)
+        elif m.algo == "tloss":
+            cfg = replace(cfg, tloss_lambda=m.weight)
+        else:
+            cfg = replace(cfg, lambda_aux=m.weight)
+    return cfg
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# Metrics (pure functions; hand-checked in tests/trainer/test_reward_bench.py)
+# ---------------------------------------------------------------------------------------------------------------
+
+
+def pair_accuracy(pred0: np.ndarray, pred1: np.ndarray, true0: np.ndarray, true1: np.ndarray) -> float:
+    """Fraction of pairs with different true returns whose higher-return segment also has the higher predicted
+    return; a predicted tie counts one half. NaN when every pair is a true tie."""
+    strict = true0 != true1
+    if not strict.any():
+        return math.nan
+    dp, dt = (pred1 - pred0)[strict], (true1 - true0)[strict]
+    return float(np.mean(np.where(dp == 0, 0.5, (np.sign(dp) == np.sign(dt)).astype(np.float64))))
+
+
+def average_ranks(x: np.ndarray) -> np.ndarray:
+    """Ranks 1..n, ties given the mean of the ranks they span."""
+    x = np.asarray(x, dtype=np.float64)
+    order = np.argsort(x, kind="mergesort")
+    ranks = np.empty(len(x), np.float64)
+    sx = x[order]
+    i = 0
+    while i < len(x):
+        j = i
+        while j + 1 < len(x) and sx[j + 1] == sx[i]:
+            j += 1
+        ranks[order[i : j + 1]] = (i + j) / 2.0 + 1.0
+        i = j + 1
+    return ranks
+
+
+def spearman(a: np.ndarray, b: np.ndarray) -> float:
+    """Spearman's rank correlation: Pearson's correlation of the average ranks; NaN if either is constant."""
+    ra, rb = average_ranks(a), average_ranks(b)
+    ra, rb = ra - ra.mean(), rb - rb.mean()
+    den = math.sqrt(float((ra * ra).sum() * (rb * rb).sum()))
+    return math.nan if den == 0 else float((ra * rb).sum() / den)
+
+
+def auc(score: np.ndarray, positive: np.ndarray) -> float:
+    """Area under the ROC curve of ``score`` for ``positive`` against the rest: the probability that a random
+    positive scores above a random negative, ties one half (Mann-Whitney U / (n+ n-)). NaN without both classes."""
+    positive = np.asarray(positive, dtype=bool)
+    n_pos, n_neg = int(positive.sum()), int((~positive).sum())
+    if n_pos == 0 or n_neg == 0:
+        return math.nan
+    ranks = average_ranks(score)
+    u = float(ranks[positive].sum()) - n_pos * (n_pos + 1) / 2.0
+    return u / (n_pos * n_neg)
+
+
+@dataclass
+class Interval:
+    n: int
+    mean: float
+    low: float
+    high: float
+
+
+def t_interval(values: list[float]) -> Interval:
+    """Mean and two-sided 95% Student-t interval of the finite values (NaN bounds with fewer than two)."""
+    from scipy.stats import t
+
+    a = np.asarray([v for v in values if math.isfinite(v)], dtype=np.float64)
+    n = len(a)
+    if n == 0:
+        return Interval(0, math.nan, math.nan, math.nan)
+    m = float(a.mean())
+    if n < 2:
+        return Interval(n, m, math.nan, math.nan)
+    half = float(t.ppf(0.975, n - 1) * a.std(ddof=1) / math.sqrt(n))
+    return Interval(n, m, m - half, m + half)
+
+
+def labels_to_reach(budgets: list[int], curve: list[float], target: float) -> float | None:
+    """Labels at which the piecewise-linear ``curve`` (one value per budget) first reaches ``target``; None if it
+    never does. Before the first budget nothing is measured: a first value at or above target gives budgets[0]."""
+    for i, (b, v) in enumerate(zip(budgets, curve, strict=True)):
+        if not math.isfinite(v):
+            continue
+        if v >= target:
+            if i == 0 or not math.isfinite(curve[i - 1]):
+                return float(b)
+            b0, v0 = budgets[i - 1], curve[i - 1]
+            return float(b0 + (target - v0) / (v - v0) * (b - b0))
+    return None
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# One method on one (task, seed)
+# ---------------------------------------------------------------------------------------------------------------
+
+
+def window_of(data: BenchData, splits: tuple[str, ...]) -> EpisodeWindow:
+    """The trajectories of ``splits``, in that order, as an episode window (no physics states: nothing renders)."""
+    parts = [data.part(s) for s in splits]
+    n = sum(p.n for p in parts)
+    _, length, obs_dim = data.obs.shape
+    w = EpisodeWindow(n, length, obs_dim, data.act.shape[-1], 0, 0)
+    empty = np.zeros(0)
+    for p in parts:
+        for i in range(p.n):
+            w.begin_episode(empty)
+            for t in range(length):
+                w.add_step(p.obs[i, t], p.act[i, t], float(p.reward[i, t]), float(p.success[i, t]), empty)
+            w.end_episode()
+    return w
+
+
+@dataclass
+class HeldOut:
+    """Held-out segments [2, P, H, obs+act] and their true returns [2, P] and success [2, P]."""
+
+    x: torch.Tensor
+    returns: np.ndarray
+    success: np.ndarray
+
+
+def held_out(data: BenchData, length: int, pairs: int, seed: int) -> HeldOut:
+    test = data.part("test")
+    w = window_of(data, ("test",))
+    rng = np.random.default_rng([seed, 1901])
+    xs, rs, ss = [], [], []
+    for _ in range(2):
+        seg = w.sample_segments(pairs, length, rng)
+        slots = w.slot_of(seg.episode)
+        t = seg.start[:, None] + np.arange(length)[None, :]
+        xs.append(np.concatenate([seg.obs, seg.act], -1))
+        rs.append(seg.true_reward.sum(1))
+        ss.append(test.success[slots[:, None], t].max(1) > 0)
+    return HeldOut(torch.from_numpy(np.stack(xs).astype(np.float32)), np.stack(rs), np.stack(ss))
+
+
+@torch.no_grad()
+def score(model: RewardModel, ev: HeldOut) -> dict[str, float]:
+    pred = np.stack([model.predicted_returns(ev.x[i]).mean(0).numpy() for i in range(2)]).astype(np.float64)
+    return {
+        "accuracy": pair_accuracy(pred[0], pred[1], ev.returns[0], ev.returns[1]),
+        "spearman": spearman(pred.ravel(), ev.returns.ravel()),
+        "auc": auc(pred.ravel(), ev.success.ravel()),
+    }
+
+
+def sessions(budgets: list[int], per_session: int) -> list[int]:
+    """Session sizes ending exactly at each budget, none larger than ``per_session`` (0: no limit)."""
+    out, done = [], 0
+    for b in budgets:
+        while done < b:
+            n = b - done if per_session <= 0 else min(per_session, b - done)
+            out.append(n)
+            done += n
+    return out
+
+
+def run_method(
+    data: BenchData, cfg: TrainConfig, budgets: list[int], ev: HeldOut, per_session: int = 0
+) -> list[dict[str, float]]:
+    """Sessions up to each budget for one method; one row of metrics per budget (plus the last update's stats)."""
+    seed = cfg.seed
+    window = window_of(data, ("train", "policy"))
+    obs_dim, act_dim = data.obs.shape[-1], data.act.shape[-1]
+    torch.manual_seed(seed)  # every method of a seed starts from the same weights
+    model = RewardModel(obs_dim, act_dim, cfg.ensemble, lr=cfg.reward_lr, batch_size=cfg.reward_batch)
+    prefs = PreferenceData(budgets[-1], cfg.segment_length, obs_dim, act_dim)
+    rng = np.random.default_rng(seed)
+    teacher = make_teacher(cfg.teacher, np.random.default_rng(seed + 3))
+    generator = torch.Generator().manual_seed(seed + 2)
+    state = TermState()
+    mean_return = float(window.true_reward[: window.n_complete].sum(1).mean())
+    rows: list[dict[str, float]] = []
+    used, first = 0, True
+    for n in sessions(budgets, per_session):
+        method = "uniform" if first else cfg.sampling
+        pairs = select_queries(method, window, n, cfg.segment_length, rng, model)
+        teacher.set_margin(mean_return, cfg.segment_length, window.T)
+        answer = teacher.label(pairs.seg0.true_reward, pairs.seg1.true_reward)
+        keep = np.flatnonzero(answer.answered)
+        prefs.add(take(pairs.seg0, keep), take(pairs.seg1, keep), answer.labels[keep])
+        used += n
+        first = False
+        stats = None
+        if prefs.size > 0:  # SURF's unlabelled draw is --unlabelled-ratio x this session's queries, as online
+            stats = reward_update(replace(cfg, queries_per_session=n), model, prefs, window, state, generator)
+        if used in budgets:
+            row: dict[str, float] = {"budget": used, "labels": prefs.size, **score(model, ev)}
+            if stats is not None:
+                row.update(epochs=stats.epochs, train_accuracy=stats.accuracy)
+                row.update({k: v for k, v in stats.aux.items() if k.startswith("grad_")})
+            rows.append(row)
+    return rows
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# The command: every task x seed x method, then the report
+# ---------------------------------------------------------------------------------------------------------------
+
+SUMMARY_COLUMNS = [
+    "task",
+    "method",
+    "seed",
+    "budget",
+    "labels",
+    "accuracy",
+    "spearman",
+    "auc",
+    "epochs",
+    "train_accuracy",
+    "grad_ce",
+    "grad_aux",
+    "wall_s",
+]
+METRICS = {"accuracy": "held-out preference accuracy", "spearman": "Spearman of segment returns", "auc": "success AUC"}
+
+
+def run_bench(o: RewardBenchOptions, log=None) -> Path:
+    """Run everything and write the report; returns report.md's path. ``log``: a text stream for progress."""
+    log = sys.stderr if log is None else log
+    tasks, methods, budgets = check_options(o)
+    if o.threads:
+        torch.set_num_threads(o.threads)
+    out, cache = Path(o.out), Path(o.cache)
+    out.mkdir(parents=True, exist_ok=True)
+    seeds = list(range(o.first_seed, o.first_seed + o.seeds))
+    jobs = [(t, s) for s in seeds for t in tasks]  # seed by seed: a stopped run has every task at fewer seeds
+    rows = earlier_rows(out, o, methods, budgets)
+    finished = {(r["task"], r["seed"]) for r in rows}
+    meta = {
+        "options": asdict(o),
+        "budgets": budgets,
+        "methods": [asdict(m) for m in methods],
+        "wall_s": 0.0,
+        "machine": f"{platform.machine()} {platform.processor() or ''}".strip() + f", torch threads {o.threads}",
+        "torch": torch.__version__,
+    }
+    wall0 = sum({(r["task"], r["seed"], r["method"]): r["wall_s"] for r in rows}.values())
+    t0 = time.perf_counter()
+    todo = [j for j in jobs if j not in finished]
+    if finished and o.progress:
+        print(f"{len(finished)} of {len(jobs)} (task, seed) jobs already in {out / 'summary.csv'}", file=log)
+    for done, (task, seed) in enumerate(todo):
+        data, cached = load_or_generate(data_spec(o, task, seed), cache)
+        ev = held_out(data, o.segment_length, o.eval_pairs, seed)
+        times = []
+        for m in methods:
+            tm = time.perf_counter()
+            got = run_method(data, train_config(o, m, task, seed), budgets, ev, o.queries_per_session)
+            wall = time.perf_counter() - tm
+            times.append(f"{m.name} {wall:.0f}s")
+            for r in got:
+                aux = [v for k, v in r.items() if k.startswith("grad_") and k != "grad_ce"]
+                rows.append(
+                    {
+                        "task": task,
+                        "method": m.name,
+                        "seed": seed,
+                        **{k: r.get(k, math.nan) for k in SUMMARY_COLUMNS[3:10]},
+                        "grad_ce": r.get("grad_ce", math.nan),
+                        "grad_aux": aux[0] if aux else math.nan,
+                        "wall_s": wall,
+                    }
+                )
+        write_summary(out / "summary.csv", rows)  # after every job: a stopped run keeps what it finished
+        meta["wall_s"] = round(wall0 + time.perf_counter() - t0, 1)
+        (out / "bench.json").write_text(json.dumps(meta, indent=2) + "\n")
+        if o.progress:
+            elapsed = time.perf_counter() - t0
+            left = elapsed / (done + 1) * (len(todo) - done - 1)
+            last = {r["method"]: r["accuracy"] for r in rows if r["task"] == task and r["seed"] == seed}
+            accs = " ".join(f"{k}={v:.3f}" for k, v in last.items())
+            src = "cached" if cached else "generated"
+            print(
+                f"[{len(jobs) - len(todo) + done + 1}/{len(jobs)}] {task} seed {seed} ({src} data; "
+                f"{', '.join(times)}): accuracy at "
+                f"{budgets[-1]} labels {accs}; {elapsed / 60:.1f} min so far, about {left / 60:.1f} min left",
+                file=log,
+                flush=True,
+            )
+    write_summary(out / "summary.csv", rows)
+    meta["wall_s"] = round(wall0 + time.perf_counter() - t0, 1)
+    (out / "bench.json").write_text(json.dumps(meta, indent=2) + "\n")
+    return write_report(out, rows, o, [m.name for m in methods], budgets, meta)
+
+
+RESULT_OPTIONS = ("out", "cache", "seeds", "first_seed", "tasks", "threads", "progress")
+"""Options that do not change any (task, seed) result: a rerun with only these changed continues an earlier one."""
+
+
+def earlier_rows(out: Path, o: RewardBenchOptions, methods: list[Method], budgets: list[int]) -> list[dict]:
+    """The finished (task, seed) jobs of an earlier run in ``out`` with the same settings (a stopped run goes on
+    where it was); none when there is no earlier run, or its settings differ (then it is overwritten)."""
+    summary, bench = out / "summary.csv", out / "bench.json"
+    if not (summary.is_file() and bench.is_file()):
+        return []
+    old = json.loads(bench.read_text())
+    now = asdict(o)
+    same = all(old["options"].get(k) == now[k] for k in now if k not in RESULT_OPTIONS)
+    if (
+        not same
+        or old.get("budgets") != budgets
+        or [m["name"] for m in old.get("methods", [])] != [m.name for m in methods]
+    ):
+        return []
+    rows = read_summary(summary)
+    need = {(m.name, b) for m in methods for b in budgets}
+    got: dict[tuple[str, int], set] = {}
+    for r in rows:
+        got.setdefault((r["task"], r["seed"]), set()).add((r["method"], r["budget"]))
+    return [r for r in rows if got[(r["task"], r["seed"])] >= need]
+
+
+def write_summary(path: Path, rows: list[dict]) -> None:
+    with path.open("w", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=SUMMARY_COLUMNS)
+        w.writeheader()
+        for r in rows:
+            w.writerow({k: (f"{v:.6g}" if isinstance(v, float) else v) for k, v in r.items()})
+
+
+def read_summary(path: Path) -> list[dict]:
+    ints = ("seed", "budget", "labels")
+    with path.open(newline="") as f:
+        return [
+            {k: (int(v) if k in ints else v if k in ("task", "method") else float(v)) for k, v in r.items()}
+            for r in csv.DictReader(f)
+        ]
+
+
+def fmt_iv(iv: Interval, digits: int = 3, signed: bool = False) -> str:
+    if iv.n == 0:
+        return "—"
+    f = f"{{:{'+' if signed else ''}.{digits}f}}"
+    if math.isnan(iv.low):
+        return f.format(iv.mean)
+    return f"{f.format(iv.mean)} [{f.format(iv.low)}, {f.format(iv.high)}]"
+
+
+def values(rows: list[dict], task: str, method: str, budget: int, metric: str) -> dict[int, float]:
+    return {
+        r["seed"]: r[metric]
+        for r in rows
+        if r["task"] == task and r["method"] == method and r["budget"] == budget and math.isfinite(r[metric])
+    }
+
+
+def verdict(iv: Interval) -> str:
+    if iv.n < 2 or math.isnan(iv.low):
+        return "?"
+    return "better" if iv.low > 0 else "worse" if iv.high < 0 else "spans 0"
+
+
+def write_report(
+    out: Path, rows: list[dict], o: RewardBenchOptions, methods: list[str], budgets: list[int], meta: dict
+) -> Path:
+    tasks = list(dict.fromkeys(r["task"] for r in rows))
+    seeds = sorted({r["seed"] for r in rows})
+    lines = [
+        "# Reward bench",
+        "",
+        f"Tasks {', '.join(tasks)}; methods {', '.join(methods)}; {len(seeds)} seeds ({seeds[0]}..{seeds[-1]}); "
+        f"budgets {', '.join(map(str, budgets))} labels; teacher `{o.teacher}`; query sampling `{o.sampling}` "
+        f"(first session uniform); Meta-World observation mode `{o.obs_mode}`.",
+        "",
+        f"Data per (task, seed): {o.per_level} training and {o.test_per_level} held-out trajectories of "
+        f"{o.episode_length} steps per behaviour level (scripted expert, expert + N(0, 0.5^2), + N(0, 2^2), 50% and "
+        f"85% random actions, random), and {o.ad_window} rollouts of the action-distance policy (`{o.ad_level}`: "
+        "the noisy expert stands for the agent's current policy). Segments of "
+        f"{o.segment_length} steps; reward model: ensemble of {o.ensemble}, 3 x 256, minibatch {o.reward_batch}; "
+        f"up to {o.reward_epochs} epochs per session with the 97% stop, SURF {o.surf_reward_update} epochs without "
+        f"it; {o.eval_pairs} held-out pairs per seed. Sessions: "
+        + (f"at most {o.queries_per_session} pairs" if o.queries_per_session else "one per budget step")
+        + f". Wall time {meta['wall_s'] / 60:.1f} min on {meta['machine']}.",
+        "",
+        "Cells: mean over seeds [95% t interval]. Paired tables: method minus baseline on the same seed (same data, "
+        "initial weights, uniform pairs and teacher draws); `better`/`worse` when the interval excludes 0, `spans 0` "
+        "when these seeds cannot settle it (a narrow interval around 0 still bounds how large a difference can be).",
+        "",
+    ]
+    summary_rows = []
+    for task in tasks:
+        lines += [f"## {task}", ""]
+        for metric, title in METRICS.items():
+            lines += [
+                f"### {title}",
+                "",
+                "| method | " + " | ".join(f"{b} labels" for b in budgets) + " |",
+                "| --- |" + " --- |" * len(budgets),
+            ]
+            for m in methods:
+                cells = [fmt_iv(t_interval(list(values(rows, task, m, b, metric).values()))) for b in budgets]
+                lines.append(f"| {m} | " + " | ".join(cells) + " |")
+            lines.append("")
+            for base in ("pebble", "surf"):
+                if base not in methods:
+                    continue
+                others = [m for m in methods if m != base and not (base == "surf" and m == "pebble")]
+                if not others:
+                    continue
+                lines += [
+                    f"Paired against {base} ({metric}):",
+                    "",
+                    "| method | " + " | ".join(f"{b} labels" for b in budgets) + " |",
+                    "| --- |" + " --- |" * len(budgets),
+                ]
+                for m in others:
+                    cells = []
+                    for b in budgets:
+                        a, c = values(rows, task, m, b, metric), values(rows, task, base, b, metric)
+                        common = sorted(set(a) & set(c))
+                        iv = t_interval([a[s] - c[s] for s in common])
+                        cells.append(f"{fmt_iv(iv, signed=True)} {verdict(iv)}")
+                        summary_rows.append((task, metric, m, base, b, iv))
+                    lines.append(f"| {m} | " + " | ".join(cells) + " |")
+                lines.append("")
+        lines += reach_lines(rows, task, methods, budgets)
+        lines += grad_lines(rows, task, methods, budgets)
+        png = out / f"curves-{task}.png"
+        plot_task(rows, task, methods, budgets, png)
+        lines += [f"![{task}: metrics against labels]({png.name})", ""]
+    write_paired_csv(out / "paired.csv", summary_rows)
+    lines += ["Per-seed figures: `summary.csv`; paired differences: `paired.csv`; options: `bench.json`.", ""]
+    report = out / "report.md"
+    report.write_text("\n".join(lines))
+    return report
+
+
+def reach_lines(rows: list[dict], task: str, methods: list[str], budgets: list[int]) -> list[str]:
+    if "pebble" not in methods:
+        return []
+    target = t_interval(list(values(rows, task, "pebble", budgets[-1], "accuracy").values())).mean
+    if not math.isfinite(target):
+        return []
+    lines = [
+        f"Labels to reach PEBBLE's mean held-out accuracy at {budgets[-1]} labels ({target:.3f}): on the mean curve "
+        "(linear between budgets), and per seed (mean over the seeds that reach it, how many do):",
+        "",
+        "| method | mean curve | per seed |",
+        "| --- | --- | --- |",
+    ]
+    for m in methods:
+        curve = [t_interval(list(values(rows, task, m, b, "accuracy").values())).mean for b in budgets]
+        hit = labels_to_reach(budgets, curve, target)
+        seeds = sorted({r["seed"] for r in rows if r["task"] == task and r["method"] == m})
+        per = []
+        for s in seeds:
+            c = [values(rows, task, m, b, "accuracy").get(s, math.nan) for b in budgets]
+            per.append(labels_to_reach(budgets, c, target))
+        got = [p for p in per if p is not None]
+        mean_txt = f"{hit:.0f}" if hit is not None else f"not within {budgets[-1]}"
+        per_txt = f"{np.mean(got):.0f} ({len(got)}/{len(per)})" if got else f"none (0/{len(per)})"
+        lines.append(f"| {m} | {mean_txt} | {per_txt} |")
+    return [*lines, ""]
+
+
+def grad_lines(rows: list[dict], task: str, methods: list[str], budgets: list[int]) -> list[str]:
+    """Median over seeds of the shared-layer gradient norms of the last update at each budget."""
+    lines: list[str] = []
+    for m in methods:
+        sel = [r for r in rows if r["task"] == task and r["method"] == m and math.isfinite(r["grad_aux"])]
+        if not sel:
+            continue
+        if not lines:
+            lines = [
+                "Shared-layer gradient norms of the last reward update at each budget (median over seeds): "
+                "cross-entropy / auxiliary term (weighted as in Eq. 8):",
+                "",
+                "| method | " + " | ".join(f"{b} labels" for b in budgets) + " |",
+                "| --- |" + " --- |" * len(budgets),
+            ]
+        cells = []
+        for b in budgets:
+            rb = [r for r in sel if r["budget"] == b]
+            ce = float(np.median([r["grad_ce"] for r in rb])) if rb else math.nan
+            ax = float(np.median([r["grad_aux"] for r in rb])) if rb else math.nan
+            cells.append(f"{ce:.3g} / {ax:.3g}")
+        lines.append(f"| {m} | " + " | ".join(cells) + " |")
+    return [*lines, ""] if lines else []
+
+
+def write_paired_csv(path: Path, items: list[tuple]) -> None:
+    with path.open("w", newline="") as f:
+        w = csv.writer(f)
+        w.writerow(["task", "metric", "method", "baseline", "budget", "pairs", "mean_diff", "low", "high", "verdict"])
+        for task, metric, m, base, b, iv in items:
+            w.writerow(
+                [task, metric, m, base, b, iv.n, f"{iv.mean:.6g}", f"{iv.low:.6g}", f"{iv.high:.6g}", verdict(iv)]
+            )
+
+
+def plot_task(rows: list[dict], task: str, methods: list[str], budgets: list[int], png: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, len(METRICS), figsize=(4.2 * len(METRICS), 3.6))
+    for ax, (metric, title) in zip(axes, METRICS.items(), strict=True):
+        for m in methods:
+            ivs = [t_interval(list(values(rows, task, m, b, metric).values())) for b in budgets]
+            mean = np.array([iv.mean for iv in ivs])
+            lo = np.array([iv.low for iv in ivs])
+            hi = np.array([iv.high for iv in ivs])
+            (line,) = ax.plot(budgets, mean, marker="o", ms=3, label=m)
+            if np.isfinite(lo).any():
+                ax.fill_between(budgets, lo, hi, color=line.get_color(), alpha=0.15, linewidth=0)
+        if not any(np.isfinite(line.get_ydata()).any() for line in ax.get_lines()):
+            ax.text(0.5, 0.5, "not defined for these seeds", ha="center", transform=ax.transAxes, fontsize=9)
+        ax.set_xscale("log")
+        ax.set_xlim(budgets[0] / 1.25, budgets[-1] * 1.25)
+        ax.set_xticks(budgets, [str(b) for b in budgets])
+        ax.xaxis.set_minor_locator(matplotlib.ticker.NullLocator())
+        ax.set_xlabel("labels")
+        ax.set_title(title, fontsize=10)
+        ax.grid(alpha=0.3)
+    axes[0].legend(fontsize=8)
+    fig.suptitle(f"{task}: held-out reward-model quality (mean, 95% t interval over seeds)", fontsize=10)
+    fig.tight_layout()
+    fig.savefig(png, format="png", dpi=110)
+    plt.close(fig)
+
+
+def report_only(o: RewardBenchOptions) -> Path:
+    """Redraw report.md and the PNGs from an earlier run's summary.csv and bench.json."""
+    out = Path(o.out)
+    meta = json.loads((out / "bench.json").read_text())
+    saved = RewardBenchOptions(**meta["options"])
+    rows = read_summary(out / "summary.csv")
+    return write_report(out, rows, saved, [m["name"] for m in meta["methods"]], meta["budgets"], meta)
