@@ -157,8 +157,10 @@ class MetaWorldEnv(PrefEnv):
             self._env.__dict__.pop("sawyer_observation_space", None)  # a cached property that depends on it
 
     def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
-        if seed is not None:
+        if seed is not None:  # a seed fixes the placement in both modes: goal-hidden draws it from the env's generator
             self._task_rng = np.random.default_rng(seed)
+            if self._continuous:
+                self._env.seed(seed)
         if not self._continuous:
             self._env.set_task(self._tasks[int(self._task_rng.integers(len(self._tasks)))])
         obs, info = self._env.reset()

@@ -13,7 +13,8 @@
   sequence (the unique (study, participant) becomes (study, participant, sequence)).
 - ``query_pairs.swapped``: the pair was shown with segment 1 on the left.
 - ``labels.definition_hash``: the study definition the participant answered under.
-- ``control_pairs``: gold and repeated pairs shown to a participant, never sent to a worker.
+- ``control_pairs``: gold and repeated pairs shown to a participant, never sent to a worker; each shown under a
+  ``public_id`` taken from the query pairs' id space (SQLite: ``query_pairs`` becomes AUTOINCREMENT for that).
 - ``feedback_sessions.page_ms``: time the session's page was visible, as the participant's page reported it.
 
 Revision ID: 0006
@@ -80,7 +81,12 @@ def upgrade() -> None:
         batch.add_column(sa.Column("sequence", sa.Integer(), nullable=False, server_default="0"))
         batch.drop_constraint(old, type_="unique")
         batch.create_unique_constraint("uq_runs_participant_sequence", ["study_id", "participant_id", "sequence"])
-    with op.batch_alter_table("query_pairs") as batch:
+    # SQLite: query_pairs is rebuilt AUTOINCREMENT so that its id counter (sqlite_sequence) can hand control pairs
+    # ids of the same space that no pair will ever take (PostgreSQL: its id sequence does)
+    sqlite = op.get_bind().dialect.name == "sqlite"
+    with op.batch_alter_table(
+        "query_pairs", recreate="always" if sqlite else "auto", table_kwargs={"sqlite_autoincrement": True}
+    ) as batch:
         batch.add_column(sa.Column("swapped", sa.Boolean(), nullable=False, server_default=sa.false()))
     with op.batch_alter_table("labels") as batch:
         batch.add_column(sa.Column("definition_hash", sa.String(length=64), nullable=True))
@@ -94,6 +100,7 @@ def upgrade() -> None:
         sa.Column("session_id", sa.Integer(), nullable=False),
         sa.Column("after_labels", sa.Integer(), nullable=False),
         sa.Column("kind", sa.String(length=8), nullable=False),
+        sa.Column("public_id", sa.Integer(), nullable=False),
         sa.Column("source_query_id", sa.Integer(), nullable=True),
         sa.Column("clip0", sa.String(length=64), nullable=False),
         sa.Column("clip1", sa.String(length=64), nullable=False),
@@ -113,6 +120,7 @@ def upgrade() -> None:
         sa.ForeignKeyConstraint(["clip1"], ["clips.sha256"]),
         sa.PrimaryKeyConstraint("id"),
         sa.UniqueConstraint("session_id", "after_labels", "kind", name="uq_control_pairs_slot"),
+        sa.UniqueConstraint("public_id", name="uq_control_pairs_public_id"),
     )
     with op.batch_alter_table("control_pairs") as batch:
         batch.create_index("ix_control_pairs_participant_id", ["participant_id"], unique=False)

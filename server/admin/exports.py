@@ -31,7 +31,7 @@ from server.labels.models import Label
 from server.participants.models import Participant
 from server.queries.models import BehaviourClip, FeedbackSession, QueryPair
 from server.runs.models import Run
-from server.studies import arms, controls, placement
+from server.studies import arms, controls, outcomes, placement
 from server.studies.controls import ParticipantQuality
 from server.studies.models import Study
 
@@ -84,11 +84,12 @@ class CountsRow:
 
 
 def counts_rows(*, session: Session, study: Study | None) -> list[CountsRow]:
-    """One row per (env, algo, arm); one cell per run of a participant who consented: the labels given in it (control
-    pairs are not labels and never count). The server refuses labels once a participant has ended the study, so every
-    label counts as given before they ended training. A study with arms has a row per arm (its algo and env), a
-    within-subject participant a cell in each of their arms' rows. Over all studies (``study`` None) a participant id
-    that has runs in two studies of one row gets a column per study, named ``id@slug``."""
+    """One row per (env, algo, arm); one cell per run of a participant who consented and was not screened out: the
+    labels given in it (control pairs are not labels and never count). The server refuses labels once a participant
+    has ended the study, so every label counts as given before they ended training. A study with arms has a row per
+    arm (its algo and env), a within-subject participant a cell in each of their arms' rows. Over all studies
+    (``study`` None) a participant id that has runs in two studies of one row gets a column per study, named
+    ``id@slug``."""
     n_labels = (
         select(QueryPair.run_id, func.count(Label.id).label("n"))
         .join(Label, Label.query_id == QueryPair.id)
@@ -101,6 +102,8 @@ def counts_rows(*, session: Session, study: Study | None) -> list[CountsRow]:
         .join(Participant, Participant.id == Run.participant_id)
         .join(Study, Study.id == Run.study_id)
         .outerjoin(n_labels, n_labels.c.run_id == Run.id)
+        # the screened out (declined, failed the comprehension check) did not take part: no cell, not a 0
+        .where(Participant.finish_reason.is_(None) | Participant.finish_reason.not_in(outcomes.SCREENED_REASONS))
         .order_by(Study.id, Participant.id, Run.sequence)
     )
     if study is not None:

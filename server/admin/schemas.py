@@ -13,6 +13,10 @@ class QueryTruth(BaseModel):
     true_return_left: float | None = None
     """The true return of the clip shown on the left (what a simulated participant compares)."""
     true_return_right: float | None = None
+    control: str | None = None
+    """A control pair shown under this id (issue 17): its kind, ``gold`` or ``repeat`` (never a training label)."""
+    expected: str | None = None
+    """A control pair: the side, as shown, whose answer agrees with gold or with the earlier answer."""
 
 
 class BehaviourTruth(BaseModel):

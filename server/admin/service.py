@@ -20,8 +20,8 @@ from server.labels.models import Label
 from server.participants.models import Participant, new_session_nonce
 from server.queries.models import BehaviourClip, FeedbackSession, QueryPair
 from server.runs.models import Run, RunMetric
-from server.studies import controls, wording
-from server.studies.models import Study
+from server.studies import arms, controls, wording
+from server.studies.models import ControlPair, Study
 
 
 def end_read(session: Session) -> None:
@@ -198,7 +198,19 @@ def run_curve(*, session: Session, run_id: int) -> tuple[list[RunMetric], str]:
 def query_truth(*, session: Session, query_id: int) -> QueryTruth:
     pair = session.get(QueryPair, query_id)
     if pair is None:
-        raise HTTPException(status.HTTP_404_NOT_FOUND, f"no query {query_id}")
+        ctl = session.scalar(select(ControlPair).where(ControlPair.public_id == query_id))
+        if ctl is None:
+            raise HTTPException(status.HTTP_404_NOT_FOUND, f"no query {query_id}")
+        # a control pair's clips are stored as shown (clip0 on the left)
+        return QueryTruth(
+            query_id=query_id,
+            true_return0=ctl.true_return0,
+            true_return1=ctl.true_return1,
+            true_return_left=ctl.true_return0,
+            true_return_right=ctl.true_return1,
+            control=ctl.kind,
+            expected=ctl.expected,
+        )
     left, right = (pair.true_return1, pair.true_return0) if pair.swapped else (pair.true_return0, pair.true_return1)
     return QueryTruth(
         query_id=pair.id,
@@ -211,7 +223,7 @@ def query_truth(*, session: Session, query_id: int) -> QueryTruth:
 
 
 def behaviour_truth(*, session: Session, slug: str, pid: str) -> BehaviourTruth:
-    """Whether the recent-behaviour clips of the participant's latest session reached the goal."""
+    """Whether the recent-behaviour clips of the latest session of the participant's current run reached the goal."""
     p = session.scalar(
         select(Participant)
         .join(Study, Study.id == Participant.study_id)
@@ -219,12 +231,11 @@ def behaviour_truth(*, session: Session, slug: str, pid: str) -> BehaviourTruth:
     )
     if p is None:
         raise HTTPException(status.HTTP_404_NOT_FOUND, f"no participant {pid!r} in study {slug!r}")
+    # the participant's current run only: in a within-subject study the second arm's session 0 is the latest
+    # session, though the first arm's run has higher session indices
+    run_id = session.scalar(arms.current_run_id_query(p.id))
     fs = session.scalar(
-        select(FeedbackSession)
-        .join(Run, Run.id == FeedbackSession.run_id)
-        .where(Run.participant_id == p.id)
-        .order_by(FeedbackSession.index.desc())
-        .limit(1)
+        select(FeedbackSession).where(FeedbackSession.run_id == run_id).order_by(FeedbackSession.index.desc()).limit(1)
     )
     if fs is None:
         return BehaviourTruth(session_index=None, success=[])

@@ -119,6 +119,30 @@ def _duplicate(session: Session, *, query_id: int, choice: str) -> LabelAck:
     return _ack(existing, duplicate=True)
 
 
+def _control_answer(*, session: Session, participant: Participant, data: LabelIn) -> LabelAck:
+    """The answer to a control pair (issue 17): its view looks like any pair's, so it comes here; it is stored on
+    the control pair (server/studies/controls.py), never as a label. 404 as for any id that is not the
+    participant's."""
+    session.commit()  # end the read: the control's answer is its own write transaction
+    study = session.get(Study, participant.study_id)
+    assert study is not None
+    ack = controls.answer(
+        session=session,
+        participant=participant,
+        study=study,
+        control_id=data.query_id,
+        choice=data.choice,
+        ms=data.response_ms,
+    )
+    return LabelAck(
+        label_id=ack.control_id,
+        query_id=ack.public_id,
+        choice=ack.choice,
+        duplicate=ack.duplicate,
+        created_at=ack.answered_at,
+    )
+
+
 @retry_dropped
 def submit(*, session: Session, participant_id: int, nonce: str, data: LabelIn) -> LabelAck:
     """Store one label, committed before it is acknowledged; once per query.
@@ -130,6 +154,8 @@ def submit(*, session: Session, participant_id: int, nonce: str, data: LabelIn) 
     require_consent(participant)
     if participant.finished_at is not None:
         raise HTTPException(status.HTTP_409_CONFLICT, "the study has ended for this participant")
+    if pair is None and state.run is not None and studies.get(session, participant.study_id).controls:
+        return _control_answer(session=session, participant=participant, data=data)  # issue 17: a control pair
     if pair is None or state.run is None:
         # someone else's query looks exactly like a query that does not exist
         raise HTTPException(status.HTTP_404_NOT_FOUND, f"no query {data.query_id} for this participant")

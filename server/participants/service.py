@@ -3,7 +3,7 @@ from __future__ import annotations
 import hmac
 
 from fastapi import HTTPException, status
-from sqlalchemy import func, select
+from sqlalchemy import select
 from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session
 
@@ -105,7 +105,8 @@ def run_of(*, session: Session, participant: Participant) -> Run | None:
 
 @writes
 def consent(*, session: Session, participant: Participant, study: Study, agree: bool, version: str) -> Participant:
-    """Record consent and create the participant's run once; or record a decline (no run)."""
+    """Record consent and create the participant's run once (in a study with a comprehension check: once it is
+    passed); or record a decline (no run)."""
     if version != study.consent_version:
         raise HTTPException(
             status.HTTP_409_CONFLICT,
@@ -124,20 +125,10 @@ def consent(*, session: Session, participant: Participant, study: Study, agree: 
     if participant.consent_at is None:
         participant.consent_at = utcnow()
         participant.consent_version = version
-    if run_of(session=session, participant=participant) is None:
-        # one consent at a time per study counts the waiting runs (PostgreSQL: the study row's lock; SQLite: the
-        # write transaction)
-        session.execute(select(Study.id).where(Study.id == study.id).with_for_update())
-        pending = session.scalar(select(func.count(Run.id)).where(Run.study_id == study.id, Run.status == "pending"))
-        if (pending or 0) >= study.max_pending_runs:
-            raise HTTPException(
-                status.HTTP_503_SERVICE_UNAVAILABLE,
-                "the study is full right now: too many participants are waiting to start. Please try again in a "
-                "few minutes",
-                headers={"Retry-After": "120"},
-            )
-        arms.assign(session=session, study=study, participant=participant)
-        session.add(arms.first_run(study=study, participant=participant))
+    if not study.comprehension or participant.comprehension_passed:
+        # a study with a comprehension check assigns the arm and creates the run only once the check is passed
+        # (server/studies/outcomes.py::comprehension), so the screened out take no slot and no run
+        arms.start(session=session, study=study, participant=participant)
     try:
         session.commit()
     except IntegrityError:  # two consent requests raced: the other one made the run

@@ -47,7 +47,8 @@ class FeedbackSession(Base):
 
 class QueryPair(Base):
     __tablename__ = "query_pairs"
-    __table_args__ = (UniqueConstraint("session_id", "position"),)
+    # AUTOINCREMENT on SQLite (migration 0006): control pairs take ids of this space from its counter (issue 17)
+    __table_args__ = (UniqueConstraint("session_id", "position"), {"sqlite_autoincrement": True})
 
     id: Mapped[int] = mapped_column(Integer, primary_key=True)
     session_id: Mapped[int] = mapped_column(ForeignKey("feedback_sessions.id", ondelete="CASCADE"), index=True)

@@ -80,8 +80,6 @@ class QueryView(BaseModel):
     right_clip: str
     ask_goal: bool
     """The last query of a session also asks whether the preferred clip is close to the goal."""
-    control: bool = False
-    """A control pair (server/studies/controls.py): its answer goes to /api/me/controls/{query_id}."""
     left_url: str | None = None
     """The left clip's signed URL: served without a database lookup until it expires (then the cookie is asked)."""
     right_url: str | None = None

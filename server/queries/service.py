@@ -389,6 +389,8 @@ def next_for(
     labels_given = participant.labels_given  # a counter (migration 0005), not a COUNT over the labels
     run = state.run
     if participant.finished_at is not None or run is None or run.status in ("finished", "failed"):
+        if run is None and participant.finished_at is None and study.comprehension:
+            return NextView(state="waiting", labels_given=labels_given)  # issue 17: no run before the check
         return NextView(state="finished", labels_given=labels_given, completion_url=study.completion_url)
     fs = state.fs
     if fs is None or fs.status == "decided":

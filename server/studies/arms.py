@@ -1,6 +1,7 @@
-"""A study's conditions (arms) and how participants are assigned to them at consent.
+"""A study's conditions (arms) and how participants are assigned to them at consent (in a study with a comprehension
+check: when it is passed, so the screened out take no slot).
 
-- **blocked** (between-subject): the kth participant to consent takes slot k of the study's assignment sequence. The
+- **blocked** (between-subject): the kth participant to start takes slot k of the study's assignment sequence. The
   sequence is cut into blocks of ``block_size`` slots (default: twice the arms); each block holds every arm equally
   often, in an order shuffled by ``random.Random(f"{assignment_seed}:{block}")``. After every whole block the arms are
   exactly balanced, and the sequence depends only on the seed, so the assignment of slot k is the same after a restart
@@ -115,6 +116,26 @@ def assign(*, session: Session, study: Study, participant: Participant) -> None:
     raise HTTPException(
         status.HTTP_409_CONFLICT, "every condition of this study is full: no more participants can take part"
     )
+
+
+def start(*, session: Session, study: Study, participant: Participant) -> None:
+    """Give the participant their arm and first run, once (at consent; in a study with a comprehension check, when
+    it is passed). 503 while the study has ``max_pending_runs`` runs waiting for a worker (nothing changes)."""
+    if session.scalar(current_run_id_query(participant.id)) is not None:
+        return
+    # one start at a time per study counts the waiting runs and takes the next slot (PostgreSQL: the study row's
+    # lock; SQLite: the write transaction)
+    session.execute(select(Study.id).where(Study.id == study.id).with_for_update())
+    pending = session.scalar(select(func.count(Run.id)).where(Run.study_id == study.id, Run.status == "pending"))
+    if (pending or 0) >= study.max_pending_runs:
+        raise HTTPException(
+            status.HTTP_503_SERVICE_UNAVAILABLE,
+            "the study is full right now: too many participants are waiting to start. Please try again in a "
+            "few minutes",
+            headers={"Retry-After": "120"},
+        )
+    assign(session=session, study=study, participant=participant)
+    session.add(first_run(study=study, participant=participant))
 
 
 def first_run(*, study: Study, participant: Participant) -> Run:

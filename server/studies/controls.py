@@ -29,7 +29,7 @@ from dataclasses import dataclass
 from typing import Any
 
 from fastapi import HTTPException, status
-from sqlalchemy import func, or_, select
+from sqlalchemy import func, or_, select, text
 from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session
 
@@ -45,11 +45,27 @@ from server.studies.models import ControlPair, Study
 
 GOLD_POOL = 60
 """Gold pairs are drawn from the clips of the run's latest this-many pairs."""
+RECENT = 3
+"""A repeat never shows one of the participant's latest this-many answered pairs (they would recognise it)."""
 SIDES = ("left", "right")
 
 
 def _flip(choice: str) -> str:
     return {"left": "right", "right": "left"}.get(choice, choice)
+
+
+def reserve_query_id(session: Session) -> int:
+    """An id of the query pairs' id space that no pair will take: PostgreSQL's ``query_pairs`` id sequence; SQLite's
+    AUTOINCREMENT counter for ``query_pairs`` (``sqlite_sequence``, moved on in this write transaction). A control
+    pair is shown under it, so its view looks like any pair's and is answered at the same endpoint."""
+    if session.get_bind().dialect.name == "postgresql":
+        return int(session.scalar(text("SELECT nextval(pg_get_serial_sequence('query_pairs', 'id'))")))
+    # the counter is at least every pair's id (AUTOINCREMENT); the row exists once a pair was ever stored
+    moved = session.execute(text("UPDATE sqlite_sequence SET seq = seq + 1 WHERE name = 'query_pairs'"))
+    if not getattr(moved, "rowcount", 0):
+        top = session.scalar(select(func.max(QueryPair.id))) or 0
+        session.execute(text("INSERT INTO sqlite_sequence (name, seq) VALUES ('query_pairs', :seq)"), {"seq": top + 1})
+    return int(session.scalar(text("SELECT seq FROM sqlite_sequence WHERE name = 'query_pairs'")))
 
 
 def after_label(*, session: Session, study: Study, participant: Participant, pair: QueryPair) -> None:
@@ -90,6 +106,7 @@ def after_label(*, session: Session, study: Study, participant: Participant, pai
             n,
         )
         made.created_at = utcnow()
+        made.public_id = reserve_query_id(session)
         session.add(made)
 
 
@@ -133,6 +150,14 @@ def _repeat(session: Session, participant: Participant, pair: QueryPair, rng: ra
     repeated = select(ControlPair.source_query_id).where(
         ControlPair.participant_id == participant.id, ControlPair.kind == "repeat"
     )
+    # the pairs answered a moment ago are not shown again: they would be recognised as a repeat
+    recent = (
+        select(Label.query_id)
+        .join(QueryPair, QueryPair.id == Label.query_id)
+        .where(QueryPair.run_id == pair.run_id)
+        .order_by(Label.id.desc())
+        .limit(RECENT)
+    )
     answered = session.execute(
         select(QueryPair, Label.choice)
         .join(Label, Label.query_id == QueryPair.id)
@@ -140,6 +165,7 @@ def _repeat(session: Session, participant: Participant, pair: QueryPair, rng: ra
             QueryPair.run_id == pair.run_id,
             Label.choice.in_(SIDES),
             QueryPair.id.not_in(repeated.scalar_subquery()),
+            QueryPair.id.not_in(select(recent.subquery().c.query_id)),
             # a pair of two equally good segments (equal true returns) has no answer to be consistent with
             or_(
                 QueryPair.true_return0.is_(None),
@@ -169,7 +195,9 @@ def _repeat(session: Session, participant: Participant, pair: QueryPair, rng: ra
 
 def pending_view(*, session: Session, participant: Participant, fs: FeedbackSession, labels_given: int) -> Any:
     """The control pair the participant owes in session ``fs`` (shown before its next pair or its end page), as
-    the page's next view; None when none is due."""
+    the page's next view; None when none is due. The view is any pair's: its id is of the pairs' id space
+    (:attr:`ControlPair.public_id`), it is answered at ``POST /api/me/labels``, and its place in the session is the
+    next pair's (the "Pair x of N" counter neither moves on for it nor passes N)."""
     ctl = session.scalar(
         select(ControlPair)
         .where(ControlPair.session_id == fs.id, ControlPair.answered_at.is_(None))
@@ -179,14 +207,13 @@ def pending_view(*, session: Session, participant: Participant, fs: FeedbackSess
     if ctl is None:
         return None
     view = QueryView(
-        query_id=ctl.id,
+        query_id=ctl.public_id,
         session_index=fs.index,
-        position=ctl.after_labels,
+        position=min(ctl.after_labels, fs.size - 1),
         session_size=fs.size,
         left_clip=ctl.clip0,
         right_clip=ctl.clip1,
         ask_goal=False,
-        control=True,
     )
     return NextView(state="query", query=view, labels_given=labels_given)
 
@@ -194,16 +221,20 @@ def pending_view(*, session: Session, participant: Participant, fs: FeedbackSess
 @dataclass
 class ControlAck:
     control_id: int
+    public_id: int
     choice: str
     duplicate: bool
+    answered_at: Any
 
 
 @writes
 def answer(*, session: Session, participant: Participant, study: Study, control_id: int, choice: str, ms: int) -> Any:
-    """Record the answer to a control pair (once; the same answer again is acknowledged, another one is 409)."""
-    ctl = session.get(ControlPair, control_id, with_for_update=True)
+    """Record the answer to the control pair shown as query ``control_id`` (its public id; once: the same answer
+    again is acknowledged, another one is 409). Called by ``POST /api/me/labels`` for an id that is no pair."""
+    ctl = session.scalar(select(ControlPair).where(ControlPair.public_id == control_id).with_for_update())
     if ctl is None or ctl.participant_id != participant.id:
-        raise HTTPException(status.HTTP_404_NOT_FOUND, f"no control pair {control_id} for this participant")
+        # as the labels endpoint says of a query that is not the participant's
+        raise HTTPException(status.HTTP_404_NOT_FOUND, f"no query {control_id} for this participant")
     if participant.finished_at is not None:
         raise HTTPException(status.HTTP_409_CONFLICT, "the study has ended for this participant")
     outcomes.require_comprehension(participant=participant, study=study)
@@ -214,9 +245,9 @@ def answer(*, session: Session, participant: Participant, study: Study, control_
         )
     if ctl.choice is not None:
         if ctl.choice != choice:
-            raise HTTPException(status.HTTP_409_CONFLICT, f"control pair {ctl.id} is already answered {ctl.choice!r}")
+            raise HTTPException(status.HTTP_409_CONFLICT, f"query {control_id} is already labelled {ctl.choice!r}")
         session.commit()
-        return ControlAck(ctl.id, ctl.choice, True)
+        return ControlAck(ctl.id, ctl.public_id, ctl.choice, True, ctl.answered_at or ctl.created_at)
     ctl.choice, ctl.response_ms, ctl.answered_at = choice, ms, utcnow()
     ctl.agrees = (choice == ctl.expected) if choice in SIDES else None
     try:
@@ -224,7 +255,7 @@ def answer(*, session: Session, participant: Participant, study: Study, control_
     except IntegrityError:  # pragma: no cover - the row is locked
         session.rollback()
         raise
-    return ControlAck(ctl.id, choice, False)
+    return ControlAck(ctl.id, ctl.public_id, choice, False, ctl.answered_at)
 
 
 # ---- per-participant figures
@@ -292,13 +323,15 @@ def quality_by_participant(*, session: Session, participant_ids: set[int]) -> di
 
 
 def truth(*, session: Session, control_id: int) -> dict[str, Any]:
-    """A control pair's true returns as shown (left, right), for simulated participants (admin only)."""
-    ctl = session.get(ControlPair, control_id)
+    """The true returns as shown (left, right) of the control pair shown as query ``control_id``, for simulated
+    participants and tests (admin only)."""
+    ctl = session.scalar(select(ControlPair).where(ControlPair.public_id == control_id))
     if ctl is None:
         raise HTTPException(status.HTTP_404_NOT_FOUND, f"no control pair {control_id}")
     return {
-        "control_id": ctl.id,
+        "control_id": ctl.public_id,
         "kind": ctl.kind,
+        "expected": ctl.expected,
         "true_return_left": ctl.true_return0,
         "true_return_right": ctl.true_return1,
     }

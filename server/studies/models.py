@@ -75,7 +75,10 @@ class ControlPair(Base):
     sides swapped (``expected`` is the shown side that means the earlier answer)."""
 
     __tablename__ = "control_pairs"
-    __table_args__ = (UniqueConstraint("session_id", "after_labels", "kind", name="uq_control_pairs_slot"),)
+    __table_args__ = (
+        UniqueConstraint("session_id", "after_labels", "kind", name="uq_control_pairs_slot"),
+        UniqueConstraint("public_id", name="uq_control_pairs_public_id"),
+    )
 
     id: Mapped[int] = mapped_column(Integer, primary_key=True)
     participant_id: Mapped[int] = mapped_column(ForeignKey("participants.id", ondelete="CASCADE"), index=True)
@@ -84,6 +87,9 @@ class ControlPair(Base):
     after_labels: Mapped[int] = mapped_column(Integer)
     """Shown after this many of the session's pairs were answered."""
     kind: Mapped[str] = mapped_column(String(8))
+    public_id: Mapped[int] = mapped_column(Integer)
+    """The id the participant's page shows and answers it under: one of the query pairs' ids, which no pair takes
+    (:func:`server.studies.controls.reserve_query_id`), so a control pair looks like any other pair."""
     source_query_id: Mapped[int | None] = mapped_column(Integer, nullable=True)
     """repeat: the query shown again."""
     clip0: Mapped[str] = mapped_column(ForeignKey("clips.sha256"))

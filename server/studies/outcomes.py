@@ -94,8 +94,9 @@ def require_comprehension(*, participant: Participant, study: Study) -> None:
 
 @writes
 def comprehension(*, session: Session, participant: Participant, study: Study, answer: str) -> bool:
-    """Record the comprehension check's answer (the first one counts; asking again returns it). A wrong answer
-    screens the participant out: their part and their run end (``failed_check``)."""
+    """Record the comprehension check's answer (the first one counts; asking again returns it). A right answer
+    assigns the participant's arm and creates their run; a wrong one screens them out (``failed_check``): they take
+    no assignment slot, have no run, and are not counted in the counts export."""
     check = study.comprehension
     if not check:
         raise HTTPException(status.HTTP_409_CONFLICT, "this study has no comprehension check")
@@ -107,6 +108,9 @@ def comprehension(*, session: Session, participant: Participant, study: Study, a
         raise HTTPException(status.HTTP_422_UNPROCESSABLE_CONTENT, f"{answer!r} is not one of the question's options")
     passed = answer == check["answer"]
     participant.comprehension_passed = passed
+    if passed and participant.finished_at is None:
+        # only now the participant takes an assignment slot and gets their run (not at consent)
+        arms.start(session=session, study=study, participant=participant)
     if not passed:
         now = utcnow()
         if participant.finished_at is None:

@@ -3,17 +3,14 @@ from __future__ import annotations
 from fastapi import APIRouter, status
 
 from server.core.deps import AdminDep, CurrentParticipant, CurrentStudy, SessionDep
-from server.core.params import PathId
 from server.core.responses import E404_STUDY, EADMIN, EPARTICIPANT
 from server.core.routing import OneHopRoute
 from server.participants.service import require_consent
-from server.studies import controls, outcomes, service, wording
+from server.studies import outcomes, service, wording
 from server.studies.models import Study
 from server.studies.schemas import (
     ComprehensionAnswerIn,
     ComprehensionOut,
-    ControlAnswerIn,
-    ControlAnswerOut,
     PageTimeIn,
     StudyAdmin,
     StudyCreate,
@@ -68,38 +65,20 @@ def list_studies(session: SessionDep, _: AdminDep) -> list[Study]:
 
 
 @router.post(
-    "/api/me/controls/{control_id}",
-    response_model=ControlAnswerOut,
-    tags=["participants"],
-    responses={**EPARTICIPANT, 404: {"description": "no such control pair for you"}, 409: {"description": "ended"}},
-)
-def answer_control(
-    control_id: PathId, data: ControlAnswerIn, participant: CurrentParticipant, study: CurrentStudy, session: SessionDep
-) -> ControlAnswerOut:
-    """The answer to a control pair (a next view with ``control: true``); once per pair."""
-    require_consent(participant)
-    ack = controls.answer(
-        session=session,
-        participant=participant,
-        study=study,
-        control_id=control_id,
-        choice=data.choice,
-        ms=data.response_ms,
-    )
-    return ControlAnswerOut(control_id=ack.control_id, choice=ack.choice, duplicate=ack.duplicate)
-
-
-@router.post(
     "/api/me/comprehension",
     response_model=ComprehensionOut,
     tags=["participants"],
-    responses={**EPARTICIPANT, 409: {"description": "no comprehension check, or already answered"}},
+    responses={
+        **EPARTICIPANT,
+        409: {"description": "no comprehension check, or every condition is full"},
+        503: {"description": "too many runs are waiting for a worker: try again later (nothing is recorded)"},
+    },
 )
 def comprehension(
     data: ComprehensionAnswerIn, participant: CurrentParticipant, study: CurrentStudy, session: SessionDep
 ) -> ComprehensionOut:
-    """Answer the study's comprehension check (once). A wrong answer screens the participant out: their run ends
-    and they are sent back with the screened-out completion code."""
+    """Answer the study's comprehension check (once). A right answer assigns the participant's condition and creates
+    their run; a wrong one screens them out (no run, no slot) and sends them back with the screened-out code."""
     require_consent(participant)
     passed = outcomes.comprehension(session=session, participant=participant, study=study, answer=data.answer)
     return ComprehensionOut(

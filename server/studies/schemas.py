@@ -242,17 +242,6 @@ class StudyAdmin(StudyPublic):
     definition_hash: str | None
 
 
-class ControlAnswerIn(Input):
-    choice: Literal["left", "right", "equal", "cant_tell"]
-    response_ms: int = Field(ge=0, le=3_600_000)
-
-
-class ControlAnswerOut(BaseModel):
-    control_id: int
-    choice: str
-    duplicate: bool
-
-
 class ComprehensionAnswerIn(Input):
     answer: str = Field(max_length=500)
 

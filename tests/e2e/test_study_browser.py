@@ -6,6 +6,7 @@ The trainer is played over the trainer HTTP API with real small mp4 clips (tests
 
 from __future__ import annotations
 
+import json
 import socket
 import threading
 import time
@@ -139,8 +140,8 @@ def test_a_failed_comprehension_check_screens_out_with_its_code(browser, live): 
     page.wait_for_url(f"{live.base}/healthz?cc={CODES['screened_out']}", timeout=10000)
     with live.app.state.sessionmaker() as s:
         (p,) = s.query(Participant).all()
-        (run,) = s.query(Run).all()
-        assert (p.comprehension_passed, p.finish_reason, run.status) == (False, "failed_check", "finished")
+        assert (p.comprehension_passed, p.finish_reason) == (False, "failed_check")
+        assert s.query(Run).count() == 0 and p.assignment_slot is None  # screened out: no run, no slot
     assert not errors
 
 
@@ -200,16 +201,27 @@ def test_a_control_pair_is_answered_in_the_page_and_is_not_a_label(browser, live
     page.keyboard.press("ArrowRight")
     page.wait_for_selector("#goal:not([hidden])")
     page.keyboard.press("1")
-    # after the second label a gold pair is due: shown before the end of the session, answered like a pair
-    page.wait_for_selector("body[data-control=true][data-ready=true]")
-    assert page.evaluate("document.body.dataset.queryId").startswith("c")
+    # after the second label a gold pair is due: shown before the end of the session, answered like a pair, and
+    # nothing the participant's page is given tells it from one
+    qc = ready_pair(page, not_query=q1)
+    assert qc not in (q0, q1) and page.evaluate("document.body.dataset.control") is None
     assert page.locator("#labels-given").inner_text() == "2 answers given so far"
+    seen = page.evaluate("fetch('/api/me/next', {credentials: 'same-origin'}).then((r) => r.text())")
+    assert "control" not in seen and "gold" not in seen and "expected" not in seen
+    view = json.loads(seen)["query"]
+    assert view["query_id"] == qc and view["position"] == 1 and view["session_size"] == 2  # "Pair 2 of 2" again
+    config = page.evaluate("document.getElementById('study-config').textContent")
+    assert "control" not in config and "gold" not in config
     page.keyboard.press("ArrowRight")
     page.wait_for_selector("body[data-screen=end]")
     assert "2 answers" in page.locator("#end-text").inner_text()  # a control pair is not a label
     assert [lab[0] for lab in live.labels()] == [q0, q1]
     with live.app.state.sessionmaker() as s:
         (ctl,) = s.query(ControlPair).all()
-        assert ctl.kind == "gold" and ctl.choice == "right" and ctl.agrees == (ctl.expected == "right")
+        assert ctl.kind == "gold" and ctl.choice == "right" and ctl.public_id == qc
+        # the right answer is the side, as shown, with the higher true return (clip0 is shown on the left)
+        assert ctl.true_return0 != ctl.true_return1
+        assert ctl.expected == ("left" if ctl.true_return0 > ctl.true_return1 else "right")
+        assert ctl.agrees == (ctl.expected == "right")
     assert trainer.session_labels(0)["complete"] and len(trainer.session_labels(0)["labels"]) == 2
     assert not errors

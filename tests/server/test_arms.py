@@ -310,3 +310,30 @@ def test_training_is_complete_moves_a_within_subject_participant_to_the_next_arm
     # the labels of the first arm still count for it
     counts = client.get("/api/admin/studies/demo/export/counts", params={"format": "json"}, headers=ADMIN).json()
     assert {r["arm"]: r["counts"] for r in counts["rows"]} == {runs[0].arm: {"d1": 2}, runs[1].arm: {"d1": 0}}
+
+
+def test_behaviour_truth_reads_the_current_runs_latest_session_not_an_earlier_arms(client, app):
+    """Within-subject: arm 1 reached session 1; arm 2's session 0 is the participant's latest session, so the
+    simulated participant's stopping rule must judge arm 2's behaviour clips."""
+    from tests.server.test_researcher import show_behaviour
+
+    body = study_body(arms=TWO_ARMS, assignment="within", queries_per_session=2)
+    assert client.post("/api/admin/studies", json=body, headers=ADMIN).status_code == 201
+    c = consent(app, "b1")
+    run = claim(client)
+    for index in (0, 1):
+        upload_session(client, run, index=index, size=2, seed=index)
+        show_behaviour(client, run, index, [0.0, 0.0], seed=index)
+        for _ in range(2):
+            q = c.get("/api/me/next").json()["query"]
+            r = c.post("/api/me/labels", json={"query_id": q["query_id"], "choice": "left", "response_ms": 5})
+            assert r.is_success, r.text
+        if index == 0:
+            assert c.post("/api/me/decision", json={"decision": "continue"}).is_success
+    assert c.post("/api/me/decision", json={"decision": "complete"}).json()["state"] == "waiting"
+    url = "/api/admin/studies/demo/participants/b1/behaviour"
+    assert client.get(url, headers=ADMIN).json() == {"session_index": None, "success": []}  # arm 2: nothing yet
+    second = claim(client, "w2")
+    upload_session(client, second, index=0, size=2, seed=5)
+    show_behaviour(client, second, 0, [1.0, 0.0, 1.0], seed=5)
+    assert client.get(url, headers=ADMIN).json() == {"session_index": 0, "success": [1.0, 0.0, 1.0]}

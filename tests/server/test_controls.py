@@ -13,7 +13,8 @@ import pytest
 from fastapi.testclient import TestClient
 from sqlalchemy import func, select
 
-from server.core.all_models import ControlPair, Label
+from server.core.all_models import ControlPair, Label, QueryPair
+from server.main import create_app
 from tests.server.conftest import ADMIN, fake_mp4, study_body
 from tests.server.test_api import claim
 from trainer.teachers import make_teacher
@@ -52,6 +53,19 @@ def upload(client: TestClient, run: dict, index: int, returns: list[tuple[float,
         assert client.post(f"/api/trainer/runs/{rid}/sessions/{index}/pairs", json=pair, headers=h).status_code == 204
 
 
+def truth(client: TestClient, query_id: int) -> dict:
+    """What the admin truth endpoint says of the pair a view showed as ``query_id`` (``control``: its kind for a
+    control pair, None for a pair)."""
+    r = client.get(f"/api/admin/queries/{query_id}/truth", headers=ADMIN)
+    assert r.status_code == 200, r.text
+    return r.json()
+
+
+def answer(c: TestClient, q: dict, choice: str) -> None:
+    r = c.post("/api/me/labels", json={"query_id": q["query_id"], "choice": choice, "response_ms": 5})
+    assert r.is_success, r.text
+
+
 CONTROLS = {"gold_rate": 0.5, "repeat_rate": 0.25, "gold_margin": 10.0, "flag_below": 0.75, "flag_min_answers": 2}
 
 
@@ -63,37 +77,54 @@ def test_controls_are_mixed_in_at_the_rate_and_never_reach_the_worker(client, ap
     # returns 0, 20, 40, ...: any two clips from different pairs' segments 0 differ by at least the margin of 10
     upload(client, run, 0, [(20.0 * i, 20.0 * i + 5.0) for i in range(4)], seed=1)
     seen: list[tuple[str, int]] = []  # (kind, position) in the order the page showed them
+    pair_ids: list[int] = []
+    control_ids: list[int] = []
+    keys: set[str] = set()
     while True:
         nxt = c.get("/api/me/next").json()
         if nxt["state"] != "query":
             break
         q = nxt["query"]
-        if q["control"]:
-            t = client.get(f"/api/admin/controls/{q['query_id']}/truth", headers=ADMIN).json()
-            assert "true_return" not in str(nxt)  # the participant's view carries no returns
-            seen.append((t["kind"], q["position"]))
-            if t["kind"] == "gold":  # the right answer: the side, as shown, with the higher true return
+        # a control pair's view is any pair's: the same keys, an id of the same space, the same answer endpoint
+        keys = keys or set(q)  # the first view is a pair's
+        assert set(q) == keys and "true_return" not in str(nxt) and "control" not in str(nxt)
+        assert 0 <= q["position"] < q["session_size"] == 4  # the counter never passes the session's size
+        t = truth(client, q["query_id"])
+        if t["control"]:
+            seen.append((t["control"], q["position"]))
+            if t["control"] == "gold":  # the right answer: the side, as shown, with the higher true return
                 assert abs(t["true_return_left"] - t["true_return_right"]) >= 10.0
                 choice = "left" if t["true_return_left"] > t["true_return_right"] else "right"
+                assert t["expected"] == choice
             else:
                 choice = "left"
-            r = c.post(f"/api/me/controls/{q['query_id']}", json={"choice": choice, "response_ms": 700})
-            assert r.status_code == 200 and not r.json()["duplicate"], r.text
-            again = c.post(f"/api/me/controls/{q['query_id']}", json={"choice": choice, "response_ms": 700})
-            assert again.json()["duplicate"]
+            body = {"query_id": q["query_id"], "choice": choice, "response_ms": 700}
+            r = c.post("/api/me/labels", json=body)
+            assert r.status_code == 201 and not r.json()["duplicate"], r.text
+            again = c.post("/api/me/labels", json=body)
+            assert again.status_code == 200 and again.json()["duplicate"]
             other = "right" if choice == "left" else "left"
-            assert (
-                c.post(f"/api/me/controls/{q['query_id']}", json={"choice": other, "response_ms": 1}).status_code == 409
-            )
-            # a control's id is no label's query: the labels endpoint does not know it as this participant's
+            assert c.post("/api/me/labels", json={**body, "choice": other}).status_code == 409
+            control_ids.append(q["query_id"])
             continue
+        pair_ids.append(q["query_id"])
         seen.append(("pair", q["position"]))
         r = c.post("/api/me/labels", json={"query_id": q["query_id"], "choice": "right", "response_ms": 900})
         assert r.status_code == 201, r.text
     assert nxt["state"] == "session_end"
     # by hand: after label n of the session, gold due when floor(n / 2) exceeds the golds so far (n = 2, 4), a repeat
-    # when floor(n / 4) does (n = 4); each is shown before the next pair (or the end page)
-    assert seen == [("pair", 0), ("pair", 1), ("gold", 2), ("pair", 2), ("pair", 3), ("gold", 4), ("repeat", 4)]
+    # when floor(n / 4) does (n = 4); each is shown before the next pair (or the end page), at the next pair's place
+    # (the last pair's after the last label)
+    assert seen == [("pair", 0), ("pair", 1), ("gold", 2), ("pair", 2), ("pair", 3), ("gold", 3), ("repeat", 3)]
+    # the controls' ids are of the pairs' space and no pair's: taken from its counter, so the next pair's id follows
+    assert len(set(pair_ids + control_ids)) == 7 and min(control_ids) > min(pair_ids)
+    with app.state.sessionmaker() as s:
+        repeat = s.scalar(select(ControlPair).where(ControlPair.kind == "repeat"))
+        assert repeat is not None and repeat.source_query_id == pair_ids[0]  # not one of the last three answered
+    upload(client, run, 1, [(1.0, 2.0)], seed=2)
+    with app.state.sessionmaker() as s:
+        newest = s.scalar(select(func.max(QueryPair.id)))
+    assert newest > max(control_ids)
     # the worker sees the four labels of its four pairs, nothing else
     h = {"Authorization": f"Bearer {run['token']}"}
     got = client.get(f"/api/trainer/runs/{run['run_id']}/sessions/0/labels", headers=h).json()
@@ -124,11 +155,10 @@ def test_a_participant_below_the_threshold_is_flagged_and_kept(client, app):
         upload(client, run, 0, [(20.0 * i, 20.0 * i + 5.0) for i in range(4)], seed=7 if wrong else 3)
         while (nxt := c.get("/api/me/next").json())["state"] == "query":
             q = nxt["query"]
-            if q["control"]:
-                t = client.get(f"/api/admin/controls/{q['query_id']}/truth", headers=ADMIN).json()
+            t = truth(client, q["query_id"])
+            if t["control"]:
                 best = "left" if t["true_return_left"] > t["true_return_right"] else "right"
-                choice = {"left": "right", "right": "left"}[best] if wrong else best
-                assert c.post(f"/api/me/controls/{q['query_id']}", json={"choice": choice, "response_ms": 5}).is_success
+                answer(c, q, {"left": "right", "right": "left"}[best] if wrong else best)
             else:
                 c.post("/api/me/labels", json={"query_id": q["query_id"], "choice": "left", "response_ms": 5})
     text = client.get("/api/admin/studies/demo/export/quality", headers=ADMIN).text
@@ -144,11 +174,18 @@ def test_a_participant_below_the_threshold_is_flagged_and_kept(client, app):
     assert page.text.count("status-flagged") == 1 and "1.00 of 2" in page.text and "0.00 of 2" in page.text
 
 
-def test_the_mistake_teacher_agrees_with_gold_about_nine_times_in_ten(client, app):
+def test_the_mistake_teacher_agrees_with_gold_about_nine_times_in_ten(settings):
     """A scripted participant answering through the mistake teacher (eps 0.1: each answer flipped with probability
     0.1) on 96 gold pairs (gold_rate 1: one after every label): its agreement is 1 - 0.1 = 0.9 in expectation,
     binomial sd sqrt(0.9 * 0.1 / 96) = 0.031; the range 0.78-0.98 is about -3.9 to +2.6 sd (the seed is fixed, so
     the figure is the same every run)."""
+    # 192 answers at test speed: gold answers go through the labels endpoint and its rate limit like any answer
+    app = create_app(settings.model_copy(update={"label_burst": 10**9}))
+    with TestClient(app) as client:
+        mistake_teacher_study(client, app)
+
+
+def mistake_teacher_study(client: TestClient, app) -> None:
     body = study_body(queries_per_session=12, feedback_budget=96, controls={"gold_rate": 1.0, "gold_margin": 10.0})
     assert client.post("/api/admin/studies", json=body, headers=ADMIN).status_code == 201
     c = consent(app, "scripted")
@@ -159,11 +196,10 @@ def test_the_mistake_teacher_agrees_with_gold_about_nine_times_in_ten(client, ap
         upload(client, run, index, [(20.0 * i + index, 20.0 * i + index + 5.0) for i in range(12)], seed=index + 10)
         while (nxt := c.get("/api/me/next").json())["state"] == "query":
             q = nxt["query"]
-            if q["control"]:
-                t = client.get(f"/api/admin/controls/{q['query_id']}/truth", headers=ADMIN).json()
+            t = truth(client, q["query_id"])
+            if t["control"]:
                 ans = teacher.label(np.array([[t["true_return_left"]]]), np.array([[t["true_return_right"]]]))
-                choice = "right" if float(ans.labels[0]) == 1.0 else "left"
-                assert c.post(f"/api/me/controls/{q['query_id']}", json={"choice": choice, "response_ms": 5}).is_success
+                answer(c, q, "right" if float(ans.labels[0]) == 1.0 else "left")
                 gold += 1
             else:
                 c.post("/api/me/labels", json={"query_id": q["query_id"], "choice": "left", "response_ms": 5})
@@ -189,27 +225,30 @@ def test_bad_controls_are_refused(client):
 
 @pytest.mark.parametrize("kind", ["gold", "repeat", "tie"])
 def test_no_control_is_made_without_material(client, app, kind):
-    """A gold pair needs two clips whose returns differ by the margin; a repeat needs an answered left/right pair
-    whose two segments' true returns differ (of a tie no answer is more right than the other)."""
+    """A gold pair needs two clips whose returns differ by the margin; a repeat needs an answered left/right pair,
+    not one of the last three answered, whose two segments' true returns differ (of a tie no answer is more right
+    than the other)."""
     rate = {"gold_rate": 1.0} if kind == "gold" else {"repeat_rate": 1.0}
     body = study_body(
-        queries_per_session=2,
+        queries_per_session=5,
         controls={**rate, "gold_margin": 1000.0},
         allowed_answers=["left", "right", "equal", "cant_tell"],
     )
     assert client.post("/api/admin/studies", json=body, headers=ADMIN).status_code == 201
     c = consent(app, "x")
     run = claim(client)
-    upload(client, run, 0, [(2.0, 2.0), (3.0, 3.0)] if kind == "tie" else [(1.0, 2.0), (3.0, 4.0)], seed=5)
-    choices = iter(["equal", "left"] if kind == "repeat" else ["left", "left"])
+    returns = [(2.0 + i, 2.0 + i) for i in range(5)] if kind == "tie" else [(1.0 + i, 2.0 + i) for i in range(5)]
+    upload(client, run, 0, returns, seed=5)
+    choices = iter(["equal", "left", "left", "left", "left"] if kind == "repeat" else ["left"] * 5)
     while (nxt := c.get("/api/me/next").json())["state"] == "query":
         q = nxt["query"]
-        if q["control"]:
-            c.post(f"/api/me/controls/{q['query_id']}", json={"choice": "left", "response_ms": 5})
+        if truth(client, q["query_id"])["control"]:
+            answer(c, q, "left")
             continue
-        c.post("/api/me/labels", json={"query_id": q["query_id"], "choice": next(choices), "response_ms": 5})
+        answer(c, q, next(choices))
     with app.state.sessionmaker() as s:
         made = [k for (k,) in s.execute(select(ControlPair.kind))]
-    # gold: no two clips 1000 apart, none made; repeat: the first answer was 'equal' (not repeatable), so only
-    # after the second label (a 'left') is there one to repeat; ties: never
+    # gold: no two clips 1000 apart, none made; repeat: the first answer was 'equal' (not repeatable) and the last
+    # three answered pairs are never repeated, so only after the fifth label is there one (the second pair); ties:
+    # never
     assert made == (["repeat"] if kind == "repeat" else [])

@@ -150,7 +150,10 @@ class World:
 
 @pytest.fixture
 def world(app, client, settings) -> World:
-    assert client.post("/api/admin/studies", json=study_body(), headers=ADMIN).status_code == 201
+    # with control pairs (none ever due at this rate), so that an answer to an id that is no pair is looked up as a
+    # control pair's (case_controls)
+    body = study_body(controls={"gold_rate": 0.01, "gold_margin": 1e9})
+    assert client.post("/api/admin/studies", json=body, headers=ADMIN).status_code == 201
     r = client.post("/api/admin/studies", json=study_body(slug="other", title="Other"), headers=ADMIN)
     assert r.status_code == 201
     a, b = client, TestClient(app)
@@ -308,6 +311,7 @@ def case_labels(w: World) -> None:
                 r = w.a.post("/api/me/labels", json={"query_id": q, "choice": choice, "response_ms": 5})
                 assert r.status_code == 404, f"B's query {q}, {choice}: {r.status_code} {r.text}"
                 assert detail(r).replace(str(q), "N") == detail(missing).replace("999999", "N")
+    case_controls(w)  # B's control pair, answered like a pair (issue 17)
 
 
 def page_of_nobody(w: World, method: str, url: str, expected: int, **kw: Any) -> None:
@@ -368,10 +372,11 @@ def case_task_page(w: World) -> None:
 
 
 def case_controls(w: World) -> None:
-    """POST /api/me/controls/{control_id} (issue 17): B's control pair is 404 to A, exactly like one that does not
-    exist, and stays unanswered."""
+    """POST /api/me/labels with the id of B's control pair (issue 17: shown under an id of the pairs' space and
+    answered at the labels endpoint): 404 to A, exactly like an id that does not exist, and it stays unanswered."""
     from server.core.all_models import ControlPair
     from server.core.models_base import utcnow
+    from server.studies.controls import reserve_query_id
 
     with w.app.state.sessionmaker() as s:
         run_b = s.scalar(select(Run).where(Run.participant_id == w.pid_b))
@@ -382,6 +387,7 @@ def case_controls(w: World) -> None:
             session_id=fs_b.id,
             after_labels=1,
             kind="gold",
+            public_id=reserve_query_id(s),
             clip0=w.clips_b[0],
             clip1=w.clips_b[1],
             swapped=False,
@@ -390,14 +396,18 @@ def case_controls(w: World) -> None:
         )
         s.add(ctl)
         s.commit()
-        ctl_id = ctl.id
+        ctl_id = ctl.public_id
     body = {"choice": "left", "response_ms": 5}
-    api_needs_a_cookie(w, lambda c: c.post(f"/api/me/controls/{ctl_id}", json=body), "POST a control answer")
     with w.unchanged("A answering B's control pair"):
-        missing = w.a.post("/api/me/controls/999999", json=body)
-        r = w.a.post(f"/api/me/controls/{ctl_id}", json=body)
+        missing = w.a.post("/api/me/labels", json={**body, "query_id": 999999})
+        r = w.a.post("/api/me/labels", json={**body, "query_id": ctl_id})
     assert missing.status_code == r.status_code == 404
     assert r.json()["detail"].replace(str(ctl_id), "N") == missing.json()["detail"].replace("999999", "N")
+    with w.app.state.sessionmaker() as s:
+        left = s.scalar(select(ControlPair).where(ControlPair.public_id == ctl_id))
+        assert left is not None and left.answered_at is None
+        s.delete(left)  # B would be shown it next: the later cases expect B's session as it was
+        s.commit()
 
 
 def case_comprehension(w: World) -> None:
@@ -419,7 +429,6 @@ def case_page_time(w: World) -> None:
 
 
 SWEEP: dict[tuple[str, str], Callable[[World], None]] = {
-    ("POST", "/api/me/controls/{control_id}"): case_controls,
     ("POST", "/api/me/comprehension"): case_comprehension,
     ("POST", "/api/me/page-time"): case_page_time,
     ("GET", "/api/studies/{slug}"): case_study,
@@ -440,7 +449,6 @@ SWEEP: dict[tuple[str, str], Callable[[World], None]] = {
 TAKES_IDS = {
     ("GET", "/api/clips/{sha}.mp4"),
     ("POST", "/api/me/labels"),
-    ("POST", "/api/me/controls/{control_id}"),
     ("POST", "/api/me/page-time"),
 }
 """The participant routes that take ids of stored objects; their cases try B's."""

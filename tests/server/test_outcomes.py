@@ -6,11 +6,12 @@ from __future__ import annotations
 from datetime import UTC, datetime
 
 import pytest
+from fastapi.testclient import TestClient
 from sqlalchemy import func, select
 
 from server.core.all_models import Label, Participant, Run, Study
 from server.studies.outcomes import code_for, outcome_of, redirect_url
-from tests.server.conftest import ADMIN, study_body
+from tests.server.conftest import ADMIN, WORKER, study_body
 from tests.server.test_api import claim, upload_session
 
 CODES = {"completed": "C1", "stopped": "C2", "screened_out": "C3", "technical": "C4"}
@@ -59,10 +60,11 @@ def test_pairs_wait_for_the_check_and_a_wrong_answer_screens_out(client, app):
     assert client.post("/api/admin/studies", json=body, headers=ADMIN).status_code == 201
     assert client.post("/api/studies/demo/enter", json={"PROLIFIC_PID": "p1"}).status_code == 200
     assert client.post("/api/me/consent", json={"agree": True, "consent_version": "1"}).status_code == 200
-    upload_session(client, claim(client), size=2)
-    q = client.get("/api/me/next").json()["query"]
-    r = client.post("/api/me/labels", json={"query_id": q["query_id"], "choice": "left", "response_ms": 5})
-    assert r.status_code == 403 and "question about the keys" in r.json()["detail"]
+    # no run before the check: nothing for a worker to claim, the page waits, a label has no pair to name
+    assert client.get("/api/me/next").json()["state"] == "waiting"
+    assert client.post("/api/trainer/claim", json={"worker_id": "w1"}, headers=WORKER).status_code == 204
+    r = client.post("/api/me/labels", json={"query_id": 1, "choice": "left", "response_ms": 5})
+    assert r.status_code == 404
     r = client.post("/api/me/comprehension", json={"answer": "the space bar"})
     assert r.status_code == 422 and "not one of" in r.json()["detail"]
     with app.state.sessionmaker() as s:
@@ -73,11 +75,45 @@ def test_pairs_wait_for_the_check_and_a_wrong_answer_screens_out(client, app):
     # the first answer counts: asking again says the same, and the participant's part has ended
     assert client.post("/api/me/comprehension", json={"answer": "right arrow"}).json()["passed"] is False
     me = client.get("/api/me").json()
-    assert me["finished"] and me["finish_reason"] == "failed_check"
+    assert me["finished"] and me["finish_reason"] == "failed_check" and not me["has_run"]
     with app.state.sessionmaker() as s:
-        assert s.scalar(select(Run.status)) == "finished"
+        assert s.scalar(select(func.count()).select_from(Run)) == 0
     page = client.get("/study/demo")
     assert 'href="https://app.prolific.com/done?cc=C3"' in page.text and "not for you this time" in page.text
+
+
+def test_the_screened_out_take_no_slot_and_are_not_counted(client, app):
+    """Blocked arms with a check: a participant who fails it takes no assignment slot and no run, the next one who
+    passes takes slot 0; the counts export (Table 6) has no cell for the screened out, not even one that has a run
+    (made at consent before the check moved the run's creation)."""
+    arms = [{"name": "pebble", "algo": "pebble"}, {"name": "adloss", "algo": "adloss"}]
+    body = study_body(comprehension=CHECK, arms=arms, block_size=2)
+    assert client.post("/api/admin/studies", json=body, headers=ADMIN).status_code == 201
+    answers = {"f1": "left arrow", "ok1": "right arrow", "f2": "left arrow", "ok2": "right arrow"}
+    for pid, answer in answers.items():
+        c = TestClient(app)
+        assert c.post("/api/studies/demo/enter", json={"PROLIFIC_PID": pid}).status_code == 200
+        assert c.post("/api/me/consent", json={"agree": True, "consent_version": "1"}).status_code == 200
+        assert c.post("/api/me/comprehension", json={"answer": answer}).status_code == 200
+    with app.state.sessionmaker() as s:
+        got = {p.external_id: (p.assignment_slot, p.arm) for p in s.scalars(select(Participant))}
+        runs = {p: n for p, n in s.execute(select(Run.participant_id, func.count(Run.id)).group_by(Run.participant_id))}
+        ids = {p.external_id: p.id for p in s.scalars(select(Participant))}
+    assert got["f1"] == (None, None) and got["f2"] == (None, None)
+    assert {got["ok1"][0], got["ok2"][0]} == {0, 1} and {got["ok1"][1], got["ok2"][1]} == {"pebble", "adloss"}
+    assert runs == {ids["ok1"]: 1, ids["ok2"]: 1}
+
+    def counted() -> set[str]:
+        j = client.get("/api/admin/studies/demo/export/counts", params={"format": "json"}, headers=ADMIN).json()
+        return {pid for row in j["rows"] for pid in row["counts"]}
+
+    assert counted() == {"ok1", "ok2"}
+    # a screened-out participant who has a run (consent made it, before the check did): still no cell
+    with app.state.sessionmaker() as s:
+        p = s.get(Participant, ids["ok2"])
+        p.finished_at, p.finish_reason = NOW, "failed_check"
+        s.commit()
+    assert counted() == {"ok1"}
 
 
 def test_a_right_answer_lets_the_participant_label(client):

@@ -156,16 +156,22 @@ def test_oracle_labels_of_a_separable_set_give_over_90_percent_held_out_accuracy
     data = separable_data()
     ev = held_out_of(data, 10, 300, seed=0)
     assert isinstance(ev, HeldOut) and ev.x.shape == (2, 300, 10, 5)
-    for algo in ("pebble", "adloss"):
-        cfg = TrainConfig(algo=algo, seed=0, segment_length=10, ensemble=2, reward_batch=32, ad_window=2, ad_batch=32)
-        cfg.lambda_ad = 0.01
+    # ADLoss as the bench runs it: normalised Eq. 7 targets at the configured weight (Table 5's lambda 20)
+    assert TrainConfig().lambda_ad == 20.0
+    for algo, target in (("pebble", "raw"), ("adloss", "normalized")):
+        cfg = TrainConfig(
+            algo=algo, seed=0, segment_length=10, ensemble=2, reward_batch=32, ad_window=2, ad_batch=32,
+            ad_target=target,
+        )  # fmt: skip
         rows = run_method(data, cfg, [20, 60], ev)
         assert [r["budget"] for r in rows] == [20, 60]
         assert rows[-1]["accuracy"] > 0.9, (algo, rows)
         assert rows[-1]["spearman"] > 0.9 and rows[-1]["auc"] > 0.9
+        if algo == "adloss":  # the term was really there, at full weight
+            assert math.isfinite(rows[-1]["grad_ad"]) and rows[-1]["grad_ad"] > 0
 
 
-def test_an_untrained_direction_scores_near_chance():
+def test_a_learnt_reward_scored_against_the_inverted_truth_is_wrong_on_nearly_every_pair():
     # the same pairs against an inverted truth: a model that learnt the reward is wrong on nearly all of them
     data = separable_data()
     ev = held_out_of(data, 10, 300, seed=0)
@@ -233,7 +239,9 @@ def test_smoke_protocol_generates_trains_evaluates_and_reports(tmp_path, capsys)
     surf = [r for r in rows if r["method"] == "surf"]
     assert all(r["epochs"] == "2" for r in surf)  # SURF's own schedule
     assert all(float(r["grad_aux"]) > 0 for r in rows if r["method"] == "adloss-norm")
-    assert all(float(r["grad_aux"]) >= 0 for r in surf)  # 0 when no pseudo-label is confident enough
+    # measured (finite); at this tiny scale no pseudo-label reaches tau, so it is 0 here: the value is checked on
+    # the separable set (test_surf_and_its_zero_weight_control_...)
+    assert all(math.isfinite(float(r["grad_aux"])) for r in surf)
     assert all(r["grad_aux"] == "nan" for r in rows if r["method"] == "pebble")  # no auxiliary term
     # the report: tables per metric, paired tables against PEBBLE and SURF, labels to reach, a PNG per task
     for heading in ("## window-open", "### held-out preference accuracy", "### Spearman of segment returns",
@@ -311,6 +319,27 @@ def test_data_is_cached_once_per_task_seed_and_settings(tmp_path):
     assert np.all(hidden.obs[..., 36:39] == 0) and np.any(data.obs[..., 36:39] != 0)
 
 
+def test_surf_and_its_zero_weight_control_share_the_schedule_and_differ_only_in_the_term():
+    from trainer.lab.reward_bench import train_config
+
+    opts = RewardBenchOptions(surf_reward_update=6, reward_batch=32, ensemble=2, segment_length=10)
+    control = parse_method("surf-l0")
+    assert control == Method("surf-l0", "surf", "raw", 0.0)
+    assert train_config(opts, control, "window-open", 0).surf_lambda == 0.0
+    assert train_config(opts, parse_method("surf"), "window-open", 0).surf_lambda == 1.0  # Table 4's lambda
+    data = separable_data()
+    ev = held_out_of(data, 10, 300, seed=0)
+    base = dict(seed=0, segment_length=10, ensemble=2, reward_batch=32, surf_reward_update=6)
+    surf = run_method(data, TrainConfig(algo="surf", **base), [20, 60], ev)
+    l0 = run_method(data, TrainConfig(algo="surf", surf_lambda=0.0, **base), [20, 60], ev)
+    assert [r["epochs"] for r in surf] == [r["epochs"] for r in l0] == [6, 6]  # SURF's schedule, no 97% stop
+    # on a separable set the model is confident: some pseudo-labels pass tau 0.95 and the term has a gradient
+    assert math.isfinite(surf[-1]["grad_surf"]) and surf[-1]["grad_surf"] > 0, surf
+    # weight 0: the term is computed (same random draws) but contributes exactly nothing
+    assert all(r["grad_surf"] == 0.0 for r in l0)
+    assert surf[-1]["accuracy"] > 0.9 and l0[-1]["accuracy"] > 0.9
+
+
 def test_surf_in_the_bench_keeps_a_pool_of_ten_times_each_sessions_queries(monkeypatch):
     from trainer.aux_terms import PersistentPairPool
 
@@ -345,3 +374,128 @@ def test_every_option_has_a_docstring_and_the_dispatcher_knows_the_command(capsy
     with pytest.raises(SystemExit):
         prefstudy_main(["reward-bench", "--help"])
     assert "--report-only" in capsys.readouterr().out
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# No held-out leak: the splits never share a placement
+# ---------------------------------------------------------------------------------------------------------------
+
+
+def segment_keys(data: BenchData, split: str, length: int) -> set[bytes]:
+    """Every ``length``-step segment (obs and actions) of ``split``'s trajectories, as bytes."""
+    part = data.part(split)
+    x = np.concatenate([part.obs, part.act], -1)
+    return {x[i, t : t + length].tobytes() for i in range(part.n) for t in range(x.shape[1] - length + 1)}
+
+
+def test_no_held_out_segment_equals_a_training_or_policy_segment(tmp_path):
+    # seed 42: drawing every reset's placement from all 50 (the earlier scheme) gives the training and the held-out
+    # expert trajectory the same placement, and the deterministic expert then the same trajectory, bit for bit
+    spec = DataSpec("window-open", 42, episode_length=20, per_level=1, test_per_level=1, k=1)
+    data, _ = load_or_generate(spec, None)
+    held = segment_keys(data, "test", 8)
+    assert len(held) == 6 * 13  # no two held-out segments alike either
+    assert not held & segment_keys(data, "train", 8)
+    assert not held & segment_keys(data, "policy", 8)
+
+
+def test_placements_are_disjoint_between_splits_by_hand():
+    from trainer.lab.reward_data import placements
+
+    rng = np.random.default_rng(0)
+    got = placements({"train": 18, "test": 12, "policy": 5}, 50, rng)
+    assert [len(got[k]) for k in ("train", "test", "policy")] == [18, 12, 5]
+    assert len({p for v in got.values() for p in v}) == 35  # all fit: every trajectory its own placement
+    # more trajectories than placements: blocks in proportion (10 x 6/12 = 5, 10 x 4/12 = 3.33, 10 x 2/12 = 1.67
+    # -> 5, 3, 1, plus the largest remainder to policy: 5, 3, 2), each split cycling through its own block
+    got = placements({"train": 6, "test": 4, "policy": 2}, 10, rng)
+    blocks = {k: set(v) for k, v in got.items()}
+    assert [len(blocks[k]) for k in ("train", "test", "policy")] == [5, 3, 2]
+    assert not (blocks["train"] & blocks["test"]) and not (blocks["train"] | blocks["test"]) & blocks["policy"]
+    assert got["train"][5] == got["train"][0] and got["test"][3] == got["test"][0]
+    with pytest.raises(ValueError, match="3 splits need disjoint placements but the task has only 2"):
+        placements({"train": 1, "test": 1, "policy": 1}, 2, rng)
+
+
+def test_goal_hidden_expert_reads_the_goal_observable_observation_of_the_same_placement():
+    import warnings
+
+    import metaworld.policies
+
+    from trainer.envs import MetaWorldEnv
+    from trainer.lab.reward_data import expert_input
+
+    # sweep-into's scripted expert steers by the goal: with the goal zeroed it would act differently
+    hidden = MetaWorldEnv("sweep-into", seed=3, obs_mode="goal-hidden")
+    seen = MetaWorldEnv("sweep-into", seed=3, obs_mode="goal-observable")
+    policy = metaworld.policies.SawyerSweepIntoV3Policy()
+    obs_h, _ = hidden.reset()
+    seen.restore(hidden.episode_context(), hidden.physics_state())  # the same placement and state, goal visible
+    obs_o = seen._env._get_obs().astype(np.float32)
+    assert np.all(obs_h[36:39] == 0) and np.any(obs_o[36:39] != 0)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", UserWarning)
+        blind = 0
+        for _ in range(120):
+            np.testing.assert_allclose(expert_input(hidden, obs_h, True), obs_o.astype(np.float64), atol=1e-6)
+            a = np.clip(policy.get_action(expert_input(hidden, obs_h, True)), -1, 1)
+            # the same action up to the float32 rounding of the goal in the observable observation
+            np.testing.assert_allclose(a, np.clip(policy.get_action(obs_o.astype(np.float64)), -1, 1), atol=1e-4)
+            blind += int(np.abs(np.clip(policy.get_action(obs_h.astype(np.float64)), -1, 1) - a).max() > 1e-2)
+            obs_h, *_ = hidden.step(a)
+            obs_o, *_ = seen.step(a)
+    assert blind > 0  # the expert does read the goal: the zeroed observation would have made it act otherwise
+    hidden.close()
+    seen.close()
+
+
+def test_goal_hidden_reset_seed_fixes_the_placement():
+    from trainer.envs import MetaWorldEnv
+
+    env = MetaWorldEnv("window-open", seed=0, obs_mode="goal-hidden")
+    env.reset(seed=7)
+    first = env.episode_context()
+    env.reset()
+    other = env.episode_context()
+    env.reset(seed=7)
+    assert np.array_equal(env.episode_context(), first) and not np.array_equal(other, first)
+    env.close()
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# Merging runs split over processes
+# ---------------------------------------------------------------------------------------------------------------
+
+
+def test_runs_split_by_task_merge_into_the_report_of_one_run(tmp_path):
+    import io
+
+    both = smoke(tmp_path, "both", tasks="window-open,button-press", methods="pebble,adloss-norm", seeds=1)
+    whole = run_bench(both, log=io.StringIO()).read_text()
+    for name, task in (("a", "window-open"), ("b", "button-press")):
+        run_bench(smoke(tmp_path, name, tasks=task, methods="pebble,adloss-norm", seeds=1), log=io.StringIO())
+    merged = smoke(tmp_path, "merged", merge=f"{tmp_path / 'a'},{tmp_path / 'b'}")
+    text = report_only(merged).read_text()
+    assert table_lines(text) == table_lines(whole)
+    assert summary_without_wall(tmp_path / "merged" / "summary.csv") == summary_without_wall(
+        tmp_path / "both" / "summary.csv"
+    )
+    meta = json.loads((tmp_path / "merged" / "bench.json").read_text())
+    assert meta["options"]["tasks"] == "window-open,button-press" and len(meta["merged_from"]) == 2
+    assert "summed over the 2 merged runs" in text
+    # a rerun of the whole with the merged directory as --out finds every job done
+    log = io.StringIO()
+    run_bench(smoke(tmp_path, "merged", tasks="window-open,button-press", methods="pebble,adloss-norm", seeds=1),
+              log=log)  # fmt: skip
+    assert log.getvalue().startswith("2 of 2 (task, seed) jobs already in")
+    # refusals: the same job twice, other settings, one directory, merge without --report-only
+    with pytest.raises(ValueError, match="window-open seed 0 is in both"):
+        report_only(smoke(tmp_path, "x", merge=f"{tmp_path / 'a'},{tmp_path / 'both'}"))
+    run_bench(smoke(tmp_path, "c", tasks="button-press", methods="pebble,adloss-norm", seeds=1, reward_epochs=1),
+              log=io.StringIO())  # fmt: skip
+    with pytest.raises(ValueError, match=r"other settings than .*: reward_epochs"):
+        report_only(smoke(tmp_path, "x", merge=f"{tmp_path / 'a'},{tmp_path / 'c'}"))
+    with pytest.raises(ValueError, match="at least two run directories"):
+        report_only(smoke(tmp_path, "x", merge=str(tmp_path / "a")))
+    with pytest.raises(ValueError, match="--merge only goes with --report-only"):
+        run_bench(smoke(tmp_path, "x", merge=f"{tmp_path / 'a'},{tmp_path / 'b'}"), log=io.StringIO())

@@ -104,6 +104,9 @@ class RewardBenchOptions:
     """torch threads."""
     progress: bool = True
     """Print a line per (task, seed) with the time left."""
+    merge: str = ""
+    """With --report-only: comma-separated --out directories of runs with the same settings on other (task, seed)
+    jobs (e.g. the tasks split over two processes), merged into --out's summary.csv and bench.json first."""
 
 
 @dataclass(frozen=True)
@@ -433,6 +436,8 @@ def run_bench(o: RewardBenchOptions, log=None) -> Path:
     """Run everything and write the report; returns report.md's path. ``log``: a text stream for progress."""
     log = sys.stderr if log is None else log
     tasks, methods, budgets = check_options(o)
+    if o.merge:
+        raise ValueError("--merge only goes with --report-only (it merges finished runs; it runs nothing)")
     if o.threads:
         torch.set_num_threads(o.threads)
     out, cache = Path(o.out), Path(o.cache)
@@ -498,7 +503,7 @@ def run_bench(o: RewardBenchOptions, log=None) -> Path:
     return write_report(out, rows, o, [m.name for m in methods], budgets, meta)
 
 
-RESULT_OPTIONS = ("out", "cache", "seeds", "first_seed", "tasks", "threads", "progress")
+RESULT_OPTIONS = ("out", "cache", "seeds", "first_seed", "tasks", "threads", "progress", "merge")
 """Options that do not change any (task, seed) result: a rerun with only these changed continues an earlier one."""
 
 
@@ -510,9 +515,8 @@ def earlier_rows(out: Path, o: RewardBenchOptions, methods: list[Method], budget
         return []
     old = json.loads(bench.read_text())
     now = asdict(o)
-    same = all(old["options"].get(k) == now[k] for k in now if k not in RESULT_OPTIONS)
     if (
-        not same
+        differing_options(old["options"], now)
         or old.get("budgets") != budgets
         or [m["name"] for m in old.get("methods", [])] != [m.name for m in methods]
     ):
@@ -523,6 +527,50 @@ def earlier_rows(out: Path, o: RewardBenchOptions, methods: list[Method], budget
     for r in rows:
         got.setdefault((r["task"], r["seed"]), set()).add((r["method"], r["budget"]))
     return [r for r in rows if got[(r["task"], r["seed"])] >= need]
+
+
+def differing_options(a: dict, b: dict) -> list[str]:
+    """The options, other than :data:`RESULT_OPTIONS`, whose values differ between two runs' option dicts."""
+    return sorted(k for k in set(a) | set(b) if k not in RESULT_OPTIONS and a.get(k) != b.get(k))
+
+
+def merge_runs(out: Path, sources: list[Path]) -> None:
+    """Write ``out``'s summary.csv and bench.json as the union of ``sources``' (runs that differ only in
+    :data:`RESULT_OPTIONS`, with the same methods and budgets, on disjoint (task, seed) jobs); raises ValueError
+    naming the directory and what differs. The tasks are listed in the sources' order; the wall times add up."""
+    if len(sources) < 2:
+        raise ValueError(f"--merge needs at least two run directories, got {len(sources)}")
+    metas: list[dict] = []
+    rows: list[dict] = []
+    owner: dict[tuple[str, int], Path] = {}
+    for src in sources:
+        if not ((src / "bench.json").is_file() and (src / "summary.csv").is_file()):
+            raise ValueError(f"--merge: {src} has no bench.json and summary.csv of a reward-bench run")
+        meta = json.loads((src / "bench.json").read_text())
+        if metas:
+            first = metas[0]
+            diff = differing_options(first["options"], meta["options"])
+            if diff:
+                raise ValueError(f"--merge: {src} was run with other settings than {sources[0]}: {', '.join(diff)}")
+            for key in ("budgets", "methods"):
+                if meta.get(key) != first.get(key):
+                    raise ValueError(f"--merge: {src} has other {key} than {sources[0]}")
+        for r in read_summary(src / "summary.csv"):
+            job = (r["task"], r["seed"])
+            if owner.setdefault(job, src) != src:
+                raise ValueError(f"--merge: {job[0]} seed {job[1]} is in both {owner[job]} and {src}")
+            rows.append(r)
+        metas.append(meta)
+    tasks = list(dict.fromkeys(r["task"] for r in rows))
+    merged = {
+        **metas[0],
+        "options": {**metas[0]["options"], "out": str(out), "tasks": ",".join(tasks), "merge": ""},
+        "wall_s": round(sum(m["wall_s"] for m in metas), 1),
+        "merged_from": [str(s) for s in sources],
+    }
+    out.mkdir(parents=True, exist_ok=True)
+    write_summary(out / "summary.csv", rows)
+    (out / "bench.json").write_text(json.dumps(merged, indent=2) + "\n")
 
 
 def write_summary(path: Path, rows: list[dict]) -> None:
@@ -585,7 +633,8 @@ def write_report(
         f"up to {o.reward_epochs} epochs per session with the 97% stop, SURF {o.surf_reward_update} epochs without "
         f"it; {o.eval_pairs} held-out pairs per seed. Sessions: "
         + (f"at most {o.queries_per_session} pairs" if o.queries_per_session else "one per budget step")
-        + f". Wall time {meta['wall_s'] / 60:.1f} min on {meta['machine']}.",
+        + f". Wall time {meta['wall_s'] / 60:.1f} min on {meta['machine']}"
+        + (f" (summed over the {len(meta['merged_from'])} merged runs)." if meta.get("merged_from") else "."),
         "",
         "Cells: mean over seeds [95% t interval]. Paired tables: method minus baseline on the same seed (same data, "
         "initial weights, uniform pairs and teacher draws); `better`/`worse` when the interval excludes 0, `spans 0` "
@@ -736,8 +785,11 @@ def plot_task(rows: list[dict], task: str, methods: list[str], budgets: list[int
 
 
 def report_only(o: RewardBenchOptions) -> Path:
-    """Redraw report.md and the PNGs from an earlier run's summary.csv and bench.json."""
+    """Redraw report.md and the PNGs from an earlier run's summary.csv and bench.json (with ``o.merge``: from the
+    union of the named runs', written to ``o.out`` first)."""
     out = Path(o.out)
+    if o.merge:
+        merge_runs(out, [Path(d.strip()) for d in o.merge.split(",") if d.strip()])
     meta = json.loads((out / "bench.json").read_text())
     saved = RewardBenchOptions(**meta["options"])
     rows = read_summary(out / "summary.csv")

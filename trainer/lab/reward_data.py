@@ -14,8 +14,14 @@ Three splits per (task, seed):
   online agent's current policy: its ``k`` trajectories are the most recent episodes of the window, the ones
   ADLoss's Algorithm 2 (and Rdynamics, L2EmbeddingLoss, BISIM) draw from.
 
+The three splits never share an object placement (:func:`placements`): in ``goal-observable`` mode MT1 has 50 fixed
+placements and the ``expert`` level is deterministic, so two expert rollouts from one placement are bit-identical;
+each split gets its own subset of the 50 (distinct placements per trajectory while there are enough), so no
+held-out segment can repeat a training or policy one. In ``goal-hidden`` mode every reset draws a new continuous
+placement from the env's generator (seeded by the data seed), so the splits never share one either.
+
 With ``obs_mode='goal-hidden'`` the goal is zeroed in what the reward model sees, but the expert is handed the true
-goal (the scripted policies read it from obs[36:39]).
+goal (the scripted policies read it from obs[36:39]; :func:`expert_input`).
 """
 
 from __future__ import annotations
@@ -88,7 +94,8 @@ class DataSpec:
                 raise ValueError(f"{name} must be positive, got {getattr(self, name)}")
 
     def key(self) -> str:
-        blob = json.dumps({**asdict(self), "levels": [asdict(lv) for lv in LEVELS], "v": 1}, sort_keys=True)
+        # v2: the splits draw from disjoint placements (v1 drew every trajectory's placement from all 50)
+        blob = json.dumps({**asdict(self), "levels": [asdict(lv) for lv in LEVELS], "v": 2}, sort_keys=True)
         return f"{self.task}-{self.obs_mode}-s{self.seed}-{hashlib.sha256(blob.encode()).hexdigest()[:10]}"
 
 
@@ -112,21 +119,74 @@ class BenchData:
         return int(self.obs.shape[0])
 
 
+def placements(counts: dict[str, int], available: int, rng: np.random.Generator) -> dict[str, list[int]]:
+    """A placement index (into MT1's ``available`` fixed placements) for every trajectory of every split, no
+    placement shared between splits: a random permutation of the placements cut into one block per split, each
+    block as large as its split's count when all fit (every trajectory its own placement), else proportional to
+    it (at least one each; a split then cycles through its block)."""
+    names = [k for k, v in counts.items() if v > 0]
+    if len(names) > available:
+        raise ValueError(f"{len(names)} splits need disjoint placements but the task has only {available}")
+    total = sum(counts[k] for k in names)
+    if total <= available:
+        sizes = {k: counts[k] for k in names}
+    else:  # largest remainder, at least one each
+        share = {k: available * counts[k] / total for k in names}
+        sizes = {k: max(1, int(share[k])) for k in names}
+        for k in sorted(names, key=lambda k: share[k] - int(share[k]), reverse=True):
+            if sum(sizes.values()) >= available:
+                break
+            sizes[k] += 1
+        while sum(sizes.values()) > available:  # the at-least-one rule overshot: shrink the largest block
+            big = max(names, key=lambda k: sizes[k])
+            sizes[big] -= 1
+    perm = [int(i) for i in rng.permutation(available)]
+    out: dict[str, list[int]] = {}
+    at = 0
+    for k in names:
+        block = perm[at : at + sizes[k]]
+        at += sizes[k]
+        out[k] = [block[j % len(block)] for j in range(counts[k])]
+    return out
+
+
+def expert_input(env: MetaWorldEnv, obs: np.ndarray, hidden: bool) -> np.ndarray:
+    """What the scripted expert reads: the observation, with the true goal put back at obs[36:39] when the reward
+    model's observation hides it (the goal-observable observation of the same state)."""
+    seen = obs.astype(np.float64)
+    if hidden:
+        seen[36:39] = env._env._target_pos
+    return seen
+
+
+def reset_to(env: MetaWorldEnv, placement: int | None) -> np.ndarray:
+    """Reset ``env`` to MT1's fixed ``placement`` (goal-observable), or to a fresh draw (``None``: goal-hidden)."""
+    if placement is None:
+        return env.reset()[0]
+    env._env.set_task(env._tasks[placement])
+    obs, _ = env._env.reset()
+    env._steps = 0
+    return obs.astype(np.float32)
+
+
 def rollout(
-    env: MetaWorldEnv, policy, level: Level, length: int, rng: np.random.Generator, hidden: bool
+    env: MetaWorldEnv,
+    policy,
+    level: Level,
+    length: int,
+    rng: np.random.Generator,
+    hidden: bool,
+    placement: int | None = None,
 ) -> tuple[np.ndarray, ...]:
-    """One trajectory of ``length`` steps under ``level`` (obs, act, reward, success)."""
-    obs, _ = env.reset()
+    """One trajectory of ``length`` steps under ``level`` (obs, act, reward, success) from ``placement``."""
+    obs = reset_to(env, placement)
     a_dim = env.act_dim
     out_o = np.zeros((length, env.obs_dim), np.float32)
     out_a = np.zeros((length, a_dim), np.float32)
     out_r = np.zeros(length, np.float32)
     out_s = np.zeros(length, np.float32)
     for t in range(length):
-        seen = obs.astype(np.float64)
-        if hidden:  # the expert reads the goal the reward model does not see
-            seen = seen.copy()
-            seen[36:39] = env._env._target_pos
+        seen = expert_input(env, obs, hidden)
         a = np.asarray(policy.get_action(seen), dtype=np.float64) + level.noise * rng.standard_normal(a_dim)
         if level.random > 0 and rng.random() < level.random:
             a = rng.uniform(-1.0, 1.0, a_dim)
@@ -138,7 +198,8 @@ def rollout(
 
 
 def generate(spec: DataSpec) -> BenchData:
-    """Roll out every trajectory of ``spec`` (train: levels in turn; test likewise; then the policy's k)."""
+    """Roll out every trajectory of ``spec`` (train: levels in turn; test likewise; then the policy's k), each split
+    from its own placements (:func:`placements`; goal-hidden: fresh continuous draws)."""
     import warnings
 
     import metaworld.policies
@@ -149,15 +210,22 @@ def generate(spec: DataSpec) -> BenchData:
         raise ValueError(f"episode_length {spec.episode_length} exceeds the env's {env.max_episode_steps} steps")
     policy = getattr(metaworld.policies, POLICIES[spec.task])()
     rng = np.random.default_rng([spec.seed, 19])
+    hidden = spec.obs_mode == "goal-hidden"
     plan: list[tuple[int, int]] = []
     for split, count in (("train", spec.per_level), ("test", spec.test_per_level)):
         plan += [(li, SPLITS[split]) for li in range(len(LEVELS)) for _ in range(count)]
     plan += [(LEVEL_NAMES.index(spec.ad_level), SPLITS["policy"])] * spec.k
+    counts = {name: sum(1 for _, sp in plan if sp == code) for name, code in SPLITS.items()}
+    where = placements(counts, len(env._tasks), np.random.default_rng([spec.seed, 19, 2]))
+    nth = dict.fromkeys(SPLITS.values(), 0)
     parts = []
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", UserWarning)  # the scripted policies warn about clipped gains
-        for li, _ in plan:
-            parts.append(rollout(env, policy, LEVELS[li], spec.episode_length, rng, spec.obs_mode == "goal-hidden"))
+        for li, sp in plan:
+            name = next(k for k, v in SPLITS.items() if v == sp)
+            at = None if hidden else where[name][nth[sp]]
+            nth[sp] += 1
+            parts.append(rollout(env, policy, LEVELS[li], spec.episode_length, rng, hidden, at))
     env.close()
     o, a, r, s = (np.stack(x) for x in zip(*parts, strict=True))
     levels = np.array([li for li, _ in plan], np.int64)

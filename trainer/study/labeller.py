@@ -143,17 +143,6 @@ def play(cfg: LabellerConfig, n: int, admin: dict[str, str]) -> ParticipantResul
                     last_answer = None
                 shown.add(q["session_index"])
                 time.sleep(pace.uniform(lo, hi))
-                if q.get("control"):  # a control pair (gold or repeated): answered like any pair, never trained on
-                    truth = http.get(f"/api/admin/controls/{q['query_id']}/truth", headers=admin).json()
-                    choice = answer(teacher, truth["true_return_left"], truth["true_return_right"])
-                    r = http.post(
-                        f"/api/me/controls/{q['query_id']}",
-                        json={"choice": choice, "response_ms": rnd.randint(400, 2500)},
-                    )
-                    if r.status_code != 200:
-                        raise RuntimeError(f"control answer refused: {r.status_code} {r.text}")
-                    controls += 1
-                    continue
                 truth = http.get(f"/api/admin/queries/{q['query_id']}/truth", headers=admin).json()
                 # the returns as shown (a study may show a pair's segments swapped): left, right
                 left = truth.get("true_return_left", truth["true_return0"])
@@ -169,7 +158,10 @@ def play(cfg: LabellerConfig, n: int, admin: dict[str, str]) -> ParticipantResul
                 r = http.post("/api/me/labels", json=body)
                 if r.status_code not in (200, 201):
                     raise RuntimeError(f"label refused: {r.status_code} {r.text}")
-                labels += r.status_code == 201
+                if truth.get("control"):  # a control pair (gold or repeated): answered like any pair, never trained on
+                    controls += r.status_code == 201
+                else:
+                    labels += r.status_code == 201
                 labelling += time.monotonic() - appeared
                 if q.get("ask_goal"):  # the session's last pair
                     last_answer = time.monotonic()

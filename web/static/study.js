@@ -150,8 +150,8 @@
   }
 
   const pairs = new Map(); // qkey(q) -> {q, promise, pair}
-  /** A pair's key: its query id, or "c" and the id of a control pair (their ids are counted apart). */
-  const qkey = (q) => (q.control ? `c${q.query_id}` : String(q.query_id));
+  /** A pair's key: its query id (a control pair's view is any pair's, with an id of the same space). */
+  const qkey = (q) => String(q.query_id);
 
   /** Start (or join) loading both clips of query ``q``. */
   function loadPair(q) {
@@ -296,7 +296,6 @@
     timeSession(pair.q.session_index);
     lastSession = pair.q.session_index;
     body.dataset.queryId = qkey(pair.q);
-    body.dataset.control = pair.q.control ? "true" : "false";
     body.dataset.ready = "true";
     setCounts(pair.q);
     requestAnimationFrame(() => {
@@ -476,9 +475,7 @@
     setStatus(`Your answer: ${WORDS[choice]}. Saving…`);
     let ack;
     try {
-      ack = q.control // a control pair (never trained on): answered at its own endpoint
-        ? await api("POST", `/api/me/controls/${q.query_id}`, { choice, response_ms: rt })
-        : await api("POST", "/api/me/labels", { query_id: q.query_id, choice, response_ms: rt, goal_answer: goal });
+      ack = await api("POST", "/api/me/labels", { query_id: q.query_id, choice, response_ms: rt, goal_answer: goal });
     } catch (err) {
       busy = false;
       if (err.status === 409 || err.status === 404) {
@@ -494,7 +491,7 @@
     }
     sent.add(qkey(q));
     hideNotice();
-    if (!ack.duplicate && !q.control) labelsGiven += 1;
+    if (!ack.duplicate) labelsGiven += 1; // the next view says the server's count
     const ackAt = performance.now();
     const nq = view && view.query && qkey(view.query) === qkey(q) ? view.next_query : null;
     const e = !q.ask_goal && nq ? pairs.get(qkey(nq)) : null;
