@@ -3,8 +3,6 @@ researcher's tools (exports, run curves) and the admin area's HTML pages are inc
 
 from __future__ import annotations
 
-from typing import Any
-
 from fastapi import APIRouter
 
 from server.admin import moderation, pages, researcher, service
@@ -13,7 +11,6 @@ from server.core.deps import AdminDep, SessionDep, SettingsDep
 from server.core.params import PathId
 from server.core.responses import EADMIN
 from server.core.routing import OneHopRoute
-from server.studies import controls
 
 router = APIRouter(route_class=OneHopRoute, tags=["admin"])
 
@@ -24,14 +21,10 @@ router = APIRouter(route_class=OneHopRoute, tags=["admin"])
     responses={**EADMIN, 404: {"description": "no such query"}},
 )
 def query_truth(query_id: PathId, session: SessionDep, _: AdminDep) -> QueryTruth:
+    """The true returns of the pair a participant's view showed as ``query_id``, as stored and as shown; for a
+    control pair (issue 17: its view looks like any pair's) also its kind and expected answer. For simulated
+    participants; never shown to participants."""
     return service.query_truth(session=session, query_id=query_id)
-
-
-@router.get("/api/admin/controls/{query_id}/truth", responses={**EADMIN, 404: {"description": "no such pair"}})
-def control_truth(query_id: PathId, session: SessionDep, _: AdminDep) -> dict[str, Any]:
-    """The true returns, as shown, of the control pair a participant's view showed as ``query_id`` (with
-    ``control: true``), for simulated participants; never shown to participants."""
-    return controls.truth(session=session, control_id=query_id)
 
 
 @router.get(

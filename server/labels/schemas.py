@@ -15,6 +15,9 @@ class LabelIn(Input):
     """Milliseconds from the clips being shown to the key press."""
     goal_answer: Literal["close", "far"] | None = None
     """Last query of a session: the preferred clip 'is very close to my goal' or 'is better ... but still far'."""
+    definition_hash: str | None = Field(None, pattern=r"^[0-9a-f]{64}$")
+    """The study definition the page showing the pair was rendered with (its page config; one of the study's
+    versions); without it, the study's current one (issue 17)."""
 
 
 class LabelAck(BaseModel):

@@ -23,7 +23,7 @@ from server.participants.models import Participant
 from server.participants.service import require_consent
 from server.queries.models import FeedbackSession, QueryPair
 from server.queries.service import load_participant
-from server.studies import controls, outcomes, placement
+from server.studies import controls, outcomes, placement, wording
 from server.studies.models import Study
 
 
@@ -47,7 +47,7 @@ def label_values(
         "y": placement.meant_y(data.choice, pair.swapped),  # as meant: a swapped pair's left is segment 1
         "response_ms": data.response_ms,
         "goal_answer": data.goal_answer,
-        "definition_hash": study.definition_hash,
+        "definition_hash": data.definition_hash or study.definition_hash,  # checked by wording.check_label_hash
         "created_at": now,
     }
 
@@ -161,6 +161,7 @@ def submit(*, session: Session, participant_id: int, nonce: str, data: LabelIn) 
         raise HTTPException(status.HTTP_404_NOT_FOUND, f"no query {data.query_id} for this participant")
     study = studies.get(session, participant.study_id)
     outcomes.require_comprehension(participant=participant, study=study)  # issue 17: the check comes first
+    wording.check_label_hash(session=session, study=study, given=data.definition_hash)  # issue 17
     if data.choice not in study.allowed_answers:
         raise HTTPException(
             status.HTTP_422_UNPROCESSABLE_CONTENT,

@@ -20,7 +20,7 @@ from server.participants import service as participants
 from server.participants.models import Participant
 from server.participants.ratelimit import check_entry_rate
 from server.participants.schemas import EnterRequest
-from server.studies import outcomes
+from server.studies import arms, outcomes
 from server.studies.models import Study
 from server.studies.service import get_study
 
@@ -38,7 +38,7 @@ def _error(request: Request, exc: HTTPException, study: Study | None = None) -> 
 
 def _show(request: Request, session: SessionDep, participant: Participant, study: Study) -> HTMLResponse:
     page = service.page_for(session=session, participant=participant, study=study)
-    ctx: dict[str, Any] = {"study": study, "participant": participant}
+    ctx: dict[str, Any] = {"study": study, "participant": participant, "arm": _arm(session, participant, study)}
     if page == "completion":
         ctx.update(service.completion_info(session=session, participant=participant, study=study))
     if page == "declined":  # screened out by consent: the study's screened-out code, if it has one
@@ -48,12 +48,19 @@ def _show(request: Request, session: SessionDep, participant: Participant, study
             "slug": study.slug,
             "page_url": f"/study/{study.slug}",
             "allowed_answers": study.allowed_answers,
-            "queries_per_session": study.queries_per_session,
-            "feedback_budget": study.feedback_budget,
+            # the current run's arm's (within-subject: this condition's), not the study's
+            "queries_per_session": ctx["arm"]["queries_per_session"],
+            "feedback_budget": ctx["arm"]["feedback_budget"],
             **service.design_config(study=study, participant=participant),
         }
         ctx["wording"] = ctx["config"]["wording"]
     return _page(request, f"{page}.html", **ctx)
+
+
+def _arm(session: SessionDep, participant: Participant, study: Study) -> dict[str, Any]:
+    """The task text, session size and budget the participant's pages show: their current run's arm's."""
+    run = participants.run_of(session=session, participant=participant) if study.arms else None
+    return arms.shown(study, run.arm if run is not None else participant.arm)
 
 
 def _returning(
@@ -209,4 +216,4 @@ def task_page(
     study, p = found
     if p is None or p.consent_at is None:
         return RedirectResponse(f"/study/{slug}", status.HTTP_303_SEE_OTHER)
-    return _page(request, "task.html", study=study, participant=p)
+    return _page(request, "task.html", study=study, participant=p, arm=_arm(session, p, study))

@@ -105,6 +105,9 @@ def design_config(*, study: Study, participant: Participant) -> dict[str, object
     pending = check is not None and participant.comprehension_passed is None
     return {
         "wording": wording,
+        # the definition this page's texts are of: sent back with each label (a later wording change does not
+        # relabel what this page showed)
+        "definition_hash": study.definition_hash,
         "watch_before_answer": study.watch_before_answer,
         "comprehension": {"question": check["question"], "options": check["options"]} if pending and check else None,
     }

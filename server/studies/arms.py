@@ -176,6 +176,18 @@ def current_run_id_query(participant_id: int) -> Any:
     return select(Run.id).where(Run.participant_id == participant_id).order_by(Run.sequence.desc()).limit(1)
 
 
+def shown(study: Study, arm_name: str | None) -> dict[str, Any]:
+    """What a participant's pages say of their current run's arm (the study's own values without one): its task
+    text, session size and feedback budget."""
+    arm = arm_of(study, arm_name) or {}
+    options = {**(study.trainer_options or {}), **(arm.get("trainer_options") or {})}
+    return {
+        "task_text": arm.get("task_text") or study.task_text,
+        "queries_per_session": int(options.get("queries_per_session") or study.queries_per_session),
+        "feedback_budget": int(options.get("feedback_budget") or study.feedback_budget),
+    }
+
+
 def run_options(study: Study, run: Run) -> dict[str, Any]:
     """What the run's arm changes of the study's trainer config: its algo, env and options."""
     arm = arm_of(study, run.arm)
@@ -183,4 +195,4 @@ def run_options(study: Study, run: Run) -> dict[str, Any]:
         return {}
     out: dict[str, Any] = {"algo": arm["algo"], "env": arm.get("env_id") or study.env_id}
     out.update(arm.get("trainer_options") or {})
-    return out
+    return out  # (an arm's task_text is for its participants' pages, not for the worker)

@@ -9,7 +9,10 @@
 
 After the participant's nth label of a session, a gold pair is due when ``floor(n * gold_rate)`` exceeds the gold
 pairs already in that session (likewise repeats); it is shown before the session's next pair (or before its end
-page). Control pairs live in their own table: a worker never sees them (so they are never trained on) and they are
+page), at the next pair's place in the session's counter, under an id taken from the query pairs' id space
+(:func:`reserve_query_id`) and answered at ``POST /api/me/labels``: nothing the participant's page is given tells it
+from a pair. A repeat never shows one of the participant's last :data:`RECENT` answered pairs. Control pairs live in
+their own table: a worker never sees them (so they are never trained on) and they are
 not labels (so they never count against the feedback budget nor in Table 6). Which clips a control shows is drawn by
 ``random.Random(f"{assignment_seed}:{participant}:{session}:{n}:{kind}")``: the same study and answers give the same
 controls.
@@ -320,18 +323,3 @@ def quality_by_participant(*, session: Session, participant_ids: set[int]) -> di
                 q.repeat_answered >= least and c is not None and c < below
             )
     return out
-
-
-def truth(*, session: Session, control_id: int) -> dict[str, Any]:
-    """The true returns as shown (left, right) of the control pair shown as query ``control_id``, for simulated
-    participants and tests (admin only)."""
-    ctl = session.scalar(select(ControlPair).where(ControlPair.public_id == control_id))
-    if ctl is None:
-        raise HTTPException(status.HTTP_404_NOT_FOUND, f"no control pair {control_id}")
-    return {
-        "control_id": ctl.public_id,
-        "kind": ctl.kind,
-        "expected": ctl.expected,
-        "true_return_left": ctl.true_return0,
-        "true_return_right": ctl.true_return1,
-    }

@@ -14,6 +14,10 @@ SLUG_RE = re.compile(r"^[a-z0-9][a-z0-9-]{0,63}$")
 ARM_RE = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_-]{0,63}$")
 
 
+ARM_OWN_KEYS = ("algo", "env", "env_id")
+"""What an arm says itself, never through its trainer_options."""
+
+
 class ArmIn(Input):
     """One condition of a study: what its runs train (the study's env and options unless the arm says otherwise)."""
 
@@ -29,6 +33,12 @@ class ArmIn(Input):
     gold_margin: float | None = Field(
         None, gt=0.0, description="this arm's gold-pair margin (its env's returns may have another scale)"
     )
+    task_text: str | None = Field(
+        None,
+        min_length=1,
+        max_length=20_000,
+        description="the task as shown to a participant whose current run is of this arm (default: the study's)",
+    )
 
     @field_validator("name")
     @classmethod
@@ -42,6 +52,17 @@ class ArmIn(Input):
     def _algo(cls, v: str) -> str:
         if v not in ("pebble", "adloss"):
             raise ValueError("an arm trains pebble or adloss")
+        return v
+
+    @field_validator("trainer_options")
+    @classmethod
+    def _options(cls, v: dict[str, Any]) -> dict[str, Any]:
+        # the arm's own algo and env_id say what it trains (and are checked above): an option must not override them
+        bad = sorted(k for k in v if k in ARM_OWN_KEYS)
+        if bad:
+            raise ValueError(
+                f"an arm's trainer_options may not set {', '.join(bad)}: use the arm's own algo and env_id"
+            )
         return v
 
 

@@ -20,6 +20,7 @@ from fastapi import HTTPException, status
 from sqlalchemy import func, select
 from sqlalchemy.orm import Session
 
+from server.core.cache import studies
 from server.core.db import writes
 from server.core.models_base import utcnow
 from server.participants.models import Participant
@@ -88,6 +89,21 @@ def record_version(*, session: Session, study: Study) -> None:
         session.commit()
 
 
+def check_label_hash(*, session: Session, study: Study, given: str | None) -> None:
+    """A label's ``definition_hash`` (the one its page was rendered with) must be one of the study's versions; 422
+    otherwise (nothing is stored). The current one costs no query."""
+    if given is None or given == study.definition_hash:
+        return
+    known = session.scalar(
+        select(StudyVersion.id).where(StudyVersion.study_id == study.id, StudyVersion.definition_hash == given)
+    )
+    if known is None:
+        raise HTTPException(
+            status.HTTP_422_UNPROCESSABLE_CONTENT,
+            f"definition_hash {given[:12]}... is not a version of study {study.slug!r}: reload the study page",
+        )
+
+
 def versions(*, session: Session, study: Study) -> list[StudyVersion]:
     """The study's definition versions, oldest first."""
     return list(
@@ -124,6 +140,9 @@ def update_study(*, session: Session, study: Study, data: StudyCreate, new: dict
     stamp(study)
     session.commit()
     record_version(session=session, study=study)
+    # forget the process's cached row only now, after the commit: one read between the flush (the mapper event's
+    # forget) and the commit would otherwise cache the old wording again for the cache's TTL
+    studies.forget(study.id)
     return study, True
 
 

@@ -57,6 +57,32 @@ def test_every_arm_of_the_paper_study_resolves_to_a_trainer_config(db_url, tmp_p
     assert envs == {"metaworld/window-open", "metaworld/door-open", "dmc/quadruped-lift-front-right-leg"}
 
 
+def test_study_check_prints_every_arm_and_create_refuses_an_unknown_env(db_url, tmp_path, capsys, monkeypatch):
+    """`prefstudy study check FILE` resolves each arm as a worker would (the trainer's own checks: env ids among
+    them) and prints it; a file with an env id no worker has is refused by `study check` and by `study create`
+    (which then never opens the database)."""
+    from prefstudy.cli import main
+
+    assert main(["study", "check", str(STUDY_FILE)]) == 0
+    lines = capsys.readouterr().out.splitlines()
+    assert [line.split(":")[0] for line in lines] == [a["name"] for a in load_study_file(STUDY_FILE)["arms"]]
+    assert lines[0].startswith("window-open-pebble: pebble on metaworld/window-open, feedback budget 2000, 10 per")
+    assert "dmc/quadruped-lift-front-right-leg" in lines[-1] and "feedback every 30000 steps" in lines[-1]
+
+    text = STUDY_FILE.read_text().replace('env_id = "metaworld/door-open"', 'env_id = "metaworld/door-opne"', 1)
+    assert text != STUDY_FILE.read_text()
+    bad = tmp_path / "bad.toml"
+    bad.write_text(text)
+    assert main(["study", "check", str(bad)]) == 1
+    out = capsys.readouterr()
+    assert "door-open-pebble: error: unknown env id 'metaworld/door-opne'" in out.out
+    assert "arm 'door-open-pebble'" in out.err and "window-open-pebble: pebble" in out.out
+    db = tmp_path / "never.db"
+    monkeypatch.setenv("PREFSTUDY_DATABASE_URL", f"sqlite:///{db}")
+    assert main(["study", "create", str(bad)]) == 1
+    assert "prefstudy study create:" in capsys.readouterr().err and not db.exists()
+
+
 def tiny_paper_study() -> dict:
     body = load_study_file(STUDY_FILE)
     arms = [a for a in body["arms"] if a["env_id"] == "metaworld/window-open"]
@@ -123,6 +149,18 @@ def test_the_paper_study_runs_end_to_end_and_exports_table6_per_arm(db_url, tmp_
                     with (tmp_path / "worker" / "runs" / f"run-{run.id}" / "queries.csv").open() as f:
                         trained = {(r["segment0"], r["segment1"]): float(r["label"]) for r in csv.DictReader(f)}
                     assert trained == db and len(db) == 4
+                    # against the truth, not the server's own mapping: the oracle prefers the higher true return
+                    truth = [
+                        (lab.y, qp.true_return0, qp.true_return1)
+                        for lab, qp in s.execute(
+                            select(Label, QueryPair)
+                            .join(QueryPair, QueryPair.id == Label.query_id)
+                            .where(QueryPair.run_id == run.id)
+                        )
+                    ]
+                    for y, r0, r1 in truth:
+                        if r0 != r1:
+                            assert y == float(r1 > r0), (y, r0, r1)
             assert orders == {
                 ("window-open-pebble", "window-open-adloss"),
                 ("window-open-adloss", "window-open-pebble"),
@@ -146,6 +184,8 @@ def test_the_paper_study_runs_end_to_end_and_exports_table6_per_arm(db_url, tmp_
             for q in row["quality"].values():
                 # the oracle answers by the true returns: every gold pair agrees, every repeat is consistent
                 assert q["gold_agreement"] in (None, 1.0) and q["consistency"] in (None, 1.0) and not q["flagged"]
+        gold = [q["gold_answered"] for row in rows.values() for q in row["quality"].values()]
+        assert sum(gold) > 0  # gold pairs were shown and answered, so the 1.0 above was measured
         text = httpx.get(f"{base}/api/admin/studies/paper-human-study/export/counts", headers=ADMIN).text
         header = next(csv.reader(io.StringIO(text)))
         # (the two simulated participants consent at once: their columns come in consent order)

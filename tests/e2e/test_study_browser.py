@@ -92,6 +92,8 @@ def pass_check(page) -> None:
     assert page.locator("#check-question").inner_text() == CHECK["question"]
     assert page.locator("#check-options button").all_inner_texts() == CHECK["options"]
     page.get_by_role("button", name="The right arrow key").click()
+    # passed: the participant's run exists only now (a worker can claim it once the page has moved on)
+    page.wait_for_function("document.body.dataset.screen !== 'check'")
 
 
 def cc_of(page) -> str:

@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import csv
 import io
+import json
 from collections import Counter
 
 from fastapi.testclient import TestClient
@@ -176,6 +177,10 @@ def test_design_refusals_are_clear_and_change_nothing(client):
         (dict(arms=[{"name": "bad name", "algo": "pebble"}]), "letters"),
         (dict(arms=[{"name": "x", "algo": "pebble", "env_id": "gym/cartpole"}]), "metaworld/<task>"),
         (dict(arms=[{**a, "cap": 3} for a in TWO_ARMS], assignment="within"), "caps"),
+        # the arm's algo and env are its own: trainer_options may not bypass their checks
+        (dict(arms=[TWO_ARMS[0], {**TWO_ARMS[1], "trainer_options": {"algo": "sac"}}]), "may not set algo"),
+        (dict(arms=[{"name": "x", "algo": "pebble", "trainer_options": {"env": "gym/cartpole"}}]), "may not set env"),
+        (dict(arms=[{"name": "x", "algo": "pebble", "trainer_options": {"env_id": "a/b"}}]), "may not set env_id"),
     ]
     for kw, words in bad:
         r = client.post("/api/admin/studies", json=study_body(**kw), headers=ADMIN)
@@ -337,3 +342,37 @@ def test_behaviour_truth_reads_the_current_runs_latest_session_not_an_earlier_ar
     upload_session(client, second, index=0, size=2, seed=5)
     show_behaviour(client, second, 0, [1.0, 0.0, 1.0], seed=5)
     assert client.get(url, headers=ADMIN).json() == {"session_index": 0, "success": [1.0, 0.0, 1.0]}
+
+
+def test_the_pages_show_the_current_arms_task_session_size_and_budget(client, app):
+    arms_ = [
+        {"name": "pebble", "algo": "pebble", "task_text": "Open the window.",
+         "trainer_options": {"queries_per_session": 2, "feedback_budget": 6}},
+        {"name": "adloss", "algo": "adloss", "task_text": "Open the door.",
+         "trainer_options": {"queries_per_session": 3, "feedback_budget": 9}},
+    ]  # fmt: skip
+    body = study_body(arms=arms_, assignment="within", task_text="The study's own task.")
+    assert client.post("/api/admin/studies", json=body, headers=ADMIN).status_code == 201
+    c = consent(app, "t1")
+    with app.state.sessionmaker() as s:
+        order = list(s.scalar(select(Participant.arm_order)))
+    by_name = {a["name"]: a for a in arms_}
+
+    def shows(arm: dict) -> None:
+        page = c.get("/study/demo").text
+        config = json.loads(page.split('id="study-config">')[1].split("</script>")[0])
+        n, budget = arm["trainer_options"]["queries_per_session"], arm["trainer_options"]["feedback_budget"]
+        assert (config["queries_per_session"], config["feedback_budget"]) == (n, budget)
+        assert f"<span>{arm['task_text']}</span>" in page and f"Pair 1 of {n} in this session" in page
+        task = c.get("/study/demo/task").text
+        assert arm["task_text"] in task and f"sessions of {n} pairs" in task
+        assert "The study's own task." not in page + task
+
+    shows(by_name[order[0]])
+    run = claim(client)
+    upload_session(client, run, size=by_name[order[0]]["trainer_options"]["queries_per_session"])
+    while (nxt := c.get("/api/me/next").json())["state"] == "query":
+        r = c.post("/api/me/labels", json={"query_id": nxt["query"]["query_id"], "choice": "left", "response_ms": 5})
+        assert r.is_success, r.text
+    assert c.post("/api/me/decision", json={"decision": "complete"}).json()["state"] == "waiting"
+    shows(by_name[order[1]])  # the second arm's run is current now

@@ -12,6 +12,7 @@ import pytest
 from alembic import command
 from alembic.config import Config
 from sqlalchemy import create_engine, text
+from sqlalchemy.exc import IntegrityError
 
 from tests.server.conftest import PG_ADMIN_URL, ROOT, _pg_url
 
@@ -91,4 +92,57 @@ def test_0006_keeps_every_row_and_gives_old_rows_the_defaults(empty_url):
     assert counts(engine) == before
     command.upgrade(cfg, "head")
     assert counts(engine) == before
+    engine.dispose()
+
+
+def test_0006_keeps_the_unique_participant_per_study_and_sqlite_pairs_count_on(empty_url):
+    """The rebuilt tables keep their constraints: one participant per (study, external id); on SQLite query_pairs
+    is AUTOINCREMENT after 0006 (control pairs take ids of its space from its counter)."""
+    cfg = Config(str(ROOT / "alembic.ini"))
+    cfg.set_main_option("sqlalchemy.url", empty_url)
+    command.upgrade(cfg, "head")
+    engine = create_engine(empty_url)
+    with engine.begin() as c:
+        c.execute(
+            text(
+                "INSERT INTO studies (id, slug, title, env_id, algo, feedback_budget, queries_per_session,"
+                " feedback_every, segment_length, steps, allowed_answers, consent_text, consent_version, task_text,"
+                " trainer_options, require_signed_links, max_pending_runs, inactive_after_s, created_at) VALUES (1,"
+                " 's', 't', 'metaworld/window-open', 'adloss', 4, 2, 500, 10, 2000, '[\"left\", \"right\"]', 'c',"
+                f" '1', 't', '{{}}', false, 50, 1800, '{T}')"
+            )
+        )
+        c.execute(text(f"INSERT INTO participants (study_id, external_id, created_at) VALUES (1, 'a', '{T}')"))
+    with pytest.raises(IntegrityError), engine.begin() as c:
+        c.execute(text(f"INSERT INTO participants (study_id, external_id, created_at) VALUES (1, 'a', '{T}')"))
+    if empty_url.startswith("sqlite"):
+        with engine.connect() as c:
+            sql = c.execute(text("SELECT sql FROM sqlite_master WHERE name = 'query_pairs'")).scalar_one()
+        assert "AUTOINCREMENT" in sql
+    engine.dispose()
+
+
+def test_a_foreign_key_violation_rolls_the_whole_upgrade_back_on_sqlite(tmp_path):
+    """migrations/env.py checks the foreign keys inside the migrations' transaction: a label pointing at no pair
+    (made with foreign keys off) makes the upgrade fail and leaves the database at 0005, as it was."""
+    url = f"sqlite:///{tmp_path / 'fk.db'}"
+    cfg = Config(str(ROOT / "alembic.ini"))
+    cfg.set_main_option("sqlalchemy.url", url)
+    command.upgrade(cfg, "0005")
+    engine = create_engine(url)  # the plain driver: foreign keys off
+    with engine.begin() as c:
+        c.execute(
+            text(
+                "INSERT INTO labels (id, query_id, participant_id, choice, y, response_ms, created_at)"
+                f" VALUES (1, 999, 999, 'left', 0.0, 5, '{T}')"
+            )
+        )
+    with pytest.raises(RuntimeError, match="foreign keys point nowhere"):
+        command.upgrade(cfg, "head")
+    with engine.connect() as c:
+        assert c.execute(text("SELECT version_num FROM alembic_version")).scalar_one() == "0005"
+        cols = [r[1] for r in c.execute(text("PRAGMA table_info(runs)"))]
+        assert "arm" not in cols and "sequence" not in cols
+        assert c.execute(text("SELECT count(*) FROM labels")).scalar_one() == 1
+        assert c.execute(text("PRAGMA foreign_keys")).scalar_one() == 0  # this connection's own setting
     engine.dispose()

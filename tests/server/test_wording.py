@@ -115,3 +115,37 @@ def test_prefstudy_study_update_applies_a_changed_file(client, db_url, tmp_path,
         get_settings.cache_clear()
     (study,) = client.get("/api/admin/studies", headers=ADMIN).json()
     assert (study["definition_version"], study["task_text"], study["steps"]) == (2, "Open it wide.", 2000)
+
+
+def page_hash(client) -> str:
+    """The definition hash in the study page's config (what the page sends back with each label)."""
+    page = client.get("/study/demo")
+    assert page.status_code == 200, page.text
+    config = json.loads(page.text.split('id="study-config">')[1].split("</script>")[0])
+    return config["definition_hash"]
+
+
+def test_a_label_records_the_wording_its_page_showed_not_the_current_one(client, app):
+    body = study_body(wording={"question": "Which clip is better?"})
+    h1 = client.post("/api/admin/studies", json=body, headers=ADMIN).json()["definition_hash"]
+    enter(client, "bea")
+    upload_session(client, claim(client), size=3)
+    shown = page_hash(client)
+    assert shown == h1
+    # the wording changes while the page (rendered with version 1) is open
+    reworded = {**body, "wording": {"question": "Which is closer?"}}
+    h2 = client.put("/api/admin/studies/demo", json=reworded, headers=ADMIN).json()["definition_hash"]
+    assert h2 != h1 and page_hash(client) == h2  # the cache forgot the old row: a new page shows version 2
+    q = client.get("/api/me/next").json()["query"]["query_id"]
+    # a hash that is no version of this study: refused, nothing stored
+    bad = {"query_id": q, "choice": "left", "response_ms": 800, "definition_hash": "0" * 64}
+    r = client.post("/api/me/labels", json=bad)
+    assert r.status_code == 422 and "not a version of study 'demo'" in r.json()["detail"]
+    assert hashes(app) == {}
+    r = client.post("/api/me/labels", json={**bad, "definition_hash": "not-hex"})
+    assert r.status_code == 422 and hashes(app) == {}
+    # the open page's hash: the label keeps the wording it was given under
+    assert client.post("/api/me/labels", json={**bad, "definition_hash": shown}).status_code == 201
+    # a label without one (an older page or a script): the current version
+    q2 = label_next(client)
+    assert hashes(app) == {q: h1, q2: h2}

@@ -475,7 +475,10 @@
     setStatus(`Your answer: ${WORDS[choice]}. Saving…`);
     let ack;
     try {
-      ack = await api("POST", "/api/me/labels", { query_id: q.query_id, choice, response_ms: rt, goal_answer: goal });
+      ack = await api("POST", "/api/me/labels", {
+        query_id: q.query_id, choice, response_ms: rt, goal_answer: goal,
+        definition_hash: cfg.definition_hash || undefined, // the wording this page showed
+      });
     } catch (err) {
       busy = false;
       if (err.status === 409 || err.status === 404) {
