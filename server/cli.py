@@ -3,14 +3,16 @@
 from __future__ import annotations
 
 import argparse
+import contextlib
 import os
 import signal
 import subprocess
 import sys
 import time
 import tomllib
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from pathlib import Path
+from typing import Any
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -38,14 +40,16 @@ def load_study_file(path: Path) -> dict:
     return data
 
 
-def create_study_from_file(path: Path, exist_ok: bool = False) -> str:
+@contextlib.contextmanager
+def _study_file_session(path: Path) -> Iterator[tuple[Any, Any]]:
+    """The validated definition in ``path`` and a session on the migrated database of the server's settings (an
+    invalid file is a ValueError that names what was wrong)."""
     from pydantic import ValidationError
     from sqlalchemy.orm import sessionmaker
 
     from server.core.db import make_engine
     from server.core.settings import get_settings
     from server.studies.schemas import StudyCreate
-    from server.studies.service import create_study
 
     settings = get_settings()
     try:
@@ -54,48 +58,42 @@ def create_study_from_file(path: Path, exist_ok: bool = False) -> str:
         raise ValueError(f"{path}: {e}") from None
     migrate(settings.resolved_database_url)
     engine = make_engine(settings.resolved_database_url)
-    from fastapi import HTTPException
-
     try:
         with sessionmaker(engine)() as s:
-            create_study(session=s, data=data)
-    except HTTPException as e:
-        if not (exist_ok and e.status_code == 409):
-            raise ValueError(str(e.detail)) from None
+            yield data, s
     finally:
         engine.dispose()
-    return data.slug
+
+
+def create_study_from_file(path: Path, exist_ok: bool = False) -> str:
+    from fastapi import HTTPException
+
+    from server.studies.service import create_study
+
+    with _study_file_session(path) as (data, s):
+        try:
+            create_study(session=s, data=data)
+        except HTTPException as e:
+            if not (exist_ok and e.status_code == 409):
+                raise ValueError(str(e.detail)) from None
+        return str(data.slug)
 
 
 def update_study_from_file(path: Path) -> tuple[str, int, bool]:
     """Apply a changed study file to its study (same slug): a wording change of a study with participants makes a
     new version; a design change of one is refused (server/studies/wording.py). (slug, version, new version?)"""
     from fastapi import HTTPException
-    from pydantic import ValidationError
-    from sqlalchemy.orm import sessionmaker
 
-    from server.core.db import make_engine
-    from server.core.settings import get_settings
     from server.studies import wording
-    from server.studies.schemas import StudyCreate
     from server.studies.service import get_study, study_values
 
-    settings = get_settings()
-    try:
-        data = StudyCreate(**load_study_file(path))
-    except ValidationError as e:
-        raise ValueError(f"{path}: {e}") from None
-    migrate(settings.resolved_database_url)
-    engine = make_engine(settings.resolved_database_url)
-    try:
-        with sessionmaker(engine)() as s:
+    with _study_file_session(path) as (data, s):
+        try:
             study = get_study(session=s, slug=data.slug)
             study, new = wording.update_study(session=s, study=study, data=data, new=study_values(data))
-            return study.slug, study.definition_version, new
-    except HTTPException as e:
-        raise ValueError(str(e.detail)) from None
-    finally:
-        engine.dispose()
+        except HTTPException as e:
+            raise ValueError(str(e.detail)) from None
+        return study.slug, study.definition_version, new
 
 
 def study_link(slug: str, pid: str, base: str) -> str:

@@ -5,6 +5,7 @@ tests/e2e/artifacts/; with PREFSTUDY_UPDATE_SCREENSHOTS=1 they are also copied t
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import os
 import shutil
@@ -134,8 +135,10 @@ class Live:
             return [(lab.query_id, qp.position, lab.choice, lab.response_ms, lab.goal_answer) for lab, qp in rows]
 
 
-@pytest.fixture
-def live(db_url, tmp_path) -> Iterator[Live]:
+@contextlib.contextmanager
+def live_server(db_url: str, tmp_path, **study) -> Iterator[Live]:
+    """A real server (uvicorn in a thread, 127.0.0.1, a free port) on ``db_url`` with one study made of
+    ``study_body(**study)`` (the study's completion URL may use ``{base}``, the server's address)."""
     settings = Settings(
         database_url=db_url,
         data_dir=tmp_path / "data",
@@ -156,25 +159,33 @@ def live(db_url, tmp_path) -> Iterator[Live]:
         assert thread.is_alive() and time.monotonic() < deadline, "the server did not start"
         time.sleep(0.05)
     lv = Live(app, f"http://127.0.0.1:{port}")
-    r = lv.http.post(
-        "/api/admin/studies",
-        headers=ADMIN,
-        json=study_body(
-            title="Quadruped study",
-            queries_per_session=3,
-            feedback_budget=60,
-            consent_text=CONSENT,
-            task_text=TASK,
-            allowed_answers=["left", "right", "equal", "cant_tell"],
-            completion_url=f"{lv.base}/healthz?cc=C0MPLETE",
-        ),
-    )
-    assert r.status_code == 201, r.text
-    yield lv
-    lv.http.close()
-    server.should_exit = True
-    thread.join(10)
-    sock.close()
+    try:
+        if "completion_url" in study:
+            study["completion_url"] = study["completion_url"].format(base=lv.base)
+        r = lv.http.post("/api/admin/studies", headers=ADMIN, json=study_body(**study))
+        assert r.status_code == 201, r.text
+        yield lv
+    finally:
+        lv.http.close()
+        server.should_exit = True
+        thread.join(10)
+        sock.close()
+
+
+@pytest.fixture
+def live(db_url, tmp_path) -> Iterator[Live]:
+    with live_server(
+        db_url,
+        tmp_path,
+        title="Quadruped study",
+        queries_per_session=3,
+        feedback_budget=60,
+        consent_text=CONSENT,
+        task_text=TASK,
+        allowed_answers=["left", "right", "equal", "cant_tell"],
+        completion_url="{base}/healthz?cc=C0MPLETE",
+    ) as lv:
+        yield lv
 
 
 class Trainer:
@@ -280,6 +291,8 @@ def test_participant_labels_two_sessions_with_the_keyboard(browser, live, clips)
     page = ctx.new_page()
     errors: list[str] = []
     page.on("pageerror", lambda e: errors.append(str(e)))
+    clip_requests: list[str] = []
+    page.on("request", lambda r: clip_requests.append(r.url) if "/api/clips/" in r.url else None)
 
     # without an id: a page asking for one
     page.goto(f"{live.base}/study/demo")
@@ -469,6 +482,9 @@ def test_participant_labels_two_sessions_with_the_keyboard(browser, live, clips)
         assert s.scalar(select(Run)).status == "finished"
     assert trainer.session_labels(1)["participant_finished"]
     assert not errors, errors
+    # the page fetched every clip (pairs and behaviour) by the signed URL its view gave (no cookie check, no
+    # database lookup on the server)
+    assert clip_requests and all("&s=" in u for u in clip_requests), clip_requests
     ctx.close()
     print(f"browser scenario took {time.monotonic() - t_start:.1f} s; swap to a prefetched pair: {swap}")
 

@@ -7,17 +7,12 @@ The trainer is played over the trainer HTTP API with real small mp4 clips (tests
 from __future__ import annotations
 
 import json
-import socket
-import threading
-import time
 from collections.abc import Iterator
 
 import pytest
 
 from server.core.all_models import ControlPair, Label, Participant, Run
-from server.core.settings import Settings
-from server.main import create_app
-from tests.e2e.test_browser import ADMIN, WORKER, Live, Trainer, browser, clips, ready_pair, shot  # noqa: F401
+from tests.e2e.test_browser import ADMIN, WORKER, Live, Trainer, browser, clips, live_server, ready_pair, shot  # noqa: F401
 from tests.server.conftest import study_body
 
 uvicorn = pytest.importorskip("uvicorn")
@@ -33,44 +28,18 @@ CHECK = {
 
 @pytest.fixture
 def live(db_url, tmp_path) -> Iterator[Live]:
-    settings = Settings(
-        database_url=db_url,
-        data_dir=tmp_path / "data",
-        admin_token="test-admin",
-        worker_token="test-worker",
-        secret_key="test-secret",
-        long_poll_seconds=2.0,
-    )
-    app = create_app(settings)
-    sock = socket.socket()
-    sock.bind(("127.0.0.1", 0))
-    server = uvicorn.Server(uvicorn.Config(app, log_level="warning", lifespan="on"))
-    thread = threading.Thread(target=server.run, kwargs={"sockets": [sock]}, daemon=True)
-    thread.start()
-    deadline = time.monotonic() + 20
-    while not server.started:
-        assert thread.is_alive() and time.monotonic() < deadline, "the server did not start"
-        time.sleep(0.05)
-    lv = Live(app, f"http://127.0.0.1:{sock.getsockname()[1]}")
-    r = lv.http.post(
-        "/api/admin/studies",
-        headers=ADMIN,
-        json=study_body(
-            queries_per_session=2,
-            feedback_budget=20,
-            watch_before_answer=True,
-            comprehension=CHECK,
-            outcome_codes=CODES,
-            completion_url=f"{lv.base}/healthz",
-            wording={"question": "Which robot gets closer to the goal?", "watch_hint": "Watch both videos first."},
-        ),
-    )
-    assert r.status_code == 201, r.text
-    yield lv
-    lv.http.close()
-    server.should_exit = True
-    thread.join(10)
-    sock.close()
+    with live_server(
+        db_url,
+        tmp_path,
+        queries_per_session=2,
+        feedback_budget=20,
+        watch_before_answer=True,
+        comprehension=CHECK,
+        outcome_codes=CODES,
+        completion_url="{base}/healthz",
+        wording={"question": "Which robot gets closer to the goal?", "watch_hint": "Watch both videos first."},
+    ) as lv:
+        yield lv
 
 
 def arrive(browser, live: Live, pid: str, agree: bool = True, slug: str = "demo"):  # noqa: F811

@@ -97,11 +97,27 @@
   // ------------------------------------------------------------------ clips: downloaded once, decoded ahead
 
   const clipUrls = new Map(); // sha -> Promise<object URL>
+  // sha -> the signed URL a view gave for it: served without a cookie check or a database lookup (once it has
+  // expired the server asks for the cookie instead); a clip no view signed is fetched by its plain path
+  const signedUrls = new Map();
+
+  /** Remember the signed URLs of the clips view ``v`` names. */
+  function learnUrls(v) {
+    for (const q of [v.query, v.next_query]) {
+      if (!q) continue;
+      if (q.left_url) signedUrls.set(q.left_clip, q.left_url);
+      if (q.right_url) signedUrls.set(q.right_clip, q.right_url);
+    }
+    (v.behaviour_clips || []).forEach((sha, i) => {
+      const u = (v.behaviour_urls || [])[i];
+      if (u) signedUrls.set(sha, u);
+    });
+  }
 
   function clipUrl(sha) {
     let p = clipUrls.get(sha);
     if (!p) {
-      p = fetch(`/api/clips/${sha}.mp4`, { credentials: "same-origin" })
+      p = fetch(signedUrls.get(sha) || `/api/clips/${sha}.mp4`, { credentials: "same-origin" })
         .catch(() => {
           throw new ApiError(0, "a video could not be downloaded; please check your internet connection");
         })
@@ -186,6 +202,7 @@
     for (const [sha, p] of clipUrls) {
       if (keepShas.has(sha)) continue;
       clipUrls.delete(sha);
+      signedUrls.delete(sha);
       p.then((u) => setTimeout(() => URL.revokeObjectURL(u), 5000), () => {});
     }
   }
@@ -219,6 +236,7 @@
 
   function render(v) {
     view = v;
+    learnUrls(v);
     if (typeof v.labels_given === "number") labelsGiven = v.labels_given;
     switch (v.state) {
       case "query":
