@@ -186,7 +186,7 @@ def _store(
     labelled, size, fs_status, fs_index = _count_label(
         session, session_id=pair.session_id, participant=participant, now=now
     )
-    controls.after_label(session=session, study=study, participant=participant, pair=pair)  # issue 17
+    controls.after_label(session=session, study=study, participant=participant, pair=pair, labelled=labelled)
     session.commit()
     if fs_status == "labelled" and labelled >= size:
         notifier.wake(session_key(pair.run_id, fs_index))  # the worker's long-poll for this session answers now

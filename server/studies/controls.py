@@ -71,20 +71,14 @@ def reserve_query_id(session: Session) -> int:
     return int(session.scalar(text("SELECT seq FROM sqlite_sequence WHERE name = 'query_pairs'")))
 
 
-def after_label(*, session: Session, study: Study, participant: Participant, pair: QueryPair) -> None:
+def after_label(*, session: Session, study: Study, participant: Participant, pair: QueryPair, labelled: int) -> None:
     """Add the control pairs due after a label of ``pair`` was stored (in the label's transaction, before its
-    commit). A no-op for a study without controls."""
+    commit); ``labelled``: the session's labels with this one, as the label's counter update returned it. A no-op
+    for a study without controls."""
     cfg = study.controls
     if not cfg:
         return
-    n = (
-        session.scalar(
-            select(func.count(Label.id))
-            .join(QueryPair, QueryPair.id == Label.query_id)
-            .where(QueryPair.session_id == pair.session_id)
-        )
-        or 0
-    )
+    n = labelled
     for kind, rate in (("gold", float(cfg.get("gold_rate", 0.0))), ("repeat", float(cfg.get("repeat_rate", 0.0)))):
         if rate <= 0:
             continue
