@@ -173,7 +173,11 @@ def play(cfg: LabellerConfig, n: int, admin: dict[str, str]) -> ParticipantResul
                     success = ok.json()["success"] if ok.status_code == 200 else []
                     if len(success) >= 2 and all(s is not None and s > 0 for s in success):
                         decision = "complete"
-                http.post("/api/me/decision", json={"decision": decision}).raise_for_status()
+                r = http.post("/api/me/decision", json={"decision": decision})
+                if r.status_code == 409:  # the state moved on meanwhile (the run ended by its budget, so a
+                    time.sleep(cfg.poll_s)  # within-subject participant is on the next condition): look again
+                else:
+                    r.raise_for_status()
             else:
                 time.sleep(cfg.poll_s)
     return ParticipantResult(pid, labels, sessions, "timeout", waits, labelling, controls)
