@@ -28,10 +28,11 @@ HELP = """usage: prefstudy COMMAND ...
 prefstudy COMMAND --help shows a command's options."""
 
 
-def check_study_file(path: str, out: TextIO = sys.stdout) -> list[str]:
+def check_study_file(path: str, out: TextIO | None = None) -> list[str]:
     """Each arm of the study file ``path`` (or the study itself, without arms) resolved to the trainer config its
     runs would get (``prefstudy train``'s checks, the env id among them); printed to ``out`` one arm a line. Returns
     the problems found (empty: every arm is fine). Here, not in server/: the server never imports the trainer."""
+    out = out or sys.stdout  # looked up at the call: sys.stdout may have been replaced since import
     from pathlib import Path
 
     from fastapi import HTTPException
