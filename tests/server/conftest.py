@@ -70,6 +70,24 @@ def db_url(request, tmp_path) -> Iterator[str]:
     admin.dispose()
 
 
+@pytest.fixture(params=["sqlite", "postgresql"])
+def empty_url(request, tmp_path) -> Iterator[str]:
+    """An empty database of each kind, for migration tests that build the schema step by step."""
+    if request.param == "sqlite":
+        yield f"sqlite:///{tmp_path / 'm.db'}"
+        return
+    if not PG_ADMIN_URL:
+        pytest.skip("PostgreSQL not configured (set PREFSTUDY_TEST_POSTGRES)")
+    name = f"prefstudy_m_{uuid.uuid4().hex[:10]}"
+    admin = create_engine(PG_ADMIN_URL, isolation_level="AUTOCOMMIT")
+    with admin.connect() as c:
+        c.execute(text(f'CREATE DATABASE "{name}"'))
+    yield _pg_url(name)
+    with admin.connect() as c:
+        c.execute(text(f'DROP DATABASE IF EXISTS "{name}" WITH (FORCE)'))
+    admin.dispose()
+
+
 @pytest.fixture
 def settings(db_url, tmp_path) -> Settings:
     return Settings(

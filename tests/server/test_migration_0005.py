@@ -3,39 +3,17 @@ participant, labels per feedback session, sessions opened per run; and the app t
 
 from __future__ import annotations
 
-import uuid
-from collections.abc import Iterator
-from pathlib import Path
-
-import pytest
 from alembic import command
 from alembic.config import Config
 from sqlalchemy import create_engine, text
 
-from tests.server.conftest import PG_ADMIN_URL, ROOT, _pg_url
+from tests.server.conftest import ROOT
 
 
 def upgrade(url: str, revision: str) -> None:
     cfg = Config(str(ROOT / "alembic.ini"))
     cfg.set_main_option("sqlalchemy.url", url)
     command.upgrade(cfg, revision)
-
-
-@pytest.fixture(params=["sqlite", "postgresql"])
-def empty_url(request, tmp_path: Path) -> Iterator[str]:
-    if request.param == "sqlite":
-        yield f"sqlite:///{tmp_path / 'm.db'}"
-        return
-    if not PG_ADMIN_URL:
-        pytest.skip("PostgreSQL not configured (set PREFSTUDY_TEST_POSTGRES)")
-    name = f"prefstudy_m_{uuid.uuid4().hex[:10]}"
-    admin = create_engine(PG_ADMIN_URL, isolation_level="AUTOCOMMIT")
-    with admin.connect() as c:
-        c.execute(text(f'CREATE DATABASE "{name}"'))
-    yield _pg_url(name)
-    with admin.connect() as c:
-        c.execute(text(f'DROP DATABASE IF EXISTS "{name}" WITH (FORCE)'))
-    admin.dispose()
 
 
 NOW = "2026-12-01 10:00:00+00:00"

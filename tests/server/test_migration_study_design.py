@@ -5,36 +5,16 @@ again keeps every row. SQLite and PostgreSQL."""
 
 from __future__ import annotations
 
-import uuid
-from collections.abc import Iterator
-
 import pytest
 from alembic import command
 from alembic.config import Config
 from sqlalchemy import create_engine, text
 from sqlalchemy.exc import IntegrityError
 
-from tests.server.conftest import PG_ADMIN_URL, ROOT, _pg_url
+from tests.server.conftest import ROOT
 
 TABLES = ("studies", "participants", "runs", "feedback_sessions", "query_pairs", "labels")
 T = "2026-01-01 00:00:00+00:00"
-
-
-@pytest.fixture(params=["sqlite", "postgresql"])
-def empty_url(request, tmp_path) -> Iterator[str]:
-    if request.param == "sqlite":
-        yield f"sqlite:///{tmp_path / 'm.db'}"
-        return
-    if not PG_ADMIN_URL:
-        pytest.skip("PostgreSQL not configured (set PREFSTUDY_TEST_POSTGRES)")
-    name = f"prefstudy_m_{uuid.uuid4().hex[:10]}"
-    admin = create_engine(PG_ADMIN_URL, isolation_level="AUTOCOMMIT")
-    with admin.connect() as c:
-        c.execute(text(f'CREATE DATABASE "{name}"'))
-    yield _pg_url(name)
-    with admin.connect() as c:
-        c.execute(text(f'DROP DATABASE IF EXISTS "{name}" WITH (FORCE)'))
-    admin.dispose()
 
 
 def counts(engine) -> dict[str, int]:
