@@ -1,6 +1,7 @@
-"""The reward bench (trainer/lab/reward_bench.py, reward_data.py): hand-computed metrics, method names and refusals,
-a reward model that separates a trivially separable set, and the smoke protocol through generation, training,
-evaluation and report, twice with the same seeds (identical tables) and resumed after a stop."""
+"""The reward bench (trainer/lab/reward_bench.py, reward_data.py, reward_metrics.py, reward_report.py):
+hand-computed metrics, method names and refusals, a reward model that separates a trivially separable set, and the
+smoke protocol through generation, training, evaluation and report, twice with the same seeds (identical tables)
+and resumed after a stop."""
 
 import csv
 import json
@@ -16,20 +17,15 @@ from trainer.lab.reward_bench import (
     HeldOut,
     Method,
     RewardBenchOptions,
-    auc,
-    average_ranks,
-    labels_to_reach,
-    pair_accuracy,
     parse_method,
     report_only,
     run_bench,
     run_method,
     sessions,
-    spearman,
-    t_interval,
-    verdict,
 )
 from trainer.lab.reward_data import SPLITS, BenchData, DataSpec, load_or_generate
+from trainer.lab.reward_metrics import auc, average_ranks, labels_to_reach, pair_accuracy, spearman, t_interval
+from trainer.lab.reward_report import verdict
 
 
 @pytest.fixture(autouse=True, scope="module")
