@@ -132,9 +132,11 @@ def test_paired_difference_by_hand() -> None:
     assert (one.n, one.mean, one.ahead) == (1, 3.0, 1) and np.isnan(one.low)
 
 
-def fake_run(d: Path, algo: str, seed: int, rows: list[tuple[int, int, float, float]], steps: int = 4000) -> None:
+def fake_run(
+    d: Path, algo: str, seed: int, rows: list[tuple[int, int, float, float]], steps: int = 4000, **extra: object
+) -> None:
     d.mkdir(parents=True)
-    cfg = {"algo": algo, "env": "metaworld/window-open", "seed": seed, "steps": steps}
+    cfg = {"algo": algo, "env": "metaworld/window-open", "seed": seed, "steps": steps, **extra}
     (d / "config.json").write_text(json.dumps(cfg))
     lines = ["step,feedback_used,success_rate,true_return", *(f"{a},{b},{c},{e}" for a, b, c, e in rows)]
     (d / "metrics.csv").write_text("\n".join(lines) + "\n")
@@ -153,6 +155,29 @@ def test_report_pairs_seeds_and_lists_a_run_without_evaluations(tmp_path: Path) 
     row = next(line for line in text.splitlines() if line.startswith("| ADLoss | 3 (0, 1, 2) | +23.3 ["))
     assert "| 2/3 | +11.7 [" in row
     assert "Runs not finished (1, left out of the tables and curves): `adloss/seed3`" in text
+
+
+def test_report_against_pairs_two_directories_run_by_run(tmp_path: Path) -> None:
+    here, there = tmp_path / "bf16", tmp_path / "fp32"
+    for seed, (h, t) in enumerate([(120.0, 100.0), (180.0, 200.0), (60.0, 50.0)]):
+        rows_h = [(2000, 20, 0.0, 0.0), (4000, 40, 10.0 * seed, h)]
+        fake_run(here / f"pebble/seed{seed}", "pebble", seed, rows_h, precision="bfloat16", threads=1)
+        fake_run(there / f"pebble/seed{seed}", "pebble", seed, [(2000, 20, 0.0, 0.0), (4000, 40, 0.0, t)], threads=2)
+    fake_run(there / "pebble/seed3", "pebble", 3, [(2000, 20, 0.0, 0.0), (4000, 40, 0.0, 75.0)])  # no partner here
+    out = tmp_path / "rep"
+    text = report_command(here, ReportOptions(out=str(out), against=str(there))).read_text()
+    section = text[text.index("## Paired against") :]
+    # return differences 20, -20, 10 over seeds 0-2 (seed 3 has no partner): mean +3.33, sd 20.82, t(0.975, 2) 4.303
+    # -> half width 51.71: [-48.4, +55.0], 2 of 3 ahead; the AUC (trapezoid from 0 at 2000 to 4000) halves them
+    ret = next(line for line in section.splitlines() if line.startswith("| PEBBLE | return |"))
+    assert ret == "| PEBBLE | return | 3 (0, 1, 2) | +3.3 [-48.4, +55.0] | 2/3 | +1.7 [-24.2, +27.5] | 2/3 |"
+    # success 0, 10, 20 here against 0 there: mean +10.0, sd 10, half 24.8
+    suc = next(line for line in section.splitlines() if line.startswith("| PEBBLE | success |"))
+    assert suc.startswith("| PEBBLE | success | 3 (0, 1, 2) | +10.0 [-14.8, +34.8] | 2/3 |")
+    # what the pairs differ in is named; threads never changes what a run learns, so it is left out
+    assert "- `precision`: 'bfloat16' here, None there" in section
+    assert "`threads`" not in section
+    assert (out / "curves-against-window-open.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
 
 
 def sweep_cmd(out: Path) -> list[str]:

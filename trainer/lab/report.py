@@ -44,6 +44,10 @@ class ReportOptions:
     """Resolution of the PNGs."""
     include_unfinished: bool = False
     """Put runs that have not reached their last step into the tables and curves (default: list them apart)."""
+    against: str | None = None
+    """Another results directory to pair with, run by run: each run here against the run of the same task, variant
+    and seed there (for example the same protocol in bfloat16 against float32). Adds a section with the paired
+    differences, the settings the paired runs differ in, and curves-against-<task>.png."""
 
 
 @dataclass
@@ -351,7 +355,113 @@ def report_command(results_dir: str | Path, opts: ReportOptions) -> Path:
     if unfinished:
         verb = "included above" if opts.include_unfinished else "left out of the tables and curves"
         lines += [f"Runs not finished ({len(unfinished)}, {verb}): " + ", ".join(f"`{u}`" for u in unfinished), ""]
+    if opts.against:
+        lines += against_section(per_metric, Path(opts.against), out, opts.dpi)
     lines += ["Per-run figures: `summary.csv`.", ""]
     report = out / "report.md"
     report.write_text("\n".join(lines))
     return report
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# --against: two results directories paired run by run
+# ---------------------------------------------------------------------------------------------------------------
+
+IGNORED_KEYS = {"out", "run_dir", "resume", "threads", "progress", "checkpoint_every", "tensorboard"}
+"""config.json keys that never change what a run learns: left out of the list of what the paired runs differ in."""
+
+
+def config_differences(a: Path, b: Path) -> dict[str, tuple[object, object]]:
+    """The config.json keys (other than :data:`IGNORED_KEYS`) whose values differ between two run directories; a
+    key only one of them has counts as differing (None on the other side)."""
+    ca, cb = json.loads((a / "config.json").read_text()), json.loads((b / "config.json").read_text())
+    return {
+        k: (ca.get(k), cb.get(k)) for k in sorted(set(ca) | set(cb)) if k not in IGNORED_KEYS and ca.get(k) != cb.get(k)
+    }
+
+
+def against_section(per_metric: dict[str, list[RunResult]], against: Path, out: Path, dpi: int) -> list[str]:
+    """Markdown lines pairing every run of ``per_metric`` with the run of the same task, variant and seed under
+    ``against``: per task, variant and metric the per-seed difference (this minus that) of the final value and the
+    AUC with a 95% t interval, the config keys the pairs differ in, and a PNG of both mean curves."""
+    theirs = {m: {(r.task, r.variant, r.seed): r for r in find_runs(against, m) if r.finished} for m in per_metric}
+    lines = [
+        f"## Paired against `{against}`",
+        "",
+        f"Each run here against the finished run of the same task, variant and seed in `{against}` (this minus "
+        "that; mean [95% t interval] over the seeds both have; an interval that spans 0 means these seeds cannot "
+        "tell the two apart).",
+        "",
+    ]
+    differ: dict[str, set[str]] = {}
+    tasks = sorted({r.task for r in per_metric["success_rate"]})
+    for task in tasks:
+        rows = []
+        pairs_by_metric: dict[str, dict[str, list[tuple[RunResult, RunResult]]]] = {}
+        for metric, runs in per_metric.items():
+            word = METRIC_TEXT[metric][0]
+            by_variant: dict[str, list[tuple[RunResult, RunResult]]] = {}
+            for r in sorted(runs, key=lambda r: (variant_key(r.variant), r.seed)):
+                other = theirs[metric].get((r.task, r.variant, r.seed))
+                if r.task == task and other is not None:
+                    by_variant.setdefault(r.variant, []).append((r, other))
+            pairs_by_metric[metric] = by_variant
+            for variant, pairs in by_variant.items():
+                for a, b in pairs:
+                    for k, (va, vb) in config_differences(a.path, b.path).items():
+                        differ.setdefault(k, set()).add(f"{va!r} here, {vb!r} there")
+                fin = paired_diff([a.final for a, _ in pairs], [b.final for _, b in pairs])
+                auc = paired_diff([a.auc for a, _ in pairs], [b.auc for _, b in pairs])
+                seeds = ", ".join(str(a.seed) for a, _ in pairs)
+                rows.append(
+                    f"| {name_of(variant)} | {word} | {fin.n} ({seeds}) | {fmt_paired(fin)} | {fin.ahead}/{fin.n} | "
+                    f"{fmt_paired(auc)} | {auc.ahead}/{auc.n} |"
+                )
+        if not rows:
+            lines += [f"### {task}", "", f"No run of {task} here has a finished partner there.", ""]
+            continue
+        png = out / f"curves-against-{task}.png"
+        plot_against(task, pairs_by_metric, png, dpi)
+        lines += [
+            f"### {task}",
+            "",
+            "| variant | metric | pairs (seeds) | Δ final | ahead in final | Δ AUC | ahead in AUC |",
+            "| --- | --- | --- | --- | --- | --- | --- |",
+            *rows,
+            "",
+            f"![{task}: this directory's runs (solid) against {against.name}'s (dashed)]({png.name})",
+            "",
+        ]
+    if differ:
+        lines += ["Settings the paired runs differ in (config.json):", ""]
+        lines += [f"- `{k}`: " + "; ".join(sorted(v)) for k, v in sorted(differ.items())]
+        lines.append("")
+    return lines
+
+
+def plot_against(
+    task: str, pairs_by_metric: dict[str, dict[str, list[tuple[RunResult, RunResult]]]], png: Path, dpi: int
+) -> None:
+    """One panel per metric: per variant the mean curve over the paired seeds, this side solid, the other dashed,
+    against env steps (each side on its own evaluation steps)."""
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+
+    fig = Figure(figsize=(5.0 * len(pairs_by_metric), 3.4), layout="constrained")
+    FigureCanvasAgg(fig)
+    axes = fig.subplots(1, len(pairs_by_metric), squeeze=False)[0]
+    for ax, (metric, by_variant) in zip(axes, pairs_by_metric.items(), strict=True):
+        for i, (variant, pairs) in enumerate(by_variant.items()):
+            color = f"C{i}"
+            for side, style, label in ((0, "-", "here"), (1, "--", "there")):
+                runs = [p[side] for p in pairs]
+                steps = runs[0].step
+                if all(len(r.step) == len(steps) and np.array_equal(r.step, steps) for r in runs):
+                    mean = np.mean([r.values for r in runs], axis=0)
+                    ax.plot(steps, mean, style, color=color, label=f"{name_of(variant)} ({label}, {len(runs)} seeds)")
+        ax.set_xlabel("env steps")
+        ax.set_ylabel(METRIC_TEXT[metric][0] + (f" ({METRIC_TEXT[metric][1]})" if METRIC_TEXT[metric][1] else ""))
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=7)
+    fig.suptitle(f"{task}: paired runs, mean over seeds", fontsize=10)
+    fig.savefig(png, format="png", dpi=dpi)
