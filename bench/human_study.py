@@ -56,6 +56,8 @@ def study(slug: str, algo: str, a: argparse.Namespace) -> dict:
         "allowed_answers": ["left", "right", "equal"],
         "consent_text": CONSENT,
         "task_text": "Robot has pushed the window open",
+        "clips": not a.no_clips,
+        "licence": "CC0-1.0 (simulated participants: no person took part)",
         "trainer_options": {
             "seed_steps": a.seed_steps,
             "pretrain_steps": a.pretrain_steps,
@@ -124,6 +126,12 @@ def main() -> int:
     p.add_argument("--queries", type=int, default=20)
     p.add_argument("--every", type=int, default=2000)
     p.add_argument("--size", type=int, default=112, help="clip width and height in pixels")
+    p.add_argument(
+        "--no-clips",
+        action="store_true",
+        help="oracle-only studies (clips = false): nothing is rendered, so a run "
+        "costs only its training; the pairs' segments still reach the server (prefstudy release)",
+    )
     p.add_argument("--timeout-s", type=float, default=7200)
     p.add_argument("--progress-every", type=float, default=60, help="seconds between progress lines")
     a = p.parse_args()

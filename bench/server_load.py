@@ -478,7 +478,7 @@ def explain(url: str) -> None:
     from sqlalchemy.orm import Session
 
     from server.labels.models import Label
-    from server.labels.service import _count_label, _insert_label
+    from server.labels.service import _store_in_one_statement, _store_three_statements
     from server.participants.models import Participant
     from server.queries.models import FeedbackSession, QueryPair
     from server.queries.service import current_run_id, load_participant
@@ -522,8 +522,8 @@ def explain(url: str) -> None:
         now = datetime.now(UTC)
         values = {"participant_id": pid, "choice": "left", "y": 0.0, "response_ms": 1, "goal_answer": None,
                   "definition_hash": None, "created_at": now}  # fmt: skip
-        _insert_label(s, run_id=state.run.id, participant_id=pid, query_id=pair.id, values=values)
-        _count_label(s, session_id=pair.session_id, participant=state.participant, now=now)
+        store = _store_in_one_statement if pg else _store_three_statements  # the write as the server sends it
+        store(s, participant=state.participant, pair=pair, run_id=state.run.id, values=values, now=now)
         s.execute(select(FeedbackSession.id).where(FeedbackSession.run_id == current_run_id(pid)))
         event.remove(engine, "before_cursor_execute", grab)
         s.rollback()

@@ -4,10 +4,18 @@ Same env (Meta-World door-open by default), same network (3 x 256), batch 512, f
 (or ``--threads N`` for both sides). Each side runs in its own subprocess (prefstudy's trainer applies its malloc
 tuning; SB3 runs as its users run it), and the sides alternate for ``--rounds`` rounds so machine noise hits both
 alike. Prints each side's env steps/s per round, the medians, the ratio of the medians and the spread of the
-per-round ratios (each round's sides run back to back, so a round's ratio sees one state of the machine). Needs the
-``bench`` extra (``pip install -e '.[bench]'``).
+per-round ratios (each round's sides run back to back, so a round's ratio sees one state of the machine). Every side
+gets the same OpenMP environment: the one the ``prefstudy`` launcher gives its trainer (``OMP_WAIT_POLICY=PASSIVE``
+unless the caller set OMP_WAIT_POLICY or GOMP_SPINCOUNT; trainer/perf.py), so the ratio compares the code, not a
+waiting policy; the line above the results names it. Needs the ``bench`` extra (``pip install -e '.[bench]'``).
 
     python bench/throughput.py [--env metaworld/door-open] [--steps 1500] [--rounds 3] [--bf16] [--threads N]
+
+``--waiting`` measures instead the time of one float32 update (door-open's shapes, 3 x 256, batch 512, random
+batches) under each OpenMP waiting setting in :data:`WAITING` (libgomp's default spinning, PASSIVE, a few
+GOMP_SPINCOUNT values, 1 thread), each in its own process, alternating for ``--rounds`` rounds; no env, no SB3:
+
+    python bench/throughput.py --waiting [--rounds 3]
 """
 
 from __future__ import annotations
@@ -15,6 +23,7 @@ from __future__ import annotations
 import argparse
 import importlib.util
 import json
+import os
 import statistics
 import subprocess
 import sys
@@ -61,6 +70,70 @@ def run_ours(env_id: str, steps: int, seed: int, precision: str = "float32", thr
     return steps / (time.perf_counter() - t0)
 
 
+WAITING: dict[str, tuple[int, dict[str, str]]] = {
+    "2 threads, libgomp default": (2, {}),
+    "2 threads, OMP_WAIT_POLICY=PASSIVE": (2, {"OMP_WAIT_POLICY": "PASSIVE"}),
+    "2 threads, GOMP_SPINCOUNT=1000": (2, {"GOMP_SPINCOUNT": "1000"}),
+    "2 threads, GOMP_SPINCOUNT=10000": (2, {"GOMP_SPINCOUNT": "10000"}),
+    "2 threads, GOMP_SPINCOUNT=100000": (2, {"GOMP_SPINCOUNT": "100000"}),
+    "1 thread": (1, {}),
+}
+"""--waiting's settings: (torch threads, environment on top of the caller's, less its own OpenMP waiting)."""
+
+
+def update_ms(threads: int, blocks: int = 4, block: int = 10) -> list[float]:
+    """Milliseconds per float32 update, one value per block of ``block`` updates (after 5 untimed)."""
+    import torch
+
+    from trainer.buffer import Batch
+    from trainer.perf import tune_process
+    from trainer.sac import SAC, SACConfig
+
+    tune_process(threads)
+    torch.manual_seed(0)
+    agent = SAC(39, 4, SACConfig(hidden=256, depth=3, batch_size=512))
+    g = torch.Generator().manual_seed(0)
+    n = 512
+    batches = [
+        Batch(
+            torch.randn(n, 39, generator=g),
+            torch.rand(n, 4, generator=g) * 2 - 1,
+            torch.randn(n, 1, generator=g),
+            torch.randn(n, 39, generator=g),
+            torch.ones(n, 1),
+        )
+        for _ in range(8)
+    ]
+    for i in range(5):
+        agent.update(batches[i])
+    out = []
+    for _ in range(blocks):
+        t0 = time.perf_counter()
+        for i in range(block):
+            agent.update(batches[i % 8])
+        out.append((time.perf_counter() - t0) / block * 1000)
+    return out
+
+
+def waiting(rounds: int) -> None:
+    names = list(WAITING)
+    results: dict[str, list[float]] = {k: [] for k in names}
+    for r in range(rounds):
+        for name in names if r % 2 == 0 else names[::-1]:
+            threads, extra = WAITING[name]
+            env = {k: v for k, v in os.environ.items() if k not in ("OMP_WAIT_POLICY", "GOMP_SPINCOUNT")} | extra
+            load = os.getloadavg()[0]
+            cmd = [sys.executable, __file__, "--side", "update", "--threads", str(threads)]
+            out = subprocess.run(cmd, check=True, capture_output=True, text=True, env=env).stdout
+            ms = json.loads(out.strip().splitlines()[-1])["ms"]
+            results[name] += ms
+            print(f"round {r + 1} {name:36s} load {load:4.1f}: " + " ".join(f"{m:6.1f}" for m in ms), flush=True)
+    print(f"\nms per float32 update (3x256, batch 512), median [range] of {rounds} rounds x 4 blocks of 10 updates")
+    for name in names:
+        v = results[name]
+        print(f"{name:36s} {statistics.median(v):7.1f} [{min(v):.1f}-{max(v):.1f}]")
+
+
 def run_sb3(env_id: str, steps: int, seed: int, threads: int = 0) -> float:
     import torch
     from stable_baselines3 import SAC as SB3SAC
@@ -100,11 +173,18 @@ def main() -> None:
     p.add_argument("--env", default="metaworld/door-open")
     p.add_argument("--steps", type=int, default=1500, help="timed env steps (each with one update) per side and round")
     p.add_argument("--rounds", type=int, default=3)
-    p.add_argument("--side", choices=["ours", "ours-bf16", "sb3"], help=argparse.SUPPRESS)
+    p.add_argument("--side", choices=["ours", "ours-bf16", "sb3", "update"], help=argparse.SUPPRESS)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--bf16", action="store_true", help="also measure prefstudy's bfloat16 update (a third side)")
     p.add_argument("--threads", type=int, default=0, help="torch threads of every side (0: torch's default, the cores)")
+    p.add_argument("--waiting", action="store_true", help="time one update under each OpenMP waiting setting instead")
     args = p.parse_args()
+    if args.side == "update":
+        print(json.dumps({"ms": update_ms(args.threads)}))
+        return
+    if args.waiting:
+        waiting(args.rounds)
+        return
     if args.side:
         if args.side == "sb3":
             v = run_sb3(args.env, args.steps, args.seed, args.threads)
@@ -119,20 +199,25 @@ def main() -> None:
             "bench/throughput.py compares against stable-baselines3, which is not installed: "
             "pip install -e '.[bench]' (the bench extra), then run it again"
         )
+    from trainer.perf import OPENMP_WAIT_VARIABLES, openmp_defaults
+
+    env = dict(os.environ)
+    openmp_defaults(env)  # what `prefstudy train` would run with; the caller's own setting wins
+    omp = ", ".join(f"{v}={env[v]}" for v in OPENMP_WAIT_VARIABLES if v in env)
     sides = ["ours", "sb3"] + (["ours-bf16"] if args.bf16 else [])
     results: dict[str, list[float]] = {s: [] for s in sides}
     for r in range(args.rounds):
         for side in sides if r % 2 == 0 else sides[::-1]:
             cmd = [sys.executable, __file__, "--side", side, "--env", args.env, "--steps", str(args.steps),
                    "--seed", str(args.seed + r), "--threads", str(args.threads)]  # fmt: skip
-            out = subprocess.run(cmd, check=True, capture_output=True, text=True).stdout
+            out = subprocess.run(cmd, check=True, capture_output=True, text=True, env=env).stdout
             v = json.loads(out.strip().splitlines()[-1])["steps_per_s"]
             results[side].append(v)
             print(f"round {r + 1} {side:9s}: {v:6.1f} env steps/s", flush=True)
     med = {s: statistics.median(v) for s, v in results.items()}
     threads = args.threads or "default (cores)"
     print(f"\nenv={args.env} batch=512 net=3x256, one update per env step, torch threads {threads}, "
-          f"median of {args.rounds} rounds")  # fmt: skip
+          f"median of {args.rounds} rounds, every side with {omp}")  # fmt: skip
     print(f"prefstudy SAC float32   {med['ours']:6.1f} env steps/s")
     print(f"stable-baselines3 SAC   {med['sb3']:6.1f} env steps/s")
     print(f"ratio prefstudy / SB3 (float32): {med['ours'] / med['sb3']:.2f}x (target >= 1.6x){spread(results, 'ours')}")

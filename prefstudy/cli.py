@@ -6,8 +6,18 @@ import io
 import sys
 from typing import TextIO
 
-TRAINER_COMMANDS = ("train", "sweep", "report", "reward-bench", "render", "worker", "oracle-labeller", "plot")
-SERVER_COMMANDS = ("serve", "up", "study", "export")
+TRAINER_COMMANDS = (
+    "train",
+    "sweep",
+    "report",
+    "reward-bench",
+    "render",
+    "worker",
+    "oracle-labeller",
+    "plot",
+    "fit-teacher",
+)
+SERVER_COMMANDS = ("serve", "up", "study", "export", "release")
 HELP = """usage: prefstudy COMMAND ...
 
   train            run SAC, PEBBLE or ADLoss with a scripted teacher
@@ -24,6 +34,8 @@ HELP = """usage: prefstudy COMMAND ...
   study check      resolve every arm of a study file to its trainer config and print it, or say what is wrong
   study link       print a participant's signed study link (--study SLUG --pid ID)
   export           feedback counts (Table 6), labels or consent records as CSV or JSON
+  release          a study's data as a dataset (Parquet pairs with segments, Minari, dataset card)
+  fit-teacher      fit B-Pref teachers to each participant of a release (--release DIR) or study (--study SLUG)
 
 prefstudy COMMAND --help shows a command's options."""
 
@@ -87,11 +99,56 @@ def study_check(argv: list[str]) -> int:
     return 1 if problems else 0
 
 
+def fit_teacher_of_study(argv: list[str]) -> int:
+    """``prefstudy fit-teacher --study SLUG ...``: ``prefstudy release`` of the study into a temporary directory (the
+    server's command, through this dispatcher: the trainer never imports the server), then ``fit-teacher --release``
+    on it. Other options pass through."""
+    import argparse
+    import tempfile
+
+    p = argparse.ArgumentParser(prog="prefstudy fit-teacher", add_help=False)
+    p.add_argument("--study")
+    p.add_argument("--release")
+    p.add_argument("--out", default="teacher.json")
+    p.add_argument("--force", action=argparse.BooleanOptionalAction, default=False)
+    ns, rest = p.parse_known_args(argv)
+    if ns.release:
+        print("prefstudy fit-teacher: error: give --study SLUG or --release DIR, not both", file=sys.stderr)
+        return 2
+    from pathlib import Path
+
+    if Path(ns.out).exists() and not ns.force:  # refused before the release is built (fit-teacher refuses it too)
+        print(f"prefstudy fit-teacher: error: {ns.out} exists; give another --out, or --force", file=sys.stderr)
+        return 2
+    rest = [*rest, "--out", ns.out, *(["--force"] if ns.force else [])]
+    with tempfile.TemporaryDirectory(prefix="prefstudy-fit-") as tmp:
+        release_dir = f"{tmp}/release"
+        rc = main(["release", "--study", ns.study, "--out", release_dir])
+        if rc != 0:
+            print(f"prefstudy fit-teacher: error: the release of study {ns.study!r} failed (above)", file=sys.stderr)
+            return rc
+        from trainer.cli import main as trainer_main
+
+        return trainer_main(["fit-teacher", "--release", release_dir, "--study", ns.study, *rest])
+
+
 def main(argv: list[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     if not argv or argv[0] in ("-h", "--help"):
         print(HELP)
         return 0 if argv else 2
+    # OpenMP's waiting is read once, when torch loads libgomp: set before any trainer import, inherited by the
+    # processes this one starts (sweep tasks, workers of `up`); the user's own OMP_WAIT_POLICY/GOMP_SPINCOUNT wins
+    from trainer.perf import openmp_defaults
+
+    openmp_defaults()
+    wants_help = any(a in ("-h", "--help") for a in argv[1:])
+    if (
+        argv[0] == "fit-teacher"
+        and not wants_help
+        and any(a == "--study" or a.startswith("--study=") for a in argv[1:])
+    ):
+        return fit_teacher_of_study(argv[1:])
     if argv[0] in TRAINER_COMMANDS:
         from trainer.cli import main as trainer_main
 

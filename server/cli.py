@@ -1,4 +1,4 @@
-"""Server commands: ``prefstudy serve``, ``up``, ``study create``, ``export``."""
+"""Server commands: ``prefstudy serve``, ``up``, ``study create``, ``export``, ``release``."""
 
 from __future__ import annotations
 
@@ -238,19 +238,17 @@ def up(port: int, data_dir: Path, study_file: Path) -> int:
                 proc.wait()
 
 
-def export(kind: str, study_slug: str | None, fmt: str, out: Path | None) -> int:
-    """Write an export (counts, labels, consent) of one study, or of all studies, read from the database of the
-    settings (PREFSTUDY_DATABASE_URL or PREFSTUDY_DATA_DIR), to stdout or ``out``. The database is read, never
-    migrated or created."""
-    from sqlalchemy import inspect, select
+@contextlib.contextmanager
+def _existing_database() -> Iterator[Any]:
+    """A session on the database of the settings (PREFSTUDY_DATABASE_URL or PREFSTUDY_DATA_DIR), which must exist
+    with prefstudy's tables: it is never migrated or created here. Database errors become ValueErrors."""
+    from sqlalchemy import inspect
     from sqlalchemy.engine import make_url
     from sqlalchemy.exc import SQLAlchemyError
     from sqlalchemy.orm import sessionmaker
 
-    from server.admin.exports import export as export_text
     from server.core.db import make_engine
     from server.core.settings import get_settings
-    from server.studies.models import Study
 
     url = get_settings().resolved_database_url
     parsed = make_url(url)
@@ -264,22 +262,70 @@ def export(kind: str, study_slug: str | None, fmt: str, out: Path | None) -> int
         if not inspect(engine).has_table("studies"):
             raise ValueError(f"{parsed.render_as_string(hide_password=True)} has no prefstudy tables")
         with sessionmaker(engine)() as s:
-            study = None
-            if study_slug is not None:
-                study = s.scalar(select(Study).where(Study.slug == study_slug))
-                if study is None:
-                    raise ValueError(f"no study {study_slug!r}")
-            text = export_text(session=s, kind=kind, fmt=fmt, study=study)
+            yield s
     except SQLAlchemyError as e:
         raise ValueError(f"reading the database failed: {e}") from None
     finally:
         engine.dispose()
+
+
+def _study(s: Any, slug: str) -> Any:
+    from sqlalchemy import select
+
+    from server.studies.models import Study
+
+    study = s.scalar(select(Study).where(Study.slug == slug))
+    if study is None:
+        raise ValueError(f"no study {slug!r}")
+    return study
+
+
+def export(kind: str, study_slug: str | None, fmt: str, out: Path | None) -> int:
+    """Write an export (counts, labels, consent) of one study, or of all studies, read from the database of the
+    settings (PREFSTUDY_DATABASE_URL or PREFSTUDY_DATA_DIR), to stdout or ``out``. The database is read, never
+    migrated or created."""
+    from server.admin.exports import export as export_text
+
+    with _existing_database() as s:
+        study = _study(s, study_slug) if study_slug is not None else None
+        text = export_text(session=s, kind=kind, fmt=fmt, study=study)
     if out is None:
         sys.stdout.write(text)
         sys.stdout.flush()
     else:
         out.write_text(text, encoding="utf-8", newline="")
         print(f"wrote {out}", file=sys.stderr)
+    return 0
+
+
+def release(study_slug: str, out: Path, with_clips: bool, force: bool) -> int:
+    """``prefstudy release``: the study's dataset (server/releases/service.py) from the database and clip store of
+    the settings, as ``export`` reads them (the database is never migrated or created; the one write is the study's
+    release salt, made at its first release if the study has none). Progress goes to stderr."""
+    from server.core.settings import get_settings
+    from server.releases.service import release as make_release
+
+    def progress(msg: str) -> None:
+        print(f"prefstudy release: {msg}", file=sys.stderr, flush=True)
+
+    with _existing_database() as s:
+        study = _study(s, study_slug)
+        got = make_release(
+            session=s,
+            study=study,
+            out=out,
+            clip_dir=get_settings().clip_dir,
+            with_clips=with_clips,
+            force=force,
+            protected=(get_settings().data_dir,),
+            progress=progress,
+        )
+    c = got.counts
+    print(
+        f"released study {study_slug!r} to {got.out}: {c.pairs} labelled pairs ({c.pairs_with_segments} with "
+        f"segments), {len(c.per_participant)} participants with labels, {c.controls} control pairs"
+        + (f", {c.clips} clips" if with_clips else "")
+    )
     return 0
 
 
@@ -325,8 +371,23 @@ def main(argv: list[str]) -> int:
     ex.add_argument("--study", metavar="SLUG", help="one study (default: all studies)")
     ex.add_argument("--format", dest="fmt", choices=("csv", "json"), default="csv")
     ex.add_argument("--out", type=Path, metavar="FILE", help="write here instead of stdout")
+    rel = sub.add_parser(
+        "release",
+        help="a study's data as a dataset: Parquet pairs with both segments, Minari trajectories, a dataset card",
+        description="Writes DIR/pairs.parquet (every label on a query pair with both segments' observations and "
+        "actions, and their true rewards in privileged_* columns), controls.parquet, participants.parquet, "
+        "minari/ (the segments as Minari datasets), README.md (the dataset card) and release.json; with "
+        "--with-clips, clips/ by content hash with their render settings. Participant ids become salted hashes "
+        "(the salt stays in the study's database). Read from the database of the settings, as export does.",
+    )
+    rel.add_argument("--study", required=True, metavar="SLUG")
+    rel.add_argument("--out", required=True, type=Path, metavar="DIR", help="the release directory (made)")
+    rel.add_argument("--with-clips", action="store_true", help="copy the clips shown (content-hashed) too")
+    rel.add_argument("--force", action="store_true", help="replace DIR if it exists and is not empty")
     args = p.parse_args(argv)
     try:
+        if args.cmd == "release":
+            return release(args.study, args.out, args.with_clips, args.force)
         if args.cmd == "export":
             return export(args.kind, args.study, args.fmt, args.out)
         if args.cmd == "serve":

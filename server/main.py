@@ -14,6 +14,7 @@ from server.admin.router import router as admin_router
 from server.core.db import REQUEST_THREADS, make_engine
 from server.core.errors import add_error_handlers
 from server.core.middleware import BodyLimit, SameOriginWrites, ServerTiming
+from server.core.notify import bridged
 from server.core.routing import OneHopRoute
 from server.core.settings import Settings, get_settings
 from server.core.templates import STATIC_DIR
@@ -29,14 +30,16 @@ from server.studies.router import router as studies_router
 
 def create_app(settings: Settings | None = None) -> FastAPI:
     settings = settings or get_settings()
-    engine = make_engine(settings.resolved_database_url)
+    engine = make_engine(settings.resolved_database_url, sqlite_synchronous=settings.sqlite_synchronous)
 
     @asynccontextmanager
     async def lifespan(app: FastAPI):
         settings.clip_dir.mkdir(parents=True, exist_ok=True)
         # request threads sized for the database (its connection pool), not anyio's default of 40
         to_thread.current_default_thread_limiter().total_tokens = REQUEST_THREADS
-        yield
+        with bridged(engine) as bridge:  # PostgreSQL: wake-ups to and from the other server processes
+            app.state.wake_bridge = bridge
+            yield
         engine.dispose()
 
     app = FastAPI(

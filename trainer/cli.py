@@ -1,6 +1,6 @@
 """Trainer commands: ``prefstudy train``, ``sweep``, ``report``, ``reward-bench``, ``render``, ``worker``,
-``oracle-labeller``, ``plot``. Thin mains: options from each command's config dataclass (trainer/options.py), the
-work elsewhere."""
+``oracle-labeller``, ``plot``, ``fit-teacher``. Thin mains: options from each command's config dataclass
+(trainer/options.py), the work elsewhere."""
 
 from __future__ import annotations
 
@@ -106,6 +106,14 @@ def report_main(argv: list[str]) -> int:
     return 0
 
 
+def fit_teacher_main(argv: list[str]) -> int:
+    from trainer.lab.fit_teacher import FitTeacherOptions, fit_teacher_command
+
+    out = fit_teacher_command(config_from_args(FitTeacherOptions, argv, "prefstudy fit-teacher"))
+    print(f"wrote {out} (use it as prefstudy train --teacher fitted:{out}[#participant])")
+    return 0
+
+
 def reward_bench_main(argv: list[str]) -> int:
     from trainer.lab.reward_bench import RewardBenchOptions, report_only, run_bench
 
@@ -129,6 +137,7 @@ COMMANDS: dict[str, Callable[[list[str]], int]] = {
         "worker": worker_main,
         "oracle-labeller": labeller_main,
         "plot": plot_main,
+        "fit-teacher": fit_teacher_main,
     }.items()
 }
 

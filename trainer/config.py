@@ -11,7 +11,7 @@ import torch
 from trainer.envs import METAWORLD_OBS_MODES, parse_env_id
 from trainer.queries import SAMPLINGS
 from trainer.sac import INITS as SAC_INITS
-from trainer.teachers import PRESETS
+from trainer.teachers import FITTED_PREFIX, PRESETS, load_fitted_teacher
 
 LOOPS = ("synchronous", "pipelined")
 DEVICES = ("auto", "cpu", "cuda")
@@ -36,7 +36,10 @@ class TrainConfig:
     goal-hidden (goal zeroed, a new placement drawn at every reset, as B-Pref and SURF ran Meta-World). DMC ignores
     it."""
     teacher: str = "oracle"
-    """Scripted teacher preset: oracle, mistake, noisy, skip, myopic, equal."""
+    """Scripted teacher preset: oracle, mistake, noisy, skip, myopic, equal; or a teacher fitted to people,
+    fitted:FILE[#participant] (a prefstudy fit-teacher file; the pooled fit when no participant is named). A fitted
+    teacher's absolute path, sha256 and parameters are recorded in config.json (teacher_fitted); resuming with a
+    changed file is refused."""
     steps: int = 1_000_000
     """Environment steps in total."""
     feedback_budget: int | None = None
@@ -99,6 +102,10 @@ class TrainConfig:
     """torch threads (0 = all cores)."""
     progress: bool = True
     """Show a progress bar."""
+    tensorboard: str | None = None
+    """Also write metrics.csv's and feedback.csv's rows as TensorBoard event files into this directory (one run per
+    directory, recorded in DIR/prefstudy-run.json: a DIR of another run is refused; the CSVs stay the source of
+    truth)."""
     precision: str = "float32"
     """SAC update matmul precision: float32, or bfloat16 (faster on CPUs with AMX; learning parity not yet shown)."""
     sac_init: str = "orthogonal"
@@ -184,8 +191,15 @@ def resolve(cfg: TrainConfig) -> TrainConfig:
     problems = []
     if c.algo not in ALGOS:
         problems.append(f"--algo must be one of {', '.join(ALGOS)}, got {c.algo!r}")
-    if c.teacher not in PRESETS:
-        problems.append(f"--teacher must be one of {', '.join(PRESETS)}, got {c.teacher!r}")
+    if c.teacher.startswith(FITTED_PREFIX):
+        try:  # recorded as fitted:<absolute path>#<participant>: a resume from elsewhere finds the same file
+            c.teacher = load_fitted_teacher(c.teacher).spec
+        except ValueError as e:
+            problems.append(f"--teacher: {e}")
+    elif c.teacher not in PRESETS:
+        problems.append(
+            f"--teacher must be one of {', '.join(PRESETS)} or fitted:FILE[#participant], got {c.teacher!r}"
+        )
     if c.sampling not in SAMPLINGS:
         problems.append(f"--sampling must be one of {', '.join(SAMPLINGS)}, got {c.sampling!r}")
     if c.loop not in LOOPS:

@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import threading
 from collections.abc import Callable
-from dataclasses import asdict, dataclass, field
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -35,15 +35,19 @@ from trainer.rundir import (
     ProgressBar,
     RunState,
     aux_json,
+    check_run_dir,
+    fitted_teacher_of,
     load_checkpoint,
     log_feedback,
     log_queries,
+    mirror_to_tensorboard,
+    run_config,
     save_checkpoint,
     truncate_rows,
     write_json,
 )
 from trainer.sac import SAC, SACConfig
-from trainer.teachers import AsyncTeacher, Teacher, TeacherAnswer, make_teacher
+from trainer.teachers import AsyncTeacher, FittedTeacher, ScriptedTeacher, Teacher, TeacherAnswer, make_teacher
 
 ProgressFn = Callable[[dict], None]
 
@@ -116,6 +120,19 @@ def train(
     cfg = resolve(cfg)
     tune_process(cfg.threads)
     run = open_run(cfg, teacher, on_progress)
+    tensorboard = mirror_to_tensorboard(
+        cfg.tensorboard, {"metrics": run.metrics, "feedback": run.feedback_log}, run.run_dir
+    )
+    try:
+        return run_loop(run, stop)
+    finally:  # also when the run fails or is interrupted: no writer thread or open event file left behind
+        if tensorboard is not None:
+            tensorboard.close()
+
+
+def run_loop(run: Run, stop: Callable[[], bool] | None) -> Path:
+    """The loop of :func:`train` on an opened run, to its end (or until ``stop``); returns the run directory."""
+    cfg, on_progress = run.cfg, run.on_progress
     learner, state = run.learner, run.state
     agent, buffer, window, env = learner.agent, learner.buffer, learner.window, learner.env
     learn_start = cfg.seed_steps + (cfg.pretrain_steps if run.preference else 0)  # first session, critic reset
@@ -413,6 +430,8 @@ def evaluate(agent: SAC, model: RewardModel, env: PrefEnv, episodes: int) -> Eva
 
 def open_run(cfg: TrainConfig, teacher: Teacher | AsyncTeacher | None, on_progress: ProgressFn | None) -> Run:
     """Build the learner, then resume it from the run directory's checkpoint (``--resume``) or start afresh."""
+    fitted = fitted_teacher_of(cfg) if teacher is None else None
+    check_run_dir(cfg, fitted)  # before anything is built or written
     preference = cfg.algo != "sac"
     learn_start = cfg.seed_steps + (cfg.pretrain_steps if preference else 0)
     torch.manual_seed(cfg.seed)
@@ -450,7 +469,7 @@ def open_run(cfg: TrainConfig, teacher: Teacher | AsyncTeacher | None, on_progre
             cfg.query_window, T, env.obs_dim, env.act_dim, env.state_dim, env.episode_context().shape[0]
         ),
         data=PreferenceData(max(cfg.feedback_budget, 1), cfg.segment_length, env.obs_dim, env.act_dim),
-        teacher=teacher if teacher is not None else make_teacher(cfg.teacher, np.random.default_rng(cfg.seed + 3)),
+        teacher=teacher if teacher is not None else scripted_teacher(cfg, fitted),
         entropy_stats=RunningStd(),
         env=env,
         eval_env=eval_env,
@@ -474,7 +493,7 @@ def open_run(cfg: TrainConfig, teacher: Teacher | AsyncTeacher | None, on_progre
             (run_dir / stale).unlink(missing_ok=True)
         for chunk in run_dir.glob("buffer_*.npz"):
             chunk.unlink()
-    write_json(run_dir / "config.json", asdict(cfg))
+    write_json(run_dir / "config.json", run_config(cfg, fitted))
     return Run(
         cfg=cfg,
         learner=learner,
@@ -488,6 +507,12 @@ def open_run(cfg: TrainConfig, teacher: Teacher | AsyncTeacher | None, on_progre
         pending=pending,
         env_rng_at_reset=env.rng_state(),
     )
+
+
+def scripted_teacher(cfg: TrainConfig, fitted: FittedTeacher | None) -> ScriptedTeacher:
+    """``cfg.teacher`` as a scripted teacher; a fitted one with the parameters read (and recorded) once."""
+    rng = np.random.default_rng(cfg.seed + 3)
+    return ScriptedTeacher(fitted.params, rng) if fitted is not None else make_teacher(cfg.teacher, rng)
 
 
 AUX_KEYS_NOT_LOSSES = ("accuracy", "ce", "epochs")

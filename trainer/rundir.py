@@ -2,16 +2,20 @@
 checkpoints (atomic) and their restore, and the progress bar.
 
 A run directory holds ``config.json``, ``metrics.csv`` (one row per evaluation), ``feedback.csv`` (one row per feedback
-session), ``queries.csv`` (every queried pair), ``summary.json``, ``checkpoint.pt`` and ``buffer_*.npz`` chunks.
+session), ``queries.csv`` (every queried pair), ``summary.json``, ``checkpoint.pt`` and ``buffer_*.npz`` chunks; with
+``--tensorboard DIR`` the metrics and feedback rows also go to TensorBoard event files in DIR
+(:class:`TensorBoardMirror`).
 """
 
 from __future__ import annotations
 
+import contextlib
 import csv
 import json
 import math
 import os
 import time
+import warnings
 from collections.abc import Callable
 from dataclasses import asdict, dataclass, field, fields
 from pathlib import Path
@@ -27,7 +31,7 @@ from trainer.envs import PrefEnv
 from trainer.queries import QueryPairs, QuerySession
 from trainer.reward_model import PreferenceData, RewardModel, RewardStats
 from trainer.sac import SAC
-from trainer.teachers import AsyncTeacher, Teacher
+from trainer.teachers import FITTED_PREFIX, AsyncTeacher, FittedTeacher, Teacher, load_fitted_teacher
 
 
 def write_atomic(path: Path, data: bytes | str) -> None:
@@ -43,6 +47,46 @@ def write_atomic(path: Path, data: bytes | str) -> None:
 def write_json(path: Path, data: Any) -> None:
     """``data`` as indented JSON, atomically (:func:`write_atomic`)."""
     write_atomic(path, json.dumps(data, indent=2) + "\n")
+
+
+def fitted_teacher_of(cfg: TrainConfig) -> FittedTeacher | None:
+    """The fitted teacher ``cfg.teacher`` names (``fitted:FILE#p``), read once, or None for a preset."""
+    return load_fitted_teacher(cfg.teacher) if cfg.teacher.startswith(FITTED_PREFIX) else None
+
+
+def check_run_dir(cfg: TrainConfig, fitted: FittedTeacher | None) -> None:
+    """Refuse, before anything is written, a run its directories cannot hold (ValueError):
+
+    - ``--resume`` of a run trained with a fitted teacher whose file has changed since (config.json's
+      ``teacher_fitted`` sha256): the run would go on with other parameters;
+    - ``--tensorboard DIR`` where DIR holds another run's event files (:data:`TB_MARKER`)."""
+    run_dir = Path(cfg.out or ".")
+    config = run_dir / "config.json"
+    if cfg.resume and fitted is not None and (run_dir / "checkpoint.pt").exists() and config.exists():
+        old = (json.loads(config.read_text()) or {}).get("teacher_fitted")
+        if isinstance(old, dict) and old.get("sha256") != fitted.sha256:
+            raise ValueError(
+                f"--resume: {run_dir} was trained with the teacher file {old.get('path')} (sha256 "
+                f"{str(old.get('sha256'))[:12]}...), and {fitted.path} now has sha256 {fitted.sha256[:12]}... "
+                "(re-fitted or changed): restore that file, or start a new run (another --out)"
+            )
+    if cfg.tensorboard:
+        owner = tensorboard_owner(Path(cfg.tensorboard))
+        mine = str(run_dir.resolve())
+        if owner is not None and owner != mine:
+            raise ValueError(
+                f"--tensorboard {cfg.tensorboard} holds the event files of the run {owner}; give this run "
+                f"(--out {mine}) a TensorBoard directory of its own, e.g. {Path(cfg.tensorboard) / run_dir.name}"
+            )
+
+
+def run_config(cfg: TrainConfig, fitted: FittedTeacher | None) -> dict[str, Any]:
+    """config.json: every option, and for a fitted teacher its file's absolute path, sha256 and the parameters
+    used (``teacher_fitted``)."""
+    out = asdict(cfg)
+    if fitted is not None:
+        out["teacher_fitted"] = fitted.record()
+    return out
 
 
 @dataclass
@@ -179,6 +223,8 @@ class CsvLog:
 
     def __init__(self, path: Path, columns: list[str]) -> None:
         self.path, self.columns = path, columns
+        self.on_row: Callable[[dict[str, str]], None] | None = None
+        """Called with each row as written (the CSV's strings) after it is on disk: the TensorBoard mirror."""
         self.rows = len(read_csv(path))
         new = not path.exists() or path.stat().st_size == 0
         self._f = path.open("a", newline="")
@@ -188,10 +234,122 @@ class CsvLog:
             self._f.flush()
 
     def write(self, row: dict[str, Any]) -> None:
-        self._w.writerow({k: (f"{v:.6g}" if isinstance(v, float) else v) for k, v in row.items()})
+        text = {k: (f"{v:.6g}" if isinstance(v, float) else v) for k, v in row.items()}
+        self._w.writerow(text)
         self._f.flush()
         os.fsync(self._f.fileno())
         self.rows += 1
+        if self.on_row is not None:
+            self.on_row({k: str(v) for k, v in text.items()})
+
+
+class TensorBoardMirror:
+    """The rows of a run's CSV logs as TensorBoard scalars in ``log_dir`` (``--tensorboard DIR``): tag
+    ``<log>/<column>`` (``metrics/success_rate``, ``feedback/ce_loss``, ``metrics/aux_losses/ad``, ...) at the row's
+    ``step``, the value the CSV holds. The CSVs stay the source of truth: opening the mirror removes the event files
+    it wrote before in ``log_dir`` and writes every row the (resumed, truncated) CSVs hold, so the events never hold
+    a row the CSV lost; each new row is then added and flushed. ``log_dir`` belongs to one run, recorded in its
+    :data:`TB_MARKER`: a directory holding another run's events is refused, never emptied. A failing write warns
+    and turns the mirror off (:meth:`_row`). torch.utils.tensorboard is imported only here."""
+
+    SUFFIX = ".prefstudy"
+
+    def __init__(self, log_dir: Path, logs: dict[str, CsvLog], run_dir: Path) -> None:
+        from torch.utils.tensorboard import SummaryWriter
+
+        owner, mine = tensorboard_owner(log_dir), str(run_dir.resolve())
+        if owner is not None and owner != mine:  # check_run_dir refused it already; never delete another run's
+            raise ValueError(f"--tensorboard {log_dir} holds the event files of the run {owner}")
+        log_dir.mkdir(parents=True, exist_ok=True)
+        write_json(log_dir / TB_MARKER, {"run_dir": mine})
+        for old in log_dir.glob(f"events.out.tfevents.*{self.SUFFIX}"):
+            old.unlink()
+        self.logs = logs
+        self.writer = SummaryWriter(str(log_dir), filename_suffix=self.SUFFIX)
+        for name, log in logs.items():
+            for row in read_csv(log.path):
+                self._add(name, row)
+            log.on_row = lambda row, name=name: self._row(name, row)
+        self.writer.flush()
+
+    def _row(self, name: str, row: dict[str, str]) -> None:
+        """A new row; a failing write (a full disk, a removed directory) warns once and turns the mirror off, the
+        run goes on (the CSVs hold everything)."""
+        try:
+            self._add(name, row)
+            self.writer.flush()
+        except Exception as e:  # whatever the writer raises: the mirror must never end a run
+            warnings.warn(
+                f"--tensorboard: writing the event files failed ({type(e).__name__}: {e}); TensorBoard logging is "
+                "off for the rest of the run (metrics.csv and feedback.csv are complete)",
+                RuntimeWarning,
+                stacklevel=2,
+            )
+            self.disable()
+
+    def disable(self) -> None:
+        for log in self.logs.values():
+            log.on_row = None
+        with contextlib.suppress(Exception):  # closing a broken writer may fail the same way; the CSVs count
+            self.writer.close()
+
+    def _add(self, name: str, row: dict[str, str]) -> None:
+        step = int(float(row["step"]))
+        for column, text in row.items():
+            if column == "step":
+                continue
+            for tag, value in scalars(f"{name}/{column}", text):
+                self.writer.add_scalar(tag, value, global_step=step)
+
+    def close(self) -> None:
+        self.writer.close()
+
+
+def scalars(tag: str, text: str) -> list[tuple[str, float]]:
+    """What a CSV cell is as TensorBoard scalars: a number, a JSON object of numbers (``aux_losses``: one tag per
+    key), or nothing (empty, or text such as ``sampling``)."""
+    if not text:
+        return []
+    try:
+        return [(tag, float(text))]
+    except ValueError:
+        pass
+    if text.startswith("{"):
+        try:
+            obj = json.loads(text)
+        except json.JSONDecodeError:
+            return []
+        return [(f"{tag}/{k}", float(v)) for k, v in obj.items() if isinstance(v, int | float)]
+    return []
+
+
+TB_MARKER = "prefstudy-run.json"
+"""In a --tensorboard DIR: ``{"run_dir": <absolute path>}``, the run whose event files DIR holds."""
+
+
+def tensorboard_owner(log_dir: Path) -> str | None:
+    """The run directory whose event files ``log_dir`` holds (its :data:`TB_MARKER`), None when it holds none; a DIR
+    with prefstudy event files but no marker (or an unreadable one) belongs to an unknown run, ``"?"``."""
+    marker = log_dir / TB_MARKER
+    if marker.exists():
+        try:
+            return str(json.loads(marker.read_text())["run_dir"])
+        except (OSError, ValueError, KeyError, TypeError):
+            return "? (unreadable " + str(marker) + ")"
+    if log_dir.is_dir() and any(log_dir.glob(f"events.out.tfevents.*{TensorBoardMirror.SUFFIX}")):
+        return f"? (event files without {TB_MARKER})"
+    return None
+
+
+def mirror_to_tensorboard(
+    log_dir: str | None, logs: dict[str, CsvLog], run_dir: Path | None = None
+) -> TensorBoardMirror | None:
+    """A :class:`TensorBoardMirror` of ``logs`` in ``log_dir`` for the run in ``run_dir`` (default: the directory
+    of the first log), or None (and nothing imported) without one."""
+    if not log_dir:
+        return None
+    owner = run_dir if run_dir is not None else next(iter(logs.values())).path.parent
+    return TensorBoardMirror(Path(log_dir), logs, owner)
 
 
 def read_csv(path: Path) -> list[dict[str, str]]:

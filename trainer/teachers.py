@@ -19,8 +19,11 @@ reproduced here).
 from __future__ import annotations
 
 import dataclasses
+import hashlib
+import json
 import math
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Any, Protocol, runtime_checkable
 
 import numpy as np
@@ -91,15 +94,131 @@ PRESETS: dict[str, TeacherParams] = {
 """B-Pref's six scripted teachers; each differs from the oracle (beta=inf, gamma=1, eps 0) in one field."""
 
 
+FITTED_PREFIX = "fitted:"
+"""``--teacher fitted:FILE[#participant]``: a teacher fitted to people by ``prefstudy fit-teacher``."""
+FITTED_FORMAT = "prefstudy-fitted-teacher/1"
+"""The ``format`` field of a teacher file written by ``prefstudy fit-teacher`` (trainer/lab/fit_teacher.py)."""
+
+
+@dataclass(frozen=True)
+class FittedTeacher:
+    """A teacher of a teacher file, and which file it came from (recorded in a run's config.json)."""
+
+    params: TeacherParams
+    path: str
+    """The teacher file's absolute path."""
+    sha256: str
+    """The teacher file's sha256 (hex): a run resumed or reused with a re-fitted file is refused."""
+    who: str
+    """The participant key (``all`` for the pooled fit, ``all@<arm>`` for an arm pooled)."""
+
+    @property
+    def spec(self) -> str:
+        """``fitted:<absolute path>#<who>``: the spec as resolve() records it."""
+        return f"{FITTED_PREFIX}{self.path}#{self.who}"
+
+    def record(self) -> dict[str, Any]:
+        """What config.json holds under ``teacher_fitted``."""
+        p = self.params
+        beta: float | str = "inf" if math.isinf(p.beta) else p.beta
+        return {
+            "path": self.path,
+            "sha256": self.sha256,
+            "participant": self.who,
+            "params": {
+                "beta": beta,
+                "gamma": p.gamma,
+                "eps_mistake": p.eps_mistake,
+                "eps_skip": p.eps_skip,
+                "eps_equal": p.eps_equal,
+            },
+        }
+
+
+KNOWN_SHOWN = 10
+"""At most this many participant keys are listed when a participant is unknown."""
+
+
+def split_fitted(spec: str) -> tuple[str, str]:
+    """``fitted:FILE[#participant]`` as (FILE, participant or ""). The participant follows the LAST ``#``; a FILE
+    that itself holds a ``#`` and names an existing file is taken whole (no participant)."""
+    body = spec[len(FITTED_PREFIX) :] if spec.startswith(FITTED_PREFIX) else spec
+    path, sep, who = body.rpartition("#")
+    if not sep:
+        return body, ""
+    if path and not Path(path).exists() and Path(body).is_file():
+        return body, ""
+    return path, who
+
+
+def load_fitted_teacher(spec: str) -> FittedTeacher:
+    """The teacher ``fitted:FILE[#participant]`` names, with its file's absolute path and sha256: the participant's
+    fitted teacher in FILE, the pooled one (``all``) when none is named, or an arm pooled (``all@<arm>``, a
+    ``--by-arm`` file). Raises ValueError naming what is wrong (no such file, not a teacher file, an unknown
+    participant)."""
+    path, who = split_fitted(spec)
+    if not path:
+        raise ValueError(f"teacher {spec!r}: give the teacher file, as fitted:FILE or fitted:FILE#participant")
+    try:
+        raw = Path(path).read_bytes()
+        doc = json.loads(raw)
+    except FileNotFoundError:
+        raise ValueError(
+            f"teacher {spec!r}: no such teacher file {path!r} (write one with prefstudy fit-teacher)"
+        ) from None
+    except (OSError, json.JSONDecodeError, UnicodeDecodeError) as e:
+        raise ValueError(f"teacher {spec!r}: cannot read {path!r} as JSON ({e})") from None
+    if not isinstance(doc, dict) or doc.get("format") != FITTED_FORMAT:
+        raise ValueError(f"teacher {spec!r}: {path!r} is not a teacher file (format {FITTED_FORMAT!r})")
+    participants = doc.get("participants") or {}
+    arms = doc.get("arms") or {}
+    who = who or "all"
+    entry: Any
+    if who == "all":
+        entry = doc.get("all")
+    elif who in participants:
+        entry = participants[who]
+    elif who in arms:
+        entry = arms[who]
+    else:
+        keys = sorted(participants) + sorted(arms)
+        shown = ", ".join(keys[:KNOWN_SHOWN]) or "none"
+        more = f" and {len(keys) - KNOWN_SHOWN} more" if len(keys) > KNOWN_SHOWN else ""
+        raise ValueError(f"teacher {spec!r}: no participant {who!r} in {path!r} (participants: {shown}{more}; or all)")
+    try:
+        t = entry["teacher"]
+        params = TeacherParams(
+            beta=math.inf if t["beta"] == "inf" else float(t["beta"]),
+            gamma=float(t["gamma"]),
+            eps_mistake=float(t["eps_mistake"]),
+            eps_skip=float(t["eps_skip"]),
+            eps_equal=float(t["eps_equal"]),
+        )
+    except (KeyError, TypeError, ValueError) as e:
+        raise ValueError(f"teacher {spec!r}: {path!r} has no valid teacher for {who!r} ({e})") from None
+    return FittedTeacher(params, str(Path(path).resolve()), hashlib.sha256(raw).hexdigest(), who)
+
+
+def load_fitted(spec: str) -> TeacherParams:
+    """The parameters of ``fitted:FILE[#participant]`` (:func:`load_fitted_teacher`)."""
+    return load_fitted_teacher(spec).params
+
+
 def teacher_from_name(name: str, **overrides: float) -> TeacherParams:
-    """The parameters of preset ``name`` (a key of :data:`PRESETS`), with fields in ``overrides`` replaced.
+    """The parameters of preset ``name`` (a key of :data:`PRESETS`), or of a fitted teacher
+    ``fitted:FILE[#participant]`` (:func:`load_fitted`), with fields in ``overrides`` replaced.
 
     Raises ValueError for an unknown preset, an unknown field or an invalid value.
     """
-    try:
-        base = PRESETS[name]
-    except KeyError:
-        raise ValueError(f"unknown teacher {name!r}; presets: {', '.join(sorted(PRESETS))}") from None
+    if name.startswith(FITTED_PREFIX):
+        base = load_fitted(name)
+    else:
+        try:
+            base = PRESETS[name]
+        except KeyError:
+            raise ValueError(
+                f"unknown teacher {name!r}; presets: {', '.join(sorted(PRESETS))}, or fitted:FILE[#participant]"
+            ) from None
     fields = {f.name for f in dataclasses.fields(TeacherParams)}
     unknown = sorted(set(overrides) - fields)
     if unknown:

@@ -3,7 +3,7 @@
 from server.core.db import Base
 from server.labels.models import Label
 from server.participants.models import Participant
-from server.queries.models import BehaviourClip, Clip, FeedbackSession, QueryPair
+from server.queries.models import BehaviourClip, Clip, FeedbackSession, PairSegments, QueryPair
 from server.runs.models import Run, RunMetric
 from server.studies.models import ControlPair, Study, StudyVersion
 
@@ -14,6 +14,7 @@ __all__ = [
     "ControlPair",
     "FeedbackSession",
     "Label",
+    "PairSegments",
     "Participant",
     "QueryPair",
     "Run",

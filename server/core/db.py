@@ -3,10 +3,13 @@ request's session is a dependency: :mod:`server.core.deps`.)"""
 
 from __future__ import annotations
 
+import collections
+import contextlib
+import contextvars
 import functools
 import threading
 import weakref
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from typing import ParamSpec, TypeVar
 
 from sqlalchemy import Engine, create_engine, event
@@ -30,22 +33,76 @@ POOL_RECYCLE_S = 1800
 fails its first statement, the pool is invalidated, and :func:`retry_dropped` runs the work again once)."""
 
 
-SQLITE_SYNCHRONOUS = "FULL"
-"""SQLite's ``synchronous`` level: FULL, with WAL, makes every committed (so acknowledged) write survive a power
-loss, at the cost of one fsync per commit."""
+SQLITE_SYNCHRONOUS = ("NORMAL", "FULL")
+"""SQLite's ``synchronous`` levels a server may run with (the setting ``sqlite_synchronous``; the operator's choice,
+docs/operations.md "How the server stores data"). In WAL mode both keep every acknowledged commit through a killed or
+crashed process (the commit is in the WAL file, which the operating system holds); NORMAL fsyncs only at checkpoints,
+so an operating-system crash or power loss can lose the last commits before it, where FULL fsyncs the WAL at every
+commit (one fsync under the writer lock per label, the largest item of the label's time in the profile)."""
+
+_background_writes: contextvars.ContextVar[bool] = contextvars.ContextVar("prefstudy_background_writes", default=False)
+
+
+@contextlib.contextmanager
+def background_writes() -> Iterator[None]:
+    """Writes made inside this block (the workers' requests: :mod:`server.core.routing`) queue behind participants'
+    on SQLite's writer lock (:class:`WriterLock`)."""
+    token = _background_writes.set(True)
+    try:
+        yield
+    finally:
+        _background_writes.reset(token)
 
 
 class WriterLock:
-    """The lock a process's SQLite writers queue on (an object, so that tests can watch it)."""
+    """The lock a process's SQLite writers queue on, with two classes of writer: participants' writes (labels,
+    consent, decisions: a person waits for the answer) go before background writes (workers' uploads and heartbeats,
+    :func:`background_writes`) that are waiting at the same time, so a burst of uploads does not stand between a
+    participant and their label. While a background writer waits, at most :attr:`MAX_PASSES` participants' writes go
+    first, so it is never starved. Each class is first come, first served, and a release hands the lock to exactly
+    one waiter (no herd of woken threads competing for it and for the GIL)."""
+
+    MAX_PASSES = 8
 
     def __init__(self) -> None:
-        self._lock = threading.Lock()
+        self._mutex = threading.Lock()
+        self._held = False
+        self._queues: dict[bool, collections.deque[threading.Lock]] = {
+            False: collections.deque(),
+            True: collections.deque(),
+        }  # by background: each waiter's gate, a lock that its release opens
+        self._passes = 0
+        """Participants' writes let through while a background writer waited."""
 
-    def acquire(self) -> None:
-        self._lock.acquire()
+    def acquire(self, background: bool = False) -> None:
+        with self._mutex:
+            if not self._held:
+                self._held = True
+                return
+            gate = threading.Lock()
+            gate.acquire()
+            self._queues[background].append(gate)
+        gate.acquire()  # opened by release(), which hands the lock over still held
 
     def release(self) -> None:
-        self._lock.release()
+        with self._mutex:
+            people, background = self._queues[False], self._queues[True]
+            if background and (not people or self._passes >= self.MAX_PASSES):
+                self._passes = 0
+                gate = background.popleft()
+            elif people:
+                if background:
+                    self._passes += 1
+                gate = people.popleft()
+            else:
+                self._held = False
+                return
+        gate.release()
+
+    def waiting(self, background: bool) -> int:
+        """How many writers of that class wait (for tests)."""
+        with self._mutex:
+            return len(self._queues[background])
 
 
 engine_writer_locks: weakref.WeakKeyDictionary[Engine, WriterLock] = weakref.WeakKeyDictionary()
@@ -56,8 +113,13 @@ class Base(DeclarativeBase):
     pass
 
 
-def make_engine(url: str) -> Engine:
+def make_engine(url: str, *, sqlite_synchronous: str = "FULL") -> Engine:
+    """The engine of ``url``. ``sqlite_synchronous``: one of :data:`SQLITE_SYNCHRONOUS` (the server passes its
+    setting; FULL for any other caller)."""
     if url.startswith("sqlite"):
+        if sqlite_synchronous not in SQLITE_SYNCHRONOUS:
+            choices = ", ".join(SQLITE_SYNCHRONOUS)
+            raise ValueError(f"sqlite_synchronous must be one of {choices}, not {sqlite_synchronous!r}")
         engine = create_engine(
             url, connect_args={"check_same_thread": False, "timeout": 30}, pool_size=POOL_SIZE, max_overflow=0
         )
@@ -68,9 +130,9 @@ def make_engine(url: str) -> Engine:
             cur = dbapi_conn.cursor()
             cur.execute("PRAGMA journal_mode=WAL")
             cur.execute("PRAGMA foreign_keys=ON")
-            # FULL, not NORMAL: under WAL, NORMAL does not fsync at COMMIT, so a label acknowledged just before a
-            # power loss could vanish; FULL fsyncs the WAL at every commit (docs: README, Operations, Durability)
-            cur.execute(f"PRAGMA synchronous={SQLITE_SYNCHRONOUS}")
+            # under WAL, NORMAL does not fsync at COMMIT (a killed process loses nothing; a power loss may lose the
+            # last commits), FULL fsyncs the WAL at every commit (docs/operations.md, "How the server stores data")
+            cur.execute(f"PRAGMA synchronous={sqlite_synchronous}")
             cur.execute("PRAGMA busy_timeout=30000")
             cur.close()
 
@@ -86,7 +148,7 @@ def make_engine(url: str) -> Engine:
             if not conn.get_execution_options().get("write"):
                 conn.exec_driver_sql("BEGIN")
                 return
-            writer.acquire()
+            writer.acquire(background=_background_writes.get())
             try:
                 conn.exec_driver_sql("BEGIN IMMEDIATE")
             except BaseException:
@@ -134,12 +196,30 @@ def retry_dropped(fn: Callable[P, R]) -> Callable[P, R]:
     return wrapper
 
 
+def autocommit_reads(session: Session) -> None:
+    """PostgreSQL: the session's statements until its next commit run outside a transaction block, each one its own
+    transaction: no BEGIN and COMMIT round trips around them. A read sees exactly what it would see inside a
+    transaction (READ COMMITTED gives each statement of a transaction its own snapshot anyway); a write made this
+    way must be one statement (atomic by itself). :func:`begin_write` ends this mode. Does nothing on SQLite (no
+    round trips; a read transaction there is one snapshot), nor inside a transaction already begun."""
+    if session.get_bind().dialect.name == "postgresql" and not session.in_transaction():
+        session.connection(execution_options={"isolation_level": "AUTOCOMMIT"})
+
+
+def in_autocommit(session: Session) -> bool:
+    """Whether the session's current transaction runs in :func:`autocommit_reads` mode."""
+    if not session.in_transaction():
+        return False
+    return session.connection().get_execution_options().get("isolation_level") == "AUTOCOMMIT"
+
+
 def begin_write(session: Session) -> None:
     """Start the session's next transaction as a write transaction (SQLite: BEGIN IMMEDIATE, after ending an open
     read transaction; loaded objects stay usable, sessions do not expire on commit). On PostgreSQL an open read
-    transaction simply goes on as the write transaction: no COMMIT and BEGIN round trips between the two."""
+    transaction simply goes on as the write transaction: no COMMIT and BEGIN round trips between the two (reads
+    made in :func:`autocommit_reads` mode are ended first: a write transaction is a transaction)."""
     if session.in_transaction():
-        if session.get_bind().dialect.name != "sqlite":
+        if session.get_bind().dialect.name != "sqlite" and not in_autocommit(session):
             return
         session.commit()
     session.connection(execution_options={"write": True})

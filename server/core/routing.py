@@ -9,7 +9,8 @@ the event loop, and the session closes right after.
 
 Workers' requests (``/api/trainer/...``: uploads, heartbeats, long-polls' looks) run on threads of their own, at most
 :data:`TRAINER_THREADS` at once: a burst of uploads (50 workers topping up their sessions at once) queues there, and
-never takes the threads that answer participants."""
+never takes the threads that answer participants; on SQLite their writes queue behind participants' on the writer
+lock."""
 
 from __future__ import annotations
 
@@ -22,7 +23,7 @@ from anyio import CapacityLimiter, to_thread
 from anyio.lowlevel import RunVar
 from fastapi.routing import APIRoute
 
-from server.core.db import TRAINER_THREADS
+from server.core.db import TRAINER_THREADS, background_writes
 
 R = TypeVar("R")
 TRAINER_PREFIX = "/api/trainer/"
@@ -39,9 +40,15 @@ def trainer_limiter() -> CapacityLimiter:
         return limiter
 
 
+def _as_background(fn: Callable[..., R], /, *args: Any, **kwargs: Any) -> R:
+    with background_writes():
+        return fn(*args, **kwargs)
+
+
 async def in_trainer_thread(fn: Callable[..., R], /, *args: Any, **kwargs: Any) -> R:
-    """Run ``fn`` on one of the workers' threads."""
-    return await to_thread.run_sync(functools.partial(fn, *args, **kwargs), limiter=trainer_limiter())
+    """Run ``fn`` on one of the workers' threads; its SQLite writes queue behind participants'
+    (:class:`server.core.db.WriterLock`)."""
+    return await to_thread.run_sync(functools.partial(_as_background, fn, *args, **kwargs), limiter=trainer_limiter())
 
 
 def one_thread_hop(endpoint: Callable[..., Any], trainer: bool = False) -> Callable[..., Any]:
@@ -54,10 +61,17 @@ def one_thread_hop(endpoint: Callable[..., Any], trainer: bool = False) -> Calla
     ):
         return endpoint
 
+    if trainer:
+
+        @functools.wraps(endpoint)
+        async def in_trainer(*args: Any, **kwargs: Any) -> Any:
+            return await in_trainer_thread(endpoint, *args, **kwargs)
+
+        return in_trainer
+
     @functools.wraps(endpoint)
     async def in_thread(*args: Any, **kwargs: Any) -> Any:
-        limiter = trainer_limiter() if trainer else None
-        return await to_thread.run_sync(functools.partial(endpoint, *args, **kwargs), limiter=limiter)
+        return await to_thread.run_sync(functools.partial(endpoint, *args, **kwargs))
 
     return in_thread
 

@@ -5,6 +5,7 @@ from __future__ import annotations
 import ipaddress
 from functools import lru_cache
 from pathlib import Path
+from typing import Literal
 from urllib.parse import urlsplit
 
 from pydantic import model_validator
@@ -25,6 +26,10 @@ class Settings(BaseSettings):
     """SQLAlchemy URL; empty = SQLite at <data_dir>/prefstudy.db. postgresql+psycopg://... selects PostgreSQL."""
     data_dir: Path = Path("prefstudy-data")
     """Where the SQLite database and the content-hashed clips live."""
+    sqlite_synchronous: Literal["NORMAL", "FULL"] = "NORMAL"
+    """SQLite only: NORMAL keeps every acknowledged label through a killed or crashed server process, and an
+    operating-system crash or power loss may lose the last ones (no fsync per commit); FULL fsyncs every commit, so
+    they survive a power loss too, at one fsync per label (docs/operations.md, "How the server stores data")."""
     secret_key: str = DEV_SECRET
     """Signs participant session cookies."""
     admin_token: str = DEV_ADMIN_TOKEN

@@ -2,11 +2,13 @@
 
 from __future__ import annotations
 
+import functools
+from dataclasses import dataclass
 from datetime import datetime
-from typing import Any
+from typing import Any, cast
 
 from fastapi import HTTPException, status
-from sqlalchemy import and_, case, literal, select, update
+from sqlalchemy import Table, and_, bindparam, case, exists, select, true, update
 from sqlalchemy.dialects.postgresql import insert as pg_insert
 from sqlalchemy.dialects.sqlite import insert as sqlite_insert
 from sqlalchemy.exc import IntegrityError
@@ -14,7 +16,7 @@ from sqlalchemy.orm import Session
 from sqlalchemy.orm.attributes import set_committed_value
 
 from server.core.cache import studies
-from server.core.db import retry_dropped, writes
+from server.core.db import autocommit_reads, in_autocommit, retry_dropped, writes
 from server.core.models_base import UTCDateTime, utcnow
 from server.core.notify import notifier, session_key
 from server.labels.models import Label
@@ -52,59 +54,111 @@ def label_values(
     }
 
 
-def _insert_label(
-    session: Session, *, run_id: int, participant_id: int, query_id: int, values: dict[str, Any]
-) -> int | None:
-    """INSERT INTO labels ... SELECT ... FROM query_pairs, participants WHERE the pair is the run's and the
-    participant has not finished, ON CONFLICT (query_id) DO NOTHING RETURNING id: ownership, the end of the study
-    and exactly-once are all decided by this one statement. Returns the new label's id, or None."""
-    table = Label.__table__
-    cols = {"query_id": QueryPair.id} | {k: literal(v, table.c[k].type) for k, v in values.items()}
+# ---- the write's statements: built once per database and set of label columns (bind parameters for the values), so
+# a label costs SQLAlchemy a compiled-cache lookup per statement, not building and compiling the statement again
+
+
+@dataclass(frozen=True)
+class _Statements:
+    insert: Any
+    """INSERT INTO labels ... SELECT ... ON CONFLICT (query_id) DO NOTHING RETURNING id."""
+    session_counter: Any
+    participant_counter: Any
+    at_once: Any
+    """PostgreSQL: the three as one statement (data-modifying CTEs); None on SQLite (which has none)."""
+
+
+@functools.cache
+def _statements(dialect: str, columns: tuple[str, ...]) -> _Statements:
+    lt, qp, pt, ft = (cast(Table, m.__table__) for m in (Label, QueryPair, Participant, FeedbackSession))
+    cols = {"query_id": qp.c.id} | {k: bindparam(f"v_{k}", type_=lt.c[k].type) for k in columns}
     source = (
         select(*(c.label(k) for k, c in cols.items()))
-        .select_from(QueryPair)
-        .join(Participant, and_(Participant.id == participant_id, Participant.finished_at.is_(None)))
-        .where(QueryPair.id == query_id, QueryPair.run_id == run_id)
+        .select_from(qp)
+        .join(pt, and_(pt.c.id == bindparam("b_pid"), pt.c.finished_at.is_(None)))
+        .where(qp.c.id == bindparam("b_qid"), qp.c.run_id == bindparam("b_rid"))
     )
-    insert = pg_insert if session.get_bind().dialect.name == "postgresql" else sqlite_insert
-    stmt = (
-        insert(Label)
-        .from_select(list(cols), source)
-        .on_conflict_do_nothing(index_elements=["query_id"])
-        .returning(table.c.id)
-    )
-    return session.execute(stmt).scalar()
-
-
-def _count_label(
-    session: Session, *, session_id: int, participant: Participant, now: datetime
-) -> tuple[int, int, str, int]:
-    """The counters a new label moves, atomically: the session's ``labelled`` (and its status: labelled when it
-    reaches its size; of two last labels at once the second's UPDATE waits for the first's row and sees its count,
-    so exactly one of them completes the session) and the participant's ``labels_given``. Returns the session's
-    labelled, size, status and index."""
-    fs = FeedbackSession
-    done = and_(fs.labelled + 1 >= fs.size, fs.status == "open")
-    row = session.execute(
-        update(fs)
-        .where(fs.id == session_id)
+    dialect_insert = pg_insert if dialect == "postgresql" else sqlite_insert
+    insert = (
+        dialect_insert(lt).from_select(list(cols), source).on_conflict_do_nothing(index_elements=["query_id"])
+    ).returning(lt.c.id)
+    done = and_(ft.c.labelled + 1 >= ft.c.size, ft.c.status == "open")
+    session_counter = (
+        update(ft)
+        .where(ft.c.id == bindparam("b_sid"))
         .values(
-            labelled=fs.labelled + 1,
-            status=case((done, "labelled"), else_=fs.status),
-            completed_at=case((done, literal(now, UTCDateTime())), else_=fs.completed_at),
+            labelled=ft.c.labelled + 1,
+            status=case((done, "labelled"), else_=ft.c.status),
+            completed_at=case((done, bindparam("b_now", type_=UTCDateTime())), else_=ft.c.completed_at),
         )
-        .returning(fs.labelled, fs.size, fs.status, fs.index)
-        .execution_options(synchronize_session=False)
-    ).one()
-    given = session.execute(
-        update(Participant)
-        .where(Participant.id == participant.id)
-        .values(labels_given=Participant.labels_given + 1)
-        .returning(Participant.labels_given)
-        .execution_options(synchronize_session=False)
-    ).scalar_one()
+        .returning(ft.c.labelled, ft.c.size, ft.c.status, ft.c.index)
+    )
+    participant_counter = (
+        update(pt)
+        .where(pt.c.id == bindparam("b_pid"))
+        .values(labels_given=pt.c.labels_given + 1)
+        .returning(pt.c.labels_given)
+    )
+    at_once = None
+    if dialect == "postgresql":
+        ins = insert.cte("new_label")
+        stored = exists(select(ins.c.id))
+        fs_cte = session_counter.where(stored).cte("session_counter")
+        p_cte = participant_counter.where(stored).cte("participant_counter")
+        at_once = (
+            select(ins.c.id, fs_cte.c.labelled, fs_cte.c.size, fs_cte.c.status, fs_cte.c.index, p_cte.c.labels_given)
+            .select_from(ins)
+            .join(fs_cte, true())
+            .join(p_cte, true())
+        )
+    return _Statements(insert, session_counter, participant_counter, at_once)
+
+
+def _params(*, participant_id: int, pair: QueryPair, run_id: int, values: dict[str, Any], now: datetime) -> dict:
+    return {f"v_{k}": v for k, v in values.items()} | {
+        "b_pid": participant_id,
+        "b_qid": pair.id,
+        "b_rid": run_id,
+        "b_sid": pair.session_id,
+        "b_now": now,
+    }
+
+
+def _store_three_statements(
+    session: Session, *, participant: Participant, pair: QueryPair, run_id: int, values: dict[str, Any], now: datetime
+) -> tuple[int, int, int, str, int] | None:
+    """The insert (ownership, the end of the study and exactly-once are all decided by it: the pair must be the
+    run's, the participant unfinished, the query unlabelled), then, if it stored a row, the counters a new label
+    moves, atomically: the session's ``labelled`` (and its status: labelled when it reaches its size; of two last
+    labels at once the second's UPDATE waits for the first's row and sees its count, so exactly one of them
+    completes the session) and the participant's ``labels_given``. Returns the label's id and the session's
+    labelled, size, status and index; None when nothing was stored."""
+    st = _statements(session.get_bind().dialect.name, tuple(values))
+    conn = session.connection()
+    params = _params(participant_id=participant.id, pair=pair, run_id=run_id, values=values, now=now)
+    label_id = conn.execute(st.insert, params).scalar()
+    if label_id is None:
+        return None
+    row = conn.execute(st.session_counter, params).one()
+    given = conn.execute(st.participant_counter, params).scalar_one()
     set_committed_value(participant, "labels_given", given)
-    return row.labelled, row.size, row.status, row[3]
+    return label_id, row[0], row[1], row[2], row[3]
+
+
+def _store_in_one_statement(
+    session: Session, *, participant: Participant, pair: QueryPair, run_id: int, values: dict[str, Any], now: datetime
+) -> tuple[int, int, int, str, int] | None:
+    """PostgreSQL: :func:`_store_three_statements` as one statement (data-modifying CTEs: the counters move only when
+    the insert stored a row), run on its own outside a transaction block (:func:`server.core.db.autocommit_reads`):
+    one round trip, atomic by itself, committed when it returns. The counter UPDATEs take their rows' locks as the
+    three statements' do, so two last labels of a session still complete it exactly once."""
+    st = _statements("postgresql", tuple(values))
+    params = _params(participant_id=participant.id, pair=pair, run_id=run_id, values=values, now=now)
+    row = session.connection().execute(st.at_once, params).first()
+    if row is None:
+        return None
+    set_committed_value(participant, "labels_given", row[5])
+    return row[0], row[1], row[2], row[3], row[4]
 
 
 def _duplicate(session: Session, *, query_id: int, choice: str) -> LabelAck:
@@ -148,7 +202,10 @@ def submit(*, session: Session, participant_id: int, nonce: str, data: LabelIn) 
     """Store one label, committed before it is acknowledged; once per query.
 
     One read (the participant with their run and the pair, checked against the cookie's nonce), then one write
-    transaction of three statements: the insert (:func:`_insert_label`) and the counters (:func:`_count_label`)."""
+    transaction of three statements: the insert and the counters (:func:`_store_three_statements`). On
+    PostgreSQL the read and the write (one statement, :func:`_store_in_one_statement`) each run on their own: two
+    round trips in all, no BEGIN or COMMIT."""
+    autocommit_reads(session)
     state = load_participant(session=session, participant_id=participant_id, nonce=nonce, query_id=data.query_id)
     participant, pair = state.participant, state.pair
     require_consent(participant)
@@ -167,7 +224,34 @@ def submit(*, session: Session, participant_id: int, nonce: str, data: LabelIn) 
             status.HTTP_422_UNPROCESSABLE_CONTENT,
             f"choice {data.choice!r} is not allowed in this study ({', '.join(study.allowed_answers)})",
         )
+    if not study.controls and in_autocommit(session):
+        return _store_at_once(session=session, participant=participant, study=study, pair=pair, run_id=state.run.id,
+                              data=data)  # fmt: skip
     return _store(session=session, participant=participant, study=study, pair=pair, run_id=state.run.id, data=data)
+
+
+def _store_at_once(
+    *, session: Session, participant: Participant, study: Study, pair: QueryPair, run_id: int, data: LabelIn
+) -> LabelAck:
+    """:func:`_store` on PostgreSQL for a study without controls (nothing else written with the label)."""
+    now = utcnow()
+    values = label_values(participant=participant, study=study, pair=pair, data=data, now=now)
+    try:
+        stored = _store_in_one_statement(
+            session, participant=participant, pair=pair, run_id=run_id, values=values, now=now
+        )
+    except IntegrityError:  # the pair (or participant) was deleted meanwhile: its foreign key fails
+        session.rollback()
+        raise HTTPException(status.HTTP_404_NOT_FOUND, f"no query {data.query_id} for this participant") from None
+    if stored is None:
+        ack = _duplicate(session, query_id=pair.id, choice=data.choice)
+        session.commit()
+        return ack
+    label_id, labelled, size, fs_status, fs_index = stored
+    session.commit()  # nothing to send: the statement committed itself
+    if fs_status == "labelled" and labelled >= size:
+        notifier.wake(session_key(pair.run_id, fs_index))  # the worker's long-poll for this session answers now
+    return LabelAck(label_id=label_id, query_id=pair.id, choice=data.choice, duplicate=False, created_at=now)
 
 
 @writes
@@ -177,15 +261,15 @@ def _store(
     now = utcnow()
     values = label_values(participant=participant, study=study, pair=pair, data=data, now=now)
     try:
-        label_id = _insert_label(session, run_id=run_id, participant_id=participant.id, query_id=pair.id, values=values)
+        stored = _store_three_statements(
+            session, participant=participant, pair=pair, run_id=run_id, values=values, now=now
+        )
     except IntegrityError:  # the pair (or participant) was deleted meanwhile: its foreign key fails
         session.rollback()
         raise HTTPException(status.HTTP_404_NOT_FOUND, f"no query {data.query_id} for this participant") from None
-    if label_id is None:
+    if stored is None:
         return _duplicate(session, query_id=pair.id, choice=data.choice)
-    labelled, size, fs_status, fs_index = _count_label(
-        session, session_id=pair.session_id, participant=participant, now=now
-    )
+    label_id, labelled, size, fs_status, fs_index = stored
     controls.after_label(session=session, study=study, participant=participant, pair=pair, labelled=labelled)
     session.commit()
     if fs_status == "labelled" and labelled >= size:

@@ -1,8 +1,9 @@
 from __future__ import annotations
 
 from datetime import datetime
+from typing import Any
 
-from sqlalchemy import Boolean, Float, ForeignKey, Integer, String, UniqueConstraint
+from sqlalchemy import JSON, Boolean, Float, ForeignKey, Integer, LargeBinary, String, UniqueConstraint
 from sqlalchemy.orm import Mapped, mapped_column
 
 from server.core.db import Base
@@ -43,6 +44,12 @@ class FeedbackSession(Base):
     trained_step: Mapped[int | None] = mapped_column(Integer, nullable=True)
     page_ms: Mapped[int | None] = mapped_column(Integer, nullable=True)
     """Milliseconds the session's page was visible (reported by the participant's page)."""
+    render: Mapped[dict[str, Any] | None] = mapped_column(JSON, nullable=True)
+    """The render settings the worker made the session's clips with (migration 0007; None: not reported, or an
+    oracle-only study's placeholder clips)."""
+    margin: Mapped[float | None] = mapped_column(Float, nullable=True)
+    """The trainer's feedback margin when the session was asked (B-Pref's scale of the skip and equal thresholds),
+    as the worker reported it (migration 0007; None: not reported)."""
 
 
 class QueryPair(Base):
@@ -64,6 +71,33 @@ class QueryPair(Base):
     created_at: Mapped[datetime] = mapped_column(UTCDateTime, default=utcnow)
     swapped: Mapped[bool] = mapped_column(Boolean, default=False, server_default="0")
     """Shown with segment 1 on the left (randomised placement): the participant's left means segment 1."""
+
+
+class PairSegments(Base):
+    """The arrays of a pair's two segments, as its worker uploaded them (migration 0007): observations, actions and
+    per-step true rewards, one ``np.savez_compressed`` archive stored as it came (checked by its headers only,
+    :mod:`server.queries.segments`; decoded by ``prefstudy release``). Privileged: the true rewards are read only
+    by the admin side and the release, never by a participant-facing response. Keyed by the pair's place in its
+    session, and uploaded before the pair, so that a pair a participant can label always has its segments."""
+
+    __tablename__ = "pair_segments"
+    __table_args__ = (UniqueConstraint("session_id", "position", name="uq_pair_segments_slot"),)
+
+    id: Mapped[int] = mapped_column(Integer, primary_key=True)
+    run_id: Mapped[int] = mapped_column(ForeignKey("runs.id", ondelete="CASCADE"), index=True)
+    session_id: Mapped[int] = mapped_column(ForeignKey("feedback_sessions.id", ondelete="CASCADE"))
+    position: Mapped[int] = mapped_column(Integer)
+    segment0: Mapped[str] = mapped_column(String(64))
+    """The segment ids (as the pair names them): a pair at this place must name the same."""
+    segment1: Mapped[str] = mapped_column(String(64))
+    length: Mapped[int] = mapped_column(Integer)
+    """Steps per segment (T)."""
+    obs_dim: Mapped[int] = mapped_column(Integer)
+    act_dim: Mapped[int] = mapped_column(Integer)
+    size: Mapped[int] = mapped_column(Integer)
+    """Bytes of ``data``."""
+    data: Mapped[bytes] = mapped_column(LargeBinary)
+    created_at: Mapped[datetime] = mapped_column(UTCDateTime, default=utcnow)
 
 
 class BehaviourClip(Base):

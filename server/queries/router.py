@@ -31,6 +31,8 @@ router = APIRouter(route_class=OneHopRoute)
 CLIP_CACHE_CONTROL = "private, max-age=31536000, immutable"
 """Clips are named by their content: cached by the participant's browser (not shared caches) and never revalidated."""
 SHA_RE = re.compile(r"^[0-9a-f]{64}$")
+SEGMENT_ID = r"^[^\x00]+$"
+"""A segment id as a pair names it (``e12:t30``): any text but a NUL character, which PostgreSQL cannot store."""
 LONG_POLL_RECHECK_S = 5.0
 """A long-poll is woken by this process's label and decision requests (:mod:`server.core.notify`); it looks at the
 database again this often anyway, for changes another server process made."""
@@ -78,6 +80,45 @@ def create_session(data: SessionIn, run: RunDep, session: SessionDep, response: 
 def add_pair(index: PathId, data: PairIn, run: RunDep, session: SessionDep) -> None:
     """Add one pair (its two clips already uploaded); the participant can label it at once."""
     service.add_pair(session=session, run=run, index=index, data=data)
+
+
+@router.put(
+    "/api/trainer/runs/{run_id}/sessions/{index}/pairs/{position}/segments",
+    tags=["trainer"],
+    responses={
+        **ERUN,
+        201: {"description": "stored"},
+        204: {"description": "already stored (a repeat of the upload)"},
+        409: {"description": "the place holds other segments"},
+        413: {"description": "larger than the segment upload limit"},
+        422: {"description": "not the segments of this run (format, dtypes, shapes), or position outside the session"},
+    },
+)
+async def put_segments(
+    index: PathId,
+    position: PathId,
+    request: Request,
+    run: RunDep,
+    session: SessionDep,
+    segment0: Annotated[str, Query(min_length=1, max_length=64, pattern=SEGMENT_ID)],
+    segment1: Annotated[str, Query(min_length=1, max_length=64, pattern=SEGMENT_ID)],
+) -> Response:
+    """Upload the arrays of the two segments of the pair at ``position`` (raw body: ``np.savez_compressed`` of
+    ``obs0 act0 reward0 obs1 act1 reward1``, float32, T steps each: :mod:`server.queries.segments`), before the pair
+    itself. Checked by the archive's headers and stored as sent; idempotent (a repeat answers 204). The true rewards
+    are privileged: no participant-facing response carries them."""
+    body = await request.body()
+    created = await in_trainer_thread(
+        service.store_segments,
+        session=session,
+        run=run,
+        index=index,
+        position=position,
+        segment0=segment0,
+        segment1=segment1,
+        body=body,
+    )
+    return Response(status_code=status.HTTP_201_CREATED if created else status.HTTP_204_NO_CONTENT)
 
 
 @router.post(

@@ -1,6 +1,6 @@
 from __future__ import annotations
 
-from typing import Literal
+from typing import Any, Literal
 
 from pydantic import BaseModel, Field
 
@@ -13,6 +13,14 @@ class SessionIn(Input):
     index: int = Field(ge=0, le=INT_MAX)
     step: int = Field(ge=0, le=INT_MAX)
     size: int = Field(gt=0, le=1000)
+    render: dict[str, Any] | None = Field(
+        None, max_length=32, description="the render settings of the session's clips (a release names them)"
+    )
+    margin: float | None = Field(
+        None,
+        allow_inf_nan=False,
+        description="the trainer's feedback margin when the session was asked (scale of the skip/equal thresholds)",
+    )
 
 
 class PairIn(Input):

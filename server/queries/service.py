@@ -13,19 +13,20 @@ from pathlib import Path
 from typing import Any
 
 from fastapi import HTTPException, status
-from sqlalchemy import and_, exists, func, or_, select
+from sqlalchemy import and_, exists, func, or_, select, update
 from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session
 
 from server.core.cache import studies
-from server.core.db import begin_write, retry_dropped, writes
+from server.core.db import autocommit_reads, begin_write, retry_dropped, writes
 from server.core.models_base import utcnow
 from server.core.notify import notifier, run_key
 from server.core.security import ParticipantCookie, signed_clip_url
 from server.core.settings import Settings
 from server.labels.models import Label
 from server.participants.models import Participant
-from server.queries.models import BehaviourClip, Clip, FeedbackSession, QueryPair
+from server.queries import segments
+from server.queries.models import BehaviourClip, Clip, FeedbackSession, PairSegments, QueryPair
 from server.queries.schemas import (
     BehaviourIn,
     LabelOut,
@@ -39,7 +40,7 @@ from server.queries.schemas import (
     TrainedIn,
 )
 from server.runs.models import Run
-from server.runs.service import hold, run_writes
+from server.runs.service import hold, run_config, run_writes
 from server.studies import controls, placement
 from server.studies.models import Study
 
@@ -136,7 +137,9 @@ def create_session(*, session: Session, run: Run, data: SessionIn) -> SessionOut
             raise HTTPException(
                 status.HTTP_409_CONFLICT, f"next session of run {run.id} is {expected}, not {data.index}"
             )
-        existing = FeedbackSession(run_id=run.id, index=data.index, step=data.step, size=data.size)
+        existing = FeedbackSession(
+            run_id=run.id, index=data.index, step=data.step, size=data.size, render=data.render, margin=data.margin
+        )
         session.add(existing)
         run.phase = "preparing queries"
         run.session_count = data.index + 1  # the current session (server/queries/service.py: load_participant)
@@ -166,7 +169,9 @@ def get_session_row(*, session: Session, run: Run, index: int) -> FeedbackSessio
 def add_pair(*, session: Session, run: Run, index: int, data: PairIn) -> bool:
     """Add one pair to an open session (idempotent on position); its clips must have been uploaded. A pair at a
     position that holds a different pair (other segments or clips: a worker that resumed differently, or took the
-    run over) is refused with a 409, so that no label is given to one pair and read back as another's."""
+    run over) is refused with a 409, so that no label is given to one pair and read back as another's; so is a new
+    pair whose place holds uploaded segments of other ids (a pair that can be labelled has its own segments). A
+    place without uploaded segments takes the pair (a worker from before the segment upload)."""
     fs = get_session_row(session=session, run=run, index=index)
     if data.position >= fs.size:
         raise HTTPException(
@@ -177,6 +182,17 @@ def add_pair(*, session: Session, run: Run, index: int, data: PairIn) -> bool:
             raise HTTPException(status.HTTP_422_UNPROCESSABLE_CONTENT, f"clip {sha} was not uploaded")
     stored = session.scalar(select(QueryPair).where(QueryPair.session_id == fs.id, QueryPair.position == data.position))
     if stored is None:
+        uploaded = session.execute(
+            select(PairSegments.segment0, PairSegments.segment1).where(
+                PairSegments.session_id == fs.id, PairSegments.position == data.position
+            )
+        ).first()
+        if uploaded is not None and tuple(uploaded) != (data.segment0, data.segment1):
+            raise HTTPException(
+                status.HTTP_409_CONFLICT,
+                f"the segments uploaded at position {data.position} of session {index} of run {run.id} are "
+                f"{uploaded[0]}, {uploaded[1]}, not {data.segment0}, {data.segment1}: upload the pair's segments first",
+            )
         swapped = placement.is_swapped(session=session, run=run, session_index=index, position=data.position)
         session.add(QueryPair(session_id=fs.id, run_id=run.id, swapped=swapped, **data.model_dump()))
         run.phase = "waiting for labels"
@@ -201,6 +217,94 @@ def add_pair(*, session: Session, run: Run, index: int, data: PairIn) -> bool:
             f"(segments {stored.segment0}, {stored.segment1})",
         )
     return False
+
+
+def store_segments(
+    *, session: Session, run: Run, index: int, position: int, segment0: str, segment1: str, body: bytes
+) -> bool:
+    """Store the segment arrays of the pair at ``position`` of session ``index`` (before the pair itself, so that a
+    pair a participant can label has them). The archive is checked whole (:func:`server.queries.segments.check`:
+    headers and sizes first, then every member read and loaded; 422 naming what is wrong) before the write
+    transaction begins, so SQLite's single writer is never held while an archive is read; it is stored as it came.
+    Idempotent: the same segments again at a place whose pair exists store nothing and say so (False). A place
+    whose pair names other segments is a 409. While no pair exists at the place, the latest upload replaces what
+    is there (ids and arrays: it comes from the run's current token holder, and no pair, so no label, ever named
+    the old ones). (The body's size limit is the middleware's: :mod:`server.core.middleware`.)"""
+    study = studies.get(session, run.study_id)
+    length = int(run_config(study, run)["segment_length"])
+    try:
+        shapes = segments.check(body, length=length)
+    except segments.BadSegments as e:
+        raise HTTPException(status.HTTP_422_UNPROCESSABLE_CONTENT, f"segments: {e}") from None
+    return _store_checked_segments(
+        session=session, run=run, index=index, position=position, ids=(segment0, segment1), shapes=shapes, body=body
+    )
+
+
+@run_writes
+def _store_checked_segments(
+    *,
+    session: Session,
+    run: Run,
+    index: int,
+    position: int,
+    ids: tuple[str, str],
+    shapes: segments.SegmentShapes,
+    body: bytes,
+) -> bool:
+    fs = get_session_row(session=session, run=run, index=index)
+    if position >= fs.size:
+        raise HTTPException(status.HTTP_422_UNPROCESSABLE_CONTENT, f"position {position} outside session of {fs.size}")
+    pair = session.execute(
+        select(QueryPair.segment0, QueryPair.segment1).where(
+            QueryPair.session_id == fs.id, QueryPair.position == position
+        )
+    ).first()
+    if pair is not None and tuple(pair) != ids:
+        raise HTTPException(
+            status.HTTP_409_CONFLICT,
+            f"session {index} of run {run.id} holds a pair of segments {pair[0]}, {pair[1]} at position "
+            f"{position}, not {ids[0]}, {ids[1]}",
+        )
+    stored = session.execute(  # the ids only: the stored archive (up to the upload limit) is not read
+        select(PairSegments.id, PairSegments.segment0, PairSegments.segment1).where(
+            PairSegments.session_id == fs.id, PairSegments.position == position
+        )
+    ).first()
+    values = {
+        "segment0": ids[0],
+        "segment1": ids[1],
+        "length": shapes.length,
+        "obs_dim": shapes.obs_dim,
+        "act_dim": shapes.act_dim,
+        "size": len(body),
+        "data": body,
+    }
+    if stored is None:
+        session.add(PairSegments(run_id=run.id, session_id=fs.id, position=position, **values))
+        try:
+            session.commit()
+        except IntegrityError:  # the same place uploaded concurrently: the run's lock and hold() ended with the
+            session.rollback()  # rollback, so nothing is written here; the worker's retry enters again cleanly
+            raise HTTPException(
+                status.HTTP_409_CONFLICT,
+                f"segments of session {index} position {position} of run {run.id} were uploaded concurrently; "
+                "upload them again",
+            ) from None
+        return True
+    if pair is not None:  # the pair names these segments: what it was labelled against is kept
+        session.commit()
+        return False
+    changed = session.execute(
+        update(PairSegments)
+        .where(
+            PairSegments.id == stored[0],
+            or_(PairSegments.segment0 != ids[0], PairSegments.segment1 != ids[1], PairSegments.data != body),
+        )
+        .values(**values)
+    ).rowcount
+    session.commit()
+    return bool(changed)  # the same archive again: nothing changed (204)
 
 
 @run_writes
@@ -437,6 +541,7 @@ def wake_run_of(*, session: Session, participant_id: int) -> None:
 def next_for_cookie(*, session: Session, cookie: ParticipantCookie, settings: Settings) -> NextView:
     """GET /api/me/next in one go: the participant's row with their run and session (the cookie's nonce checked), the
     study from the process's cache, the view, its clips' signed URLs."""
+    autocommit_reads(session)  # PostgreSQL: reads without BEGIN and COMMIT round trips
     state = load_participant(session=session, participant_id=cookie.participant_id, nonce=cookie.nonce)
     if state.participant.consent_at is None:
         raise HTTPException(status.HTTP_403_FORBIDDEN, "consent is required before anything else")
@@ -471,6 +576,7 @@ def decide(*, session: Session, participant: Participant, decision: str) -> None
 def clip_owned_by(*, session: Session, participant_id: int, nonce: str, sha: str) -> bool:
     """A clip is served only to the participant whose current run's queries or behaviour clips use it: the
     participant's cookie (its nonce: 401 when revoked), consent (403) and ownership in two statements."""
+    autocommit_reads(session)
     participant = session.scalar(select(Participant).where(Participant.id == participant_id))
     check_session_nonce(participant, nonce)
     assert participant is not None

@@ -1,5 +1,6 @@
 from __future__ import annotations
 
+import secrets
 from datetime import datetime
 from typing import Any
 
@@ -8,6 +9,10 @@ from sqlalchemy.orm import Mapped, mapped_column
 
 from server.core.db import Base
 from server.core.models_base import UTCDateTime, utcnow
+
+
+def new_release_salt() -> str:
+    return secrets.token_hex(32)
 
 
 class Study(Base):
@@ -52,6 +57,11 @@ class Study(Base):
     definition_version: Mapped[int] = mapped_column(Integer, default=1, server_default="1")
     definition_hash: Mapped[str | None] = mapped_column(String(64), nullable=True)
     created_at: Mapped[datetime] = mapped_column(UTCDateTime, default=utcnow)
+    licence: Mapped[str | None] = mapped_column(String(200), nullable=True)
+    """The licence of the study's released data (the dataset card names it; migration 0007)."""
+    release_salt: Mapped[str | None] = mapped_column(String(64), nullable=True, default=new_release_salt)
+    """The secret salt of the participant hashes in the study's releases (``prefstudy release``): it stays here,
+    never in a release, so the same participant has the same hash in every release of the study (migration 0007)."""
 
 
 class StudyVersion(Base):

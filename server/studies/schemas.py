@@ -181,6 +181,9 @@ class StudyCreate(Input):
     comprehension: ComprehensionIn | None = None
     outcome_codes: OutcomeCodesIn | None = None
     wording: WordingIn | None = None
+    licence: str | None = Field(
+        None, max_length=200, description="the licence of the study's released data (prefstudy release's card)"
+    )
 
     @model_validator(mode="after")
     def _design(self) -> StudyCreate:
@@ -261,6 +264,7 @@ class StudyAdmin(StudyPublic):
     wording: dict[str, Any] | None
     definition_version: int
     definition_hash: str | None
+    licence: str | None = None
 
 
 class ComprehensionAnswerIn(Input):

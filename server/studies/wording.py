@@ -27,7 +27,7 @@ from server.participants.models import Participant
 from server.studies.models import Study, StudyVersion
 from server.studies.schemas import StudyCreate
 
-WORDING_FIELDS = ("title", "consent_text", "consent_version", "task_text", "wording", "comprehension")
+WORDING_FIELDS = ("title", "consent_text", "consent_version", "task_text", "wording", "comprehension", "licence")
 """What may change on a study participants have entered (each change is a new version)."""
 DEFINITION_FIELDS = (
     *WORDING_FIELDS,

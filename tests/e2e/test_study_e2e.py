@@ -19,7 +19,16 @@ from sqlalchemy import create_engine, select
 from sqlalchemy.orm import Session
 
 from server.cli import wait_healthy
-from server.core.all_models import BehaviourClip, Clip, FeedbackSession, Label, Participant, QueryPair, Run
+from server.core.all_models import (
+    BehaviourClip,
+    Clip,
+    FeedbackSession,
+    Label,
+    PairSegments,
+    Participant,
+    QueryPair,
+    Run,
+)
 from tests.server.conftest import study_body
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -257,6 +266,11 @@ def test_killed_worker_is_replaced_and_the_run_resumes_without_a_gap(db_url, tmp
             db_labels = {(fs.index, qp.position, qp.segment0, qp.segment1): lab.y for lab, qp, fs in s.execute(
                 select(Label, QueryPair, FeedbackSession).join(QueryPair, QueryPair.id == Label.query_id)
                 .join(FeedbackSession, FeedbackSession.id == QueryPair.session_id))}  # fmt: skip
+            # the kill lost no pair's segments: each uploaded before its pair, once (issue 18)
+            segs = {(sg.session_id, sg.position): (sg.segment0, sg.segment1) for sg in s.scalars(select(PairSegments))}
+            assert segs == {
+                (qp.session_id, qp.position): (qp.segment0, qp.segment1) for qp in s.scalars(select(QueryPair))
+            }
         engine.dispose()
         assert len(db_labels) == 6
         with (tmp_path / "worker" / "runs" / f"run-{run.id}" / "queries.csv").open() as f:

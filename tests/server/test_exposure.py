@@ -58,3 +58,47 @@ def test_participant_bodies_hold_no_secret(client):
     # the uploaded true returns appear nowhere as values either
     values = json.dumps([client.get("/api/me/next").json()])
     assert "5.0" not in values
+
+
+def test_segment_arrays_and_true_rewards_reach_no_participant(client):
+    """A pair's uploaded segment arrays (observations, actions, per-step true rewards) are privileged: no
+    participant-facing body carries them (a reward value that would be unmistakable), and no participant route's
+    schema names them."""
+    import io
+
+    import numpy as np
+
+    from tests.server.conftest import ADMIN, WORKER, fake_mp4, study_body
+
+    assert client.post("/api/admin/studies", json=study_body(), headers=ADMIN).status_code == 201
+    assert client.post("/api/studies/demo/enter", json={"PROLIFIC_PID": "zed"}).status_code == 200
+    assert client.post("/api/me/consent", json={"agree": True, "consent_version": "1"}).status_code == 200
+    run = client.post("/api/trainer/claim", json={"worker_id": "w"}, headers=WORKER).json()
+    h, base = {"Authorization": f"Bearer {run['token']}"}, f"/api/trainer/runs/{run['run_id']}"
+    assert client.post(f"{base}/sessions", json={"index": 0, "step": 1, "size": 1}, headers=h).status_code == 201
+    marker = np.float32(8765.4321)
+    arrays = {f"{k}{i}": np.full((10, 3), marker, np.float32) for k in ("obs", "act") for i in (0, 1)}
+    arrays |= {f"reward{i}": np.full(10, marker, np.float32) for i in (0, 1)}
+    buf = io.BytesIO()
+    np.savez_compressed(buf, **arrays)
+    ids = {"segment0": "e1:t0", "segment1": "e2:t0"}
+    r = client.put(f"{base}/sessions/0/pairs/0/segments", params=ids, content=buf.getvalue(), headers=h)
+    assert r.status_code == 201, r.text
+    clips = []
+    for k in range(2):
+        sha, body = fake_mp4(k)
+        assert client.put(f"{base}/clips/{sha}", content=body, headers=h).status_code == 204
+        clips.append(sha)
+    pair = {"position": 0, **ids, "clip0": clips[0], "clip1": clips[1]}
+    assert client.post(f"{base}/sessions/0/pairs", json=pair, headers=h).status_code == 204
+    bodies = [client.get("/api/me").text, client.get("/api/me/next").text, client.get("/study/demo").text]
+    q = client.get("/api/me/next").json()["query"]["query_id"]
+    bodies.append(client.post("/api/me/labels", json={"query_id": q, "choice": "left", "response_ms": 3}).text)
+    bodies.append(client.get("/api/me/next").text)
+    for body in bodies:
+        assert "8765.4" not in body and "reward" not in body.lower() and "segment" not in body.lower(), body[:300]
+    schema = client.app.openapi()
+    for path in participant_paths(schema):
+        for op in schema["paths"][path].values():
+            names = refs(op.get("responses", {}), schema, set())
+            assert not {n for n in names if "reward" in n.lower() or n.startswith(("obs", "act"))}, path

@@ -508,7 +508,7 @@ def test_a_runs_token_cannot_touch_another_run(world):
     sha, clip = fake_mp4(4242)
     tokens = {"A's run token": w.run_a["token"], "the worker token": WORKER["Authorization"][7:], "no token": None}
     for method, path in routes:
-        url = path.format(run_id=w.run_b["run_id"], index=0, sha=sha)
+        url = path.format(run_id=w.run_b["run_id"], index=0, position=0, sha=sha)
         for name, token in tokens.items():
             headers = {"Authorization": f"Bearer {token}"} if token else {}
             kw: dict[str, Any] = {"content": clip} if method == "PUT" else {"json": {}} if method == "POST" else {}

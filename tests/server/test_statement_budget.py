@@ -2,8 +2,9 @@
 written here, on SQLite and PostgreSQL, with 10 and with 10,000 labels in the tables: a request's cost must not grow
 with the tables (no COUNT over a participant's labels, no scan of a session's pairs per label).
 
-Each statement is a round trip on PostgreSQL and a step under SQLite's writer lock: a new one in GET next, POST
-label or GET clip is a decision to take knowingly (raise the budget here, say why)."""
+Each statement is a round trip on PostgreSQL (counted here with psycopg's BEGIN and COMMIT) and a step under SQLite's
+writer lock: a new one in GET next, POST label or GET clip is a decision to take knowingly (raise the budget here,
+say why)."""
 
 from __future__ import annotations
 
@@ -21,30 +22,55 @@ from tests.server.test_api import claim, enter, upload_session
 BUDGET = {
     # database: {request: statements}
     "sqlite": {"next": 3, "label": 6, "clip_signed": 0, "clip_cookie": 3},
-    "postgresql": {"next": 2, "label": 4, "clip_signed": 0, "clip_cookie": 2},
+    "postgresql": {"next": 2, "label": 2, "clip_signed": 0, "clip_cookie": 2},
 }
-"""SQLite's extra statements are its BEGINs (a read's, and a write's BEGIN IMMEDIATE), which psycopg sends itself.
+"""Statements on SQLite, where its BEGINs (a read's, and a write's BEGIN IMMEDIATE) are among them; round trips on
+PostgreSQL, where psycopg's own BEGIN and COMMIT count as well (:func:`counting`), so the budget is the wait for the
+database a request makes.
 
-- next: the participant with their run and current session in one statement; the first two unlabelled pairs.
+- next: the participant with their run and current session in one statement; the first two unlabelled pairs
+  (PostgreSQL: each its own transaction, no BEGIN or COMMIT: server.core.db.autocommit_reads).
 - label: the participant, run and pair in one read; the write: INSERT ... SELECT ... ON CONFLICT DO NOTHING
-  RETURNING, the session's counter UPDATE ... RETURNING, the participant's counter.
+  RETURNING, the session's counter UPDATE ... RETURNING, the participant's counter (PostgreSQL: the three as one
+  statement, data-modifying CTEs, committed by itself).
 - clip with its signed URL: none. Clip by cookie only: the participant; ownership (one EXISTS)."""
 
 
 @contextmanager
 def counting(app) -> Iterator[list[str]]:
-    """The SQL statements the app's engine sends while the block runs."""
+    """The SQL statements the app's engine sends while the block runs; on PostgreSQL also the BEGIN that psycopg
+    sends before a statement outside a transaction (unless in autocommit) and the COMMIT or ROLLBACK of an open
+    transaction: every round trip."""
     seen: list[str] = []
+    engine = app.state.engine
+    pg = engine.dialect.name == "postgresql"
 
-    def before(_conn, _cursor, statement, _params, _context, _many) -> None:
+    def open_transaction(conn) -> bool:
+        from psycopg.pq import TransactionStatus
+
+        return conn.connection.dbapi_connection.info.transaction_status != TransactionStatus.IDLE
+
+    def before(conn, _cursor, statement, _params, _context, _many) -> None:
+        if pg and not conn.connection.dbapi_connection.autocommit and not open_transaction(conn):
+            seen.append("BEGIN (psycopg's)")
         seen.append(statement)
 
-    engine = app.state.engine
-    event.listen(engine, "before_cursor_execute", before)
+    def commit(conn) -> None:
+        if pg and open_transaction(conn):
+            seen.append("COMMIT")
+
+    def rollback(conn) -> None:
+        if pg and open_transaction(conn):
+            seen.append("ROLLBACK")
+
+    hooks = [("before_cursor_execute", before), ("commit", commit), ("rollback", rollback)]
+    for name, fn in hooks:
+        event.listen(engine, name, fn)
     try:
         yield seen
     finally:
-        event.remove(engine, "before_cursor_execute", before)
+        for name, fn in hooks:
+            event.remove(engine, name, fn)
 
 
 def fill(app, labels: int) -> None:

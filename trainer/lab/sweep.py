@@ -47,11 +47,12 @@ from typing import Any
 
 from trainer.config import TrainConfig, resolve
 from trainer.rundir import write_json
+from trainer.teachers import FITTED_PREFIX, load_fitted_teacher, split_fitted
 
 RATE_WINDOW_S = 600.0
 """The progress line's steps/s and ETA are over this many recent seconds."""
 
-RESERVED = {"out", "resume", "progress", "threads"}  # decided by the sweep, not the spec
+RESERVED = {"out", "resume", "progress", "threads", "tensorboard"}  # decided by the sweep, not the spec
 KNOWN = {f.name for f in fields(TrainConfig)}
 # Fields that do not change what a run learns: a finished run is not redone when only these differ.
 IGNORED_IN_COMPARISON = RESERVED | {"checkpoint_every"}
@@ -74,6 +75,8 @@ class SweepOptions:
     """Seconds between progress lines."""
     dry_run: bool = False
     """Print the planned runs and what would happen to each, and exit."""
+    tensorboard: str | None = None
+    """Also write each run's metrics and feedback rows as TensorBoard event files into DIR/<run id>."""
 
 
 @dataclass(frozen=True)
@@ -127,10 +130,24 @@ def load_spec(path: str | Path) -> dict[str, Any]:
     return spec
 
 
+def teacher_label(teacher: str) -> str:
+    """A teacher as part of a run id: the preset, or ``fitted-<file stem>-<sha8>-<participant>`` (``all`` when
+    pooled) for ``fitted:FILE[#participant]``, sha8 the first 8 hex digits of the file's sha256: two files with the
+    same name, or a file re-fitted, give runs of their own. (A file that cannot be read is refused by resolve.)"""
+    if not teacher.startswith(FITTED_PREFIX):
+        return teacher
+    path, who = split_fitted(teacher)
+    try:
+        sha8 = load_fitted_teacher(teacher).sha256[:8]
+    except ValueError:
+        sha8 = "unread"
+    return f"fitted-{Path(path).stem}-{sha8}-{who or 'all'}".replace("/", "_")
+
+
 def variant_of(cfg: dict[str, Any], base: dict[str, Any], varying: set[str]) -> str:
     parts = [str(cfg["algo"])]
     if cfg["algo"] != "sac" and cfg.get("teacher", "oracle") != "oracle":
-        parts.append(str(cfg["teacher"]))
+        parts.append(teacher_label(str(cfg["teacher"])))
     for k in sorted(varying - {"algo", "env", "seed", "teacher"}):
         if cfg[k] != base.get(k):
             parts.append(f"{k}={cfg[k]}")
@@ -175,7 +192,23 @@ def plan(spec: dict[str, Any], results: Path) -> list[PlannedRun]:
 
 
 def comparable(cfg: dict[str, Any]) -> dict[str, Any]:
-    return {k: v for k, v in cfg.items() if k not in IGNORED_IN_COMPARISON}
+    """The options that decide what a run learns (config.json's ``teacher_fitted`` record is checked apart)."""
+    return {k: v for k, v in cfg.items() if k not in IGNORED_IN_COMPARISON and k != "teacher_fitted"}
+
+
+def check_fitted_teacher(d: Path, on_disk: dict[str, Any], config: dict[str, Any]) -> None:
+    """A run directory trained with a fitted teacher is neither resumed nor counted finished once its teacher file
+    has changed (config.json's ``teacher_fitted`` sha256); raises ValueError."""
+    teacher = str(config.get("teacher", ""))
+    old = on_disk.get("teacher_fitted")
+    if not teacher.startswith(FITTED_PREFIX) or not isinstance(old, dict):
+        return
+    now = load_fitted_teacher(teacher)
+    if old.get("sha256") != now.sha256:
+        raise ValueError(
+            f"{d} was trained with the teacher file {old.get('path')} (sha256 {str(old.get('sha256'))[:12]}...), "
+            f"which now has sha256 {now.sha256[:12]}... (re-fitted or changed): restore it, or remove {d}"
+        )
 
 
 def state_of(run: PlannedRun) -> str:
@@ -187,6 +220,7 @@ def state_of(run: PlannedRun) -> str:
         if comparable(on_disk) != comparable(run.config):
             diff = sorted(k for k in comparable(run.config) if on_disk.get(k) != run.config[k])
             raise ValueError(f"{d} holds a run with other settings ({', '.join(diff)}); remove it or use another --out")
+        check_fitted_teacher(d, on_disk, run.config)
     summary = d / "summary.json"
     if summary.exists() and json.loads(summary.read_text()).get("step") == run.config["steps"]:
         return "finished"
@@ -225,6 +259,12 @@ def train_planned_run(config: dict[str, Any], meta: dict[str, Any], threads: int
     progress_path.unlink(missing_ok=True)
     (out / "error.txt").unlink(missing_ok=True)
     return outcome("finished", "")
+
+
+def task_config(run: PlannedRun, opts: SweepOptions) -> dict[str, Any]:
+    """The config a run's task trains with: the planned one, with its TensorBoard directory (``--tensorboard DIR``:
+    DIR/<run id>)."""
+    return {**run.config, "tensorboard": str(Path(opts.tensorboard) / run.run_id) if opts.tensorboard else None}
 
 
 @contextmanager
@@ -311,8 +351,11 @@ def _drive(todo: list[PlannedRun], runs: list[PlannedRun], results: Path, opts: 
     remote = ray.remote(num_cpus=1, max_calls=1, max_retries=0)(train_planned_run)
     total_steps = sum(r.config["steps"] for r in runs)
     by_id = {r.run_id: r for r in runs}
+
     pending = {
-        remote.remote(r.config, {"run_id": r.run_id, "task": r.task, "variant": r.variant}, opts.threads): r.run_id
+        remote.remote(task_config(r, opts), {"run_id": r.run_id, "task": r.task, "variant": r.variant}, opts.threads): (
+            r.run_id
+        )
         for r in todo
     }
     t0 = time.monotonic()

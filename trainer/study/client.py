@@ -94,11 +94,29 @@ class RunClient:
     def put_clip(self, path: Path, sha256: str) -> None:
         self._call("PUT", f"/clips/{sha256}", content=Path(path).read_bytes(), headers={"content-type": "video/mp4"})
 
-    def create_session(self, index: int, step: int, size: int) -> dict[str, Any]:
-        return self._call("POST", "/sessions", json={"index": index, "step": step, "size": size}).json()
+    def create_session(
+        self, index: int, step: int, size: int, render: dict[str, Any] | None = None, margin: float | None = None
+    ) -> dict[str, Any]:
+        body: dict[str, Any] = {"index": index, "step": step, "size": size}
+        if render is not None:
+            body["render"] = render  # the render settings of the session's clips
+        if margin is not None:
+            body["margin"] = margin  # the trainer's feedback margin (a fitted teacher's skip/equal scale)
+        return self._call("POST", "/sessions", json=body).json()
 
     def add_pair(self, index: int, pair: dict[str, Any]) -> None:
         self._call("POST", f"/sessions/{index}/pairs", json=pair)
+
+    def put_segments(self, index: int, position: int, segment0: str, segment1: str, body: bytes) -> None:
+        """Upload the arrays of a pair's two segments (an ``np.savez_compressed`` archive) before the pair itself;
+        idempotent."""
+        self._call(
+            "PUT",
+            f"/sessions/{index}/pairs/{position}/segments",
+            params={"segment0": segment0, "segment1": segment1},
+            content=body,
+            headers={"content-type": "application/octet-stream"},
+        )
 
     def add_behaviour(self, index: int, clips: list[str], success: list[float]) -> None:
         self._call("POST", f"/sessions/{index}/behaviour", json={"clips": clips, "success": success})

@@ -19,7 +19,7 @@ from typing import Any
 import httpx
 import numpy as np
 
-from trainer.teachers import make_teacher
+from trainer.teachers import FITTED_PREFIX, load_fitted, make_teacher
 
 log = logging.getLogger("prefstudy.labeller")
 SUPPORTED = ("oracle", "mistake", "noisy")
@@ -36,7 +36,8 @@ class LabellerConfig:
     participants: int = 1
     """Simulated participants, labelling concurrently."""
     teacher: str = "oracle"
-    """oracle, mistake (eps 0.1) or noisy (beta 1)."""
+    """oracle, mistake (eps 0.1) or noisy (beta 1); or fitted:FILE[#participant] (a prefstudy fit-teacher file) when
+    the fitted teacher neither skips, calls pairs equal, nor is myopic."""
     admin_token: str = ""
     """Admin token for true returns (default: $PREFSTUDY_ADMIN_TOKEN, else the development token)."""
     pid_prefix: str = "oracle"
@@ -186,8 +187,19 @@ def play(cfg: LabellerConfig, n: int, admin: dict[str, str]) -> ParticipantResul
 def run_labeller(cfg: LabellerConfig) -> list[ParticipantResult]:
     import os
 
-    if cfg.teacher not in SUPPORTED:
-        raise ValueError(f"--teacher must be one of {', '.join(SUPPORTED)} (rules that need only segment returns)")
+    if cfg.teacher.startswith(FITTED_PREFIX):
+        fitted = load_fitted(cfg.teacher)
+        if fitted.needs_margin or fitted.gamma != 1.0:
+            raise ValueError(
+                f"--teacher {cfg.teacher}: the oracle labeller sees only the two segments' returns, and this fitted "
+                f"teacher also skips, calls pairs equal or weighs steps myopically (eps_skip {fitted.eps_skip:g}, "
+                f"eps_equal {fitted.eps_equal:g}, gamma {fitted.gamma:g}); use it with prefstudy train"
+            )
+    elif cfg.teacher not in SUPPORTED:
+        raise ValueError(
+            f"--teacher must be one of {', '.join(SUPPORTED)} (rules that need only segment returns), or "
+            "fitted:FILE[#participant] with only beta and eps_mistake"
+        )
     if cfg.stop_rule not in ("budget", "both-succeed"):
         raise ValueError("--stop-rule must be budget or both-succeed")
     if cfg.first < 1:

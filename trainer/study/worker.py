@@ -8,6 +8,7 @@ checkpoint; a session that was already asked is waited for again, never asked tw
 from __future__ import annotations
 
 import dataclasses
+import io
 import json
 import logging
 import math
@@ -64,6 +65,9 @@ class WorkerConfig:
     device: str = "auto"
     """Where the trainer's networks live: auto (cuda when available), cpu or cuda; a study's own device option is
     used when this is auto."""
+    tensorboard: str | None = None
+    """Also write each run's metrics and feedback rows as TensorBoard event files into DIR/run-<id> (the run
+    directory's CSVs stay the source of truth)."""
 
 
 class RemoteTeacher:
@@ -75,9 +79,14 @@ class RemoteTeacher:
         self.run, self.pool, self.clip_dir, self.lease_s, self.env_id = run, pool, clip_dir, lease_s, env_id
         self.participant_finished = False
         self._cancelled = threading.Event()
+        self.margin: float | None = None
 
     def set_margin(self, mean_episode_return: float, segment_length: int, episode_length: int) -> None:
-        return None  # people need no margin
+        """People need no margin, but the study keeps it with each session (B-Pref's: the mean return of the last
+        training episodes scaled to a segment), so a teacher fitted to them has the trainer's scale of its skip and
+        equal thresholds."""
+        margin = mean_episode_return * segment_length / max(episode_length, 1)
+        self.margin = float(margin) if math.isfinite(margin) else None
 
     def submit(self, session: QuerySession) -> None:
         """Render and upload the session's pairs, the first first, and the recent-behaviour clips for its end page
@@ -86,7 +95,10 @@ class RemoteTeacher:
         from trainer.render.pool import PairRequest
 
         env_id, m = self.env_id, len(session.states)
-        on_server = int(self.run.create_session(session.index, session.step, m).get("pairs", 0))
+        made = self.run.create_session(
+            session.index, session.step, m, render=self.render_settings(), margin=self.margin
+        )
+        on_server = int(made.get("pairs", 0))
         if on_server > 0:
             session.first_pair_up.set()
         if on_server >= m:
@@ -106,13 +118,18 @@ class RemoteTeacher:
                 "true_return1": float(r1[pos]),
             }
 
+        def add(pos: int, clip0: str, clip1: str) -> None:
+            # the segments' arrays first: a pair a participant can label has them on the server (a release needs them)
+            self.run.put_segments(session.index, pos, ids[pos][0], ids[pos][1], segment_arrays(session, pos))
+            self.run.add_pair(session.index, pair(pos, clip0, clip1))
+
         if self.pool is None:  # an oracle-only study: nothing is rendered (only the oracle labeller answers)
             sha = self.placeholder_clip()
             for position in range(on_server, m):
                 if position == m - 1 and len(session.behaviour_states) >= 2:
                     success = [float(x) for x in session.behaviour_success[-2:]]
                     self.run.add_behaviour(session.index, [sha, sha], success)
-                self.run.add_pair(session.index, pair(position, sha, sha))
+                add(position, sha, sha)
                 session.first_pair_up.set()
             return
         reqs = [
@@ -151,8 +168,20 @@ class RemoteTeacher:
                 success = [float(x) for x in session.behaviour_success[-2:]]
                 self.run.add_behaviour(session.index, [rendered.sha256_0, rendered.sha256_1], success)
                 continue
-            self.run.add_pair(session.index, pair(pos, rendered.sha256_0, rendered.sha256_1))
+            add(pos, rendered.sha256_0, rendered.sha256_1)
             session.first_pair_up.set()
+
+    def render_settings(self) -> dict[str, Any] | None:
+        """How this worker renders the session's clips (the server keeps them with the session; a release names
+        them); None for an oracle-only study's placeholder clip."""
+        if self.pool is None:
+            return None
+        from trainer.render.settings import DEFAULT_CAMERAS, HOLD_LAST_S
+
+        settings = dataclasses.asdict(self.pool.settings)
+        if settings["camera"] is None:
+            settings["camera"] = f"default: {DEFAULT_CAMERAS.get(self.env_id)!r}"
+        return {**settings, "hold_last_s": HOLD_LAST_S, "codec": "h264 yuv420p (mp4)", "env_id": self.env_id}
 
     def placeholder_clip(self) -> str:
         """An oracle-only study's one clip: a single black 16 x 16 frame, encoded once and stored once by its hash
@@ -200,6 +229,25 @@ class RemoteTeacher:
     def cancel(self) -> None:
         """Stop waiting for labels (the run ended); a pending ``collect`` raises :class:`RunEnded`."""
         self._cancelled.set()
+
+
+def segment_arrays(session: QuerySession, pos: int) -> bytes:
+    """The arrays of pair ``pos``'s two segments as the server takes them: an ``np.savez_compressed`` archive of
+    ``obs0 act0 reward0 obs1 act1 reward1`` (float32; observations and actions [T, dim], per-step true rewards
+    [T])."""
+    s0, s1 = session.pairs.seg0, session.pairs.seg1
+    arrays = {
+        "obs0": s0.obs[pos],
+        "act0": s0.act[pos],
+        "reward0": s0.true_reward[pos],
+        "obs1": s1.obs[pos],
+        "act1": s1.act[pos],
+        "reward1": s1.true_reward[pos],
+    }
+    buf = io.BytesIO()
+    members: dict[str, Any] = {k: np.ascontiguousarray(v, dtype=np.float32) for k, v in arrays.items()}
+    np.savez_compressed(buf, **members)
+    return buf.getvalue()
 
 
 class RunEnded(Exception):
@@ -357,6 +405,7 @@ def train_claimed_run(client: TrainerClient, claim: dict[str, Any], cfg: WorkerC
                     "stop_at_budget": True,
                     "progress": False,
                     "device": cfg.device if cfg.device != "auto" else opts.get("device", "auto"),
+                    "tensorboard": str(Path(cfg.tensorboard) / f"run-{claim['run_id']}") if cfg.tensorboard else None,
                     "threads": opts.get("threads", trainer_threads(opts.get("loop", "synchronous"), clips)),
                 }
             )
