@@ -1,6 +1,6 @@
 from __future__ import annotations
 
-from typing import Any, Literal
+from typing import Literal
 
 from pydantic import BaseModel, Field
 
@@ -9,12 +9,28 @@ from server.core.params import INT_MAX, Input
 SHA_PATTERN = r"^[0-9a-f]{64}$"
 
 
+class RenderIn(Input):
+    """How a worker renders a session's clips (trainer/render/settings.py: RenderSettings, and the encoder's
+    settings): a release publishes them with the clips, so only these typed fields are taken."""
+
+    width: int = Field(ge=1, le=8192)
+    height: int = Field(ge=1, le=8192)
+    fps: int = Field(ge=0, le=1000, description="clip frame rate (0: the renderer's default)")
+    camera: str | None = Field(None, max_length=200, description="the camera, or the per-env default it resolved")
+    shadows: bool | None = None
+    reflections: bool | None = None
+    skybox: bool | None = None
+    hold_last_s: float | None = Field(None, ge=0, le=60, allow_inf_nan=False)
+    codec: str | None = Field(None, max_length=64)
+    env_id: str | None = Field(None, max_length=200)
+
+
 class SessionIn(Input):
     index: int = Field(ge=0, le=INT_MAX)
     step: int = Field(ge=0, le=INT_MAX)
     size: int = Field(gt=0, le=1000)
-    render: dict[str, Any] | None = Field(
-        None, max_length=32, description="the render settings of the session's clips (a release names them)"
+    render: RenderIn | None = Field(
+        None, description="the render settings of the session's clips (a release names them)"
     )
     margin: float | None = Field(
         None,

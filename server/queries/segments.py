@@ -102,7 +102,10 @@ def check(body: bytes, *, length: int) -> SegmentShapes:
                 raise BadSegments(f"{info.filename}: compression method {info.compress_type} (stored or deflated only)")
         implied = _implied_size(body, infos, zf.comment)
         if len(body) > implied:
-            raise BadSegments(f"the archive has {len(body) - implied} bytes its zip directory does not account for")
+            raise BadSegments(
+                f"the archive is {len(body)} bytes, but its zip directory accounts for at most {implied} (trailing "
+                "or hidden data)"
+            )
         shapes: dict[str, tuple[int, ...]] = {}
         for name in ARRAYS:
             info = members[f"{name}.npy"]

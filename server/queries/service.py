@@ -14,6 +14,7 @@ from typing import Any
 
 from fastapi import HTTPException, status
 from sqlalchemy import and_, exists, func, or_, select, update
+from sqlalchemy.engine import CursorResult
 from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session
 
@@ -138,7 +139,12 @@ def create_session(*, session: Session, run: Run, data: SessionIn) -> SessionOut
                 status.HTTP_409_CONFLICT, f"next session of run {run.id} is {expected}, not {data.index}"
             )
         existing = FeedbackSession(
-            run_id=run.id, index=data.index, step=data.step, size=data.size, render=data.render, margin=data.margin
+            run_id=run.id,
+            index=data.index,
+            step=data.step,
+            size=data.size,
+            margin=data.margin,
+            render=None if data.render is None else data.render.model_dump(exclude_none=True),
         )
         session.add(existing)
         run.phase = "preparing queries"
@@ -295,16 +301,16 @@ def _store_checked_segments(
     if pair is not None:  # the pair names these segments: what it was labelled against is kept
         session.commit()
         return False
-    changed = session.execute(
+    changed: CursorResult[Any] = session.execute(  # type: ignore[assignment]
         update(PairSegments)
         .where(
             PairSegments.id == stored[0],
             or_(PairSegments.segment0 != ids[0], PairSegments.segment1 != ids[1], PairSegments.data != body),
         )
         .values(**values)
-    ).rowcount
+    )
     session.commit()
-    return bool(changed)  # the same archive again: nothing changed (204)
+    return bool(changed.rowcount)  # the same archive again: nothing changed (204)
 
 
 @run_writes

@@ -117,7 +117,7 @@ def render(*, study: Study, meta: dict[str, Any], arms: list[Any], people: list[
         "",
         _table(["participant", *headers, "labels (all)", "outcome"], count_rows),
         "",
-        _table(["arm", "participants", "mean labels", "std (ddof=1)"], per_arm_stats),
+        _table(["arm", "participants with labels", "mean labels", "std (ddof=1)"], per_arm_stats),
         "",
         "## Agreement (control pairs)",
         "",
@@ -168,22 +168,30 @@ def render(*, study: Study, meta: dict[str, Any], arms: list[Any], people: list[
         "## Privileged columns",
         "",
         "`privileged_reward0`, `privileged_reward1` (per-step true rewards of each segment, float64) and "
-        "`privileged_return0`, `privileged_return1` (their sums), and in `controls.parquet` "
+        "`privileged_return0`, `privileged_return1` (their float64 sums; for a pair without arrays, the true return "
+        "its worker sent with it, which is a float32 sum and so may differ in the last bits from a sum of the "
+        "released rewards, as the labels export's `true_return0/1` do), and in `controls.parquet` "
         "`privileged_return_left`/`_right`, are the environment's true rewards. Participants never saw them; they "
         "are here for fitting simulated teachers to people (`prefstudy fit-teacher`) and for scoring learned "
         "rewards. Do not feed them to a method that is meant to learn from the labels alone.",
         "",
+        "`margin` (float64, per pair, null where the worker did not report it) is the trainer's feedback margin "
+        "when the pair's session was asked (B-Pref's: the mean true return of its last training episodes scaled to "
+        "a segment), the scale of a simulated teacher's skip and equal thresholds.",
+        "",
         "## Loading",
         "",
         "```python",
-        "import pandas as pd",
-        'pairs = pd.read_parquet("pairs.parquet")',
+        *(["import os", ""] if minari else []),
         "import datasets",
+        *(["import minari"] if minari else []),
+        "import pandas as pd",
+        "",
+        'pairs = pd.read_parquet("pairs.parquet")',
         'ds = datasets.load_dataset("parquet", data_files="pairs.parquet", split="train")',
     ]
     if minari:
         parts += [
-            "import os, minari",
             'os.environ["MINARI_DATASETS_PATH"] = os.path.abspath("minari")',
             f'segments = minari.load_dataset("{minari[0]["dataset_id"]}")',
         ]

@@ -26,6 +26,7 @@ leaves nothing behind (and an existing release replaced with ``force`` stays as 
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import hmac
 import json
@@ -41,14 +42,15 @@ from typing import Any
 import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
-from sqlalchemy import and_, func, select
+from sqlalchemy import and_, func, select, text
+from sqlalchemy.engine import Connection
 from sqlalchemy.orm import Session
 
 from server.labels.models import Label
 from server.participants.models import Participant
 from server.queries import segments
 from server.queries.models import FeedbackSession, PairSegments, QueryPair
-from server.queries.service import clip_path
+from server.queries.service import clip_path, fsync_dir
 from server.runs.models import Run
 from server.runs.service import run_config
 from server.studies import arms, controls, placement
@@ -527,6 +529,47 @@ def check_out(out: Path, force: bool, protected: list[Path]) -> None:
             )
 
 
+def remove_stale_partials(out: Path) -> None:
+    """Remove what a release into ``out`` killed midway left beside it (``.<name>.partial-<pid>-*`` of a process
+    that no longer runs); another release's that is still being written stays."""
+    for p in out.parent.glob(f".{out.name}.partial-*"):
+        pid = p.name.removeprefix(f".{out.name}.partial-").split("-", 1)[0]
+        if pid.isdigit() and int(pid) != os.getpid() and not _alive(int(pid)):
+            shutil.rmtree(p, ignore_errors=True)
+
+
+def _alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+    return True
+
+
+def fsync_tree(root: Path) -> None:
+    """fsync every file and directory under ``root`` (and ``root``)."""
+    for p in [*root.rglob("*"), root]:
+        fd = os.open(p, os.O_RDONLY | (getattr(os, "O_DIRECTORY", 0) if p.is_dir() else 0))
+        try:
+            os.fsync(fd)
+        finally:
+            os.close(fd)
+
+
+def snapshot(session: Session) -> None:
+    """Read everything after this in one snapshot, so the release's files agree with one another while workers and
+    participants go on writing: the transaction so far (the study's lookup, its salt) ends, and the next one is,
+    on PostgreSQL, REPEATABLE READ and read-only (its snapshot is taken at its first statement); on SQLite it is
+    one deferred read transaction, which under WAL reads one snapshot from its first read to its end (writers go
+    on meanwhile and are not blocked by it)."""
+    session.commit()
+    if session.get_bind().dialect.name == "postgresql":
+        session.connection(execution_options={"isolation_level": "REPEATABLE READ"})
+        session.execute(text("SET TRANSACTION READ ONLY"))
+
+
 @dataclass
 class ReleaseResult:
     out: Path
@@ -551,13 +594,17 @@ def release(
 
     out = out.resolve()
     guard = [clip_dir, *protected]
-    url = session.get_bind().url
+    bind = session.get_bind()
+    url = bind.engine.url if isinstance(bind, Connection) else bind.url
     if url.get_backend_name() == "sqlite" and url.database and url.database != ":memory:":
         guard.append(Path(url.database))
     check_out(out, force, guard)
+    made_parent = not out.parent.exists()
     out.parent.mkdir(parents=True, exist_ok=True)
+    remove_stale_partials(out)
     salt = study_salt(session=session, study=study)
-    tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.partial-", dir=out.parent))
+    snapshot(session)
+    tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.partial-{os.getpid()}-", dir=out.parent))
     try:
         counts, released = Counts(), Released()
         write_pairs(
@@ -627,6 +674,7 @@ def release(
         }
         (tmp / "release.json").write_text(json.dumps(meta, indent=2) + "\n")
         os.chmod(tmp, 0o755)
+        fsync_tree(tmp)  # the files are on disk before the rename makes them the release
         check_out(out, force, guard)  # again: something may have appeared meanwhile
         if out.exists():
             old = out.with_name(f".{out.name}.old-{os.getpid()}")
@@ -639,8 +687,14 @@ def release(
             shutil.rmtree(old, ignore_errors=True)
         else:
             tmp.rename(out)
+        fsync_dir(out.parent)
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
+        if made_parent:
+            with contextlib.suppress(OSError):
+                out.parent.rmdir()  # only if still empty
         raise
+    finally:
+        session.rollback()  # the read-only snapshot ends (it wrote nothing)
     progress(f"wrote {out}")
     return ReleaseResult(out=out, counts=counts, minari=[d["dataset_id"] for d in datasets])

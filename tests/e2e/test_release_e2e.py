@@ -19,6 +19,7 @@ from sqlalchemy.orm import Session
 from server.core.all_models import PairSegments, QueryPair
 from tests.e2e.test_study_e2e import ROOT, TINY, serve, start, stop_all
 from tests.server.conftest import study_body
+from tests.server.test_release import decoded_text
 
 
 def test_a_simulated_study_released_from_the_server_alone(db_url, tmp_path):
@@ -89,8 +90,14 @@ def test_a_simulated_study_released_from_the_server_alone(db_url, tmp_path):
         {(r.run_id, s) for r in df.itertuples() for s in (r.segment0_id, r.segment1_id)}
     )
     card = (rel / "README.md").read_text()
-    assert "CC0-1.0" in card and "8 labelled pairs (8 with segment arrays)" in card
+    assert "CC0-1.0" in card and "8 labelled pairs (8 with segment arrays; without: 0 not uploaded, 0 with" in card
+    # the worker reported its feedback margin with each session (B-Pref's: positive returns on window-open)
+    assert df.margin.notna().all() and (df.margin > 0).all()
     for f in rel.rglob("*"):
         if f.is_file():
             data = f.read_bytes()
             assert b"oracle-1" not in data and b"oracle-2" not in data, f  # the labeller's pids
+    decoded = decoded_text(rel)  # the cells of every Parquet file (zstd hides strings from a byte scan)
+    assert any(p.name == "episodes.parquet" for p in decoded) and len(decoded) == 4
+    for f, text in decoded.items():
+        assert "oracle-1" not in text and "oracle-2" not in text, f

@@ -125,6 +125,7 @@ def test_a_link_for_someone_else_asks_before_it_swaps_the_browser(client, app):
     assert r.status_code == 303 and r.headers["location"] == "/study/demo"
     assert client.get("/api/me").json()["external_id"] == "newcomer"
     # a cross-site post of that form is refused
+    client.cookies.clear()  # one cookie jar entry: httpx2 (starlette's test client with it) keeps both otherwise
     client.cookies.set(COOKIE_NAME, cookie)
     r = client.post("/study/demo/enter", data={"pid": "other"}, headers={"Origin": "https://evil.example"})
     assert r.status_code == 403 and participant_id(client) == victim

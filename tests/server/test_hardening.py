@@ -348,7 +348,9 @@ def test_the_clip_directory_is_fsynced_after_the_rename(client, settings, monkey
 
 
 def test_sqlite_commits_are_durable(tmp_path):
-    """WAL with synchronous=FULL (2): an acknowledged commit survives a power loss."""
+    """make_engine's own default is WAL with synchronous=FULL (2): an acknowledged commit survives a power loss. The
+    server passes PREFSTUDY_SQLITE_SYNCHRONOUS (default NORMAL: survives a killed process, not a power loss; see
+    docs/operations.md and tests/server/test_hot_path.py)."""
     engine = make_engine(f"sqlite:///{tmp_path / 'x.db'}")
     with engine.connect() as c:
         assert c.exec_driver_sql("PRAGMA journal_mode").scalar() == "wal"

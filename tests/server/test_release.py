@@ -9,6 +9,8 @@ import hmac
 import io
 import json
 import os
+import subprocess
+import sys
 import warnings
 import zipfile
 from pathlib import Path
@@ -20,7 +22,7 @@ import pytest
 from sqlalchemy import func, select
 
 from server.admin.exports import labels_table
-from server.core.all_models import FeedbackSession, Label, PairSegments, QueryPair, Study
+from server.core.all_models import FeedbackSession, Label, PairSegments, Participant, QueryPair, Study
 from server.core.middleware import MAX_SEGMENT_BYTES
 from server.core.settings import get_settings
 from tests.server.conftest import ADMIN, WORKER, fake_mp4, study_body
@@ -411,6 +413,18 @@ def test_release_refuses_bad_input_and_writes_nothing(client, app, cli_env, tmp_
     assert main(["release", "--study", "demo", "--out", str(fresh), "--with-clips"]) == 2
     assert f"clip {sha} is not in the clip store" in capsys.readouterr().err
     assert not fresh.exists() and not [p for p in tmp_path.iterdir() if ".partial-" in p.name]
+    nested = tmp_path / "new-parent" / "rel"  # nor a parent directory made for it
+    assert main(["release", "--study", "demo", "--out", str(nested), "--with-clips"]) == 2
+    assert not (tmp_path / "new-parent").exists()
+    clip.with_suffix(".gone").rename(clip)
+    # what a release killed midway left (its process is gone) is cleared by the next release beside it
+    dead = subprocess.Popen([sys.executable, "-c", "pass"])
+    dead.wait()
+    stale = tmp_path / f".fresh.partial-{dead.pid}-abc"
+    stale.mkdir()
+    (stale / "pairs.parquet").write_bytes(b"half")
+    assert main(["release", "--study", "demo", "--out", str(fresh)]) == 0
+    assert not stale.exists() and (fresh / "release.json").exists()
     # --force replaces a release or an empty directory only: never a directory of something else
     assert main(["release", "--study", "demo", "--out", str(out), "--force"]) == 2
     assert "is not a prefstudy release" in capsys.readouterr().err
@@ -464,8 +478,16 @@ def test_release_has_the_control_pairs_and_the_cards_agreement(client, app, cli_
 
     with app.state.sessionmaker() as s:
         ctl = s.scalars(select(ControlPair).order_by(ControlPair.id)).all()
-        want = [(c.kind, c.expected, c.choice, c.agrees) for c in ctl]
-    assert len(ctl) >= 2 and answered == 4 + len(ctl)
+        returns = {}  # clip -> the true return its pair was uploaded with (put_pair: the sum of its rewards)
+        for qp in s.scalars(select(QueryPair)):
+            returns[qp.clip0], returns[qp.clip1] = qp.true_return0, qp.true_return1
+        # by hand: the answer is always "left", so it agrees when the left clip has the higher true return
+        want = [
+            ("gold", "left" if returns[c.clip0] > returns[c.clip1] else "right", "left",
+             returns[c.clip0] > returns[c.clip1])
+            for c in ctl
+        ]  # fmt: skip
+    assert len(ctl) >= 2 and answered == 4 + len(ctl) and {c.kind for c in ctl} == {"gold"}
     out = tmp_path / "rel"
     assert cli_env(["release", "--study", "demo", "--out", str(out)]) == 0
     got = pd.read_parquet(out / "controls.parquet")
@@ -477,3 +499,228 @@ def test_release_has_the_control_pairs_and_the_cards_agreement(client, app, cli_
     card = (out / "README.md").read_text()
     assert f"Gold pairs: {agreed}/{len(want)} answers with a side picked the clip with the higher true return" in card
     assert len(pd.read_parquet(out / "pairs.parquet")) == 4  # control answers are not labels
+
+
+def flip_near_end(body: bytes, member: str) -> bytes:
+    """``body`` with one byte of ``member``'s compressed data flipped 10 bytes before its end."""
+    with zipfile.ZipFile(io.BytesIO(body)) as zf:
+        info = zf.getinfo(member)
+    off = info.header_offset
+    name_len, extra_len = (int.from_bytes(body[off + k : off + k + 2], "little") for k in (26, 28))
+    start = off + 30 + name_len + extra_len
+    assert info.compress_size > 4096  # past what a header-only check reads
+    at = start + info.compress_size - 10
+    return body[:at] + bytes([body[at] ^ 0xFF]) + body[at + 1 :]
+
+
+def test_segment_upload_reads_every_member_and_the_latest_upload_wins(client, app, cli_env, tmp_path):
+    """At T = 50 (a member's data runs past the first 4 KB): damage near the end of a member, NaN or infinite
+    values, repeated member names, trailing bytes and other compression methods are all refused at upload; while no
+    pair exists at a place the latest upload replaces the arrays there; a pair naming other ids than the uploaded
+    segments is refused."""
+    long = 50
+    assert client.post("/api/admin/studies", json=study_body(segment_length=long), headers=ADMIN).status_code == 201
+    enter(client, PIDS[0])
+    base, h = claim(client)
+    assert client.post(f"{base}/sessions", json={"index": 0, "step": 1, "size": 1}, headers=h).status_code == 201
+    ids = {"segment0": "e1:t0", "segment1": "e2:t3"}
+    good = arrays(1, length=long)
+
+    def put(body: bytes):
+        return client.put(seg_url(base, 0, 0), params=ids, content=body, headers=h)
+
+    nan = {**good, "reward1": good["reward1"].copy()}
+    nan["reward1"][7] = np.nan
+    inf = {**good, "obs0": good["obs0"].copy()}
+    inf["obs0"][3, 2] = np.inf
+    dup = io.BytesIO()
+    with (
+        zipfile.ZipFile(io.BytesIO(npz(good))) as src,
+        zipfile.ZipFile(dup, "w", zipfile.ZIP_DEFLATED) as dst,
+        warnings.catch_warnings(),
+    ):
+        warnings.simplefilter("ignore")  # zipfile warns of the duplicate name it writes
+        for info in src.infolist():
+            dst.writestr(info.filename, src.read(info))
+        dst.writestr("obs0.npy", src.read("obs0.npy"))
+    lzma = io.BytesIO()
+    with zipfile.ZipFile(io.BytesIO(npz(good))) as src, zipfile.ZipFile(lzma, "w", zipfile.ZIP_DEFLATED) as dst:
+        for info in src.infolist():
+            kind = zipfile.ZIP_LZMA if info.filename == "act1.npy" else zipfile.ZIP_DEFLATED
+            dst.writestr(info.filename, src.read(info), compress_type=kind)
+    bad = {
+        "obs0: unreadable member": flip_near_end(npz(good), "obs0.npy"),
+        "reward1: 1 values are NaN or infinite": npz(nan),
+        "obs0: 1 values are NaN or infinite": npz(inf),
+        "the archive holds 7 members, not 6": dup.getvalue(),
+        f"the archive is {len(npz(good)) + 1000} bytes, but its zip directory accounts for at most": npz(good)
+        + bytes(1000),
+        "act1.npy: compression method 14 (stored or deflated only)": lzma.getvalue(),
+    }
+    for why, body in bad.items():
+        r = put(body)
+        assert r.status_code == 422 and why in r.json()["detail"], (why, r.text)
+    assert rows(app, PairSegments) == 0
+
+    # the same ids with other arrays, no pair yet: the latest upload (the run's current worker) is kept
+    assert put(npz(arrays(2, length=long))).status_code == 201
+    assert put(npz(good)).status_code == 201
+    assert put(npz(good)).status_code == 204  # the same archive again changes nothing
+    # a pair naming other segments than those uploaded at its place is refused
+    sha0, b0 = fake_mp4(1)
+    sha1, b1 = fake_mp4(2)
+    for sha, b in ((sha0, b0), (sha1, b1)):
+        assert client.put(f"{base}/clips/{sha}", content=b, headers=h).status_code == 204
+    pair = {"position": 0, "clip0": sha0, "clip1": sha1}
+    r = client.post(f"{base}/sessions/0/pairs", json={**pair, "segment0": "e9:t0", "segment1": "e2:t3"}, headers=h)
+    assert r.status_code == 409 and "are e1:t0, e2:t3, not e9:t0, e2:t3" in r.json()["detail"], r.text
+    assert rows(app, QueryPair) == 0
+    assert client.post(f"{base}/sessions/0/pairs", json={**pair, **ids}, headers=h).status_code == 204
+    assert put(npz(arrays(3, length=long))).status_code == 204  # once the pair exists its arrays stay
+    label_all(client, ["right"])
+    out = tmp_path / "rel"
+    assert cli_env(["release", "--study", "demo", "--out", str(out)]) == 0
+    (row,) = pd.read_parquet(out / "pairs.parquet").itertuples()
+    assert row.segment_length == long and np.array_equal(np.stack(row.segment0_obs), good["obs0"])
+    assert np.array_equal(np.asarray(row.privileged_reward1), good["reward1"].astype(np.float64))
+    assert np.isnan(row.margin)  # the session reported no margin
+
+
+def test_release_survives_stored_segments_it_cannot_read(client, app, cli_env, tmp_path):
+    """Rows stored before the upload's full check (or damaged since): a pair whose archive cannot be read back is
+    released without arrays and counted, as is one whose stored ids are not the pair's; the release goes on."""
+    long = 50
+    assert client.post("/api/admin/studies", json=study_body(segment_length=long), headers=ADMIN).status_code == 201
+    enter(client, PIDS[0])
+    base, h = claim(client)
+    assert client.post(f"{base}/sessions", json={"index": 0, "step": 1, "size": 2}, headers=h).status_code == 201
+    for pos in range(2):
+        a = arrays(pos + 1, length=long)
+        pids = {"segment0": f"e{pos}:t0", "segment1": f"e{pos}:t5"}
+        assert client.put(seg_url(base, 0, pos), params=pids, content=npz(a), headers=h).status_code == 201
+        shas = []
+        for k in range(2):
+            sha, b = fake_mp4(10 * pos + k)
+            assert client.put(f"{base}/clips/{sha}", content=b, headers=h).status_code == 204
+            shas.append(sha)
+        pair = {"position": pos, **pids, "clip0": shas[0], "clip1": shas[1]}
+        assert client.post(f"{base}/sessions/0/pairs", json=pair, headers=h).status_code == 204
+    label_all(client, ["left", "right"])
+    with app.state.sessionmaker() as s:
+        first, second = s.scalars(select(PairSegments).order_by(PairSegments.position)).all()
+        first.data = flip_near_end(bytes(first.data), "obs0.npy")  # a CRC error past the first 4 KB
+        second.segment0 = "e-other:t0"
+        s.commit()
+    out = tmp_path / "rel"
+    assert cli_env(["release", "--study", "demo", "--out", str(out)]) == 0
+    pairs = pd.read_parquet(out / "pairs.parquet")
+    assert list(pairs.has_segments) == [False, False] and pairs.segment0_obs.isna().all()
+    counts = json.loads((out / "release.json").read_text())["counts"]
+    assert (counts["pairs_with_segments"], counts["segments_not_uploaded"]) == (0, 0)
+    assert (counts["unreadable_segments"], counts["segments_mismatched"]) == (1, 1)
+    card = (out / "README.md").read_text()
+    assert "0 not uploaded, 1 with other segment ids at their place, 1 unreadable" in card
+
+
+def test_release_reads_one_snapshot(client, app, settings, tmp_path):
+    """A participant who enters while the release is being written (after its pairs, before its participants table)
+    is in none of its files: the release reads one snapshot (PostgreSQL: REPEATABLE READ, read-only; SQLite: one
+    read transaction under WAL), and the server's writes go on meanwhile."""
+    from server.releases.service import release
+
+    make_study(client)
+    entered = []
+
+    def progress(msg: str) -> None:
+        if msg == "pairs: 5/5" and not entered:
+            enter(client, "PID-Late-55zz")  # the server's own connection, committed
+            entered.append(True)
+
+    with app.state.sessionmaker() as s:
+        study = s.scalar(select(Study))
+        release(session=s, study=study, out=tmp_path / "rel", clip_dir=settings.clip_dir, progress=progress)
+    assert entered and rows(app, Participant) == 3  # the late participant was stored
+    people = pd.read_parquet(tmp_path / "rel" / "participants.parquet")
+    meta = json.loads((tmp_path / "rel" / "release.json").read_text())
+    assert len(people) == 2 and meta["counts"]["participants"] == 2
+
+
+def test_session_render_settings_are_typed(client, app):
+    """The render settings a release publishes are the typed fields a worker reports (its RenderSettings and the
+    encoder's), nothing free-form: an unknown field or a wrong type is a 422 and opens no session."""
+    from trainer.render.settings import RenderSettings
+
+    assert client.post("/api/admin/studies", json=study_body(), headers=ADMIN).status_code == 201
+    enter(client, PIDS[0])
+    base, h = claim(client)
+    for render in ({**RENDER, "note": "PID-Alpha-93xk"}, {**RENDER, "fps": "fast"}, {"camera": "corner4"}):
+        r = client.post(f"{base}/sessions", json={"index": 0, "step": 1, "size": 1, "render": render}, headers=h)
+        assert r.status_code == 422, (render, r.text)
+    assert rows(app, FeedbackSession) == 0
+    import dataclasses
+
+    worker = {**dataclasses.asdict(RenderSettings()), "hold_last_s": 0.2, "codec": "h264", "env_id": "metaworld/x"}
+    r = client.post(f"{base}/sessions", json={"index": 0, "step": 1, "size": 1, "render": worker}, headers=h)
+    assert r.status_code == 201, r.text
+    with app.state.sessionmaker() as s:
+        stored = s.scalar(select(FeedbackSession.render))
+    assert stored == {k: v for k, v in worker.items() if v is not None}
+
+
+def test_a_concurrent_first_upload_is_a_409_and_writes_nothing(client, app, monkeypatch):
+    """Two uploads to one new place at once: the loser's insert fails on the unique place, and after its rollback
+    neither the run's lock nor the token check holds, so it writes nothing and answers 409 (the worker retries,
+    entering the checks again); the retry is stored."""
+    from sqlalchemy.exc import IntegrityError
+    from sqlalchemy.orm import Session as OrmSession
+
+    assert client.post("/api/admin/studies", json=study_body(), headers=ADMIN).status_code == 201
+    enter(client, PIDS[0])
+    base, h = claim(client)
+    assert client.post(f"{base}/sessions", json={"index": 0, "step": 1, "size": 1}, headers=h).status_code == 201
+    commit = OrmSession.commit
+    raced = []
+
+    def racing_commit(self):
+        if not raced and any(isinstance(o, PairSegments) for o in self.new):
+            raced.append(True)
+            raise IntegrityError("INSERT INTO pair_segments", {}, Exception("UNIQUE constraint failed"))
+        return commit(self)
+
+    monkeypatch.setattr(OrmSession, "commit", racing_commit)
+    ids = {"segment0": "e1:t0", "segment1": "e2:t3"}
+    r = client.put(seg_url(base, 0, 0), params=ids, content=npz(arrays(1)), headers=h)
+    assert raced and r.status_code == 409 and "uploaded concurrently; upload them again" in r.json()["detail"], r.text
+    assert rows(app, PairSegments) == 0
+    assert client.put(seg_url(base, 0, 0), params=ids, content=npz(arrays(1)), headers=h).status_code == 201
+
+
+def test_a_worker_goes_on_against_a_server_without_the_segment_upload(client, caplog):
+    """Version skew: a new worker, an older server (no segment route: FastAPI's plain 404) -> a warning, the pair
+    goes up without arrays; any other 404 (a session the server does not have) is still an error."""
+    from fastapi import FastAPI
+    from fastapi.testclient import TestClient
+
+    from trainer.study.client import ApiError, RunClient, TrainerClient
+
+    def run_client(http) -> RunClient:
+        parent = TrainerClient("http://testserver", "w", retry_s=0.0)
+        parent.http.close()
+        parent.http = http
+        return RunClient(parent, 1, "tok")
+
+    with TestClient(FastAPI()) as old:
+        rc = run_client(old)
+        with caplog.at_level("WARNING", logger="trainer.study.client"):
+            assert rc.put_segments(0, 0, "a", "b", npz(arrays(1))) is False
+            assert rc.put_segments(0, 1, "a", "b", npz(arrays(1))) is False
+        assert [r.getMessage() for r in caplog.records].count(
+            "the server takes no segment uploads (an older server): pairs go up without their arrays"
+        ) == 1
+    assert client.post("/api/admin/studies", json=study_body(), headers=ADMIN).status_code == 201
+    enter(client, PIDS[0])
+    base, h = claim(client)
+    rc = run_client(client)
+    rc.run_id, rc._base, rc._auth = int(base.rsplit("/", 1)[1]), base, h
+    with pytest.raises(ApiError, match="has no session 5"):
+        rc.put_segments(5, 0, "a", "b", npz(arrays(1)))

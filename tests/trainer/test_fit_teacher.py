@@ -1,6 +1,8 @@
 """prefstudy fit-teacher: the likelihood is the scripted teacher's (hand-computed values, and the sampler's own
-frequencies), known B-Pref teachers are fitted back within their intervals, a fitted teacher file drives a tiny real
-`prefstudy train` and reproduces its participant's label statistics on held-out pairs, bad inputs are refused."""
+frequencies); known B-Pref teachers are fitted back within their intervals, whose ends are where an independently
+computed profile drops by 1.92; thresholds are honest about inconsistent labels; an estimated margin is reported; a
+fitted teacher file drives a tiny real `prefstudy train` with its label statistics, is recorded by the run (and a
+changed file refused), and reproduces its participant's statistics on held-out pairs; bad inputs are refused."""
 
 from __future__ import annotations
 
@@ -327,11 +329,21 @@ def test_an_estimated_margin_is_reported_and_a_margin_column_corrects_it(tmp_pat
     doc = json.loads(
         fit_teacher_command(FitTeacherOptions(release=str(tmp_path / "col"), out=str(tmp_path / "b.json"))).read_text()
     )
-    assert doc["margin_estimated"] is False and doc["warnings"] == []
+    assert doc["margin_estimated"] is False and doc["warnings"] == [] and doc["margin"] == "the release's margin column"
     assert "WARNING" not in capsys.readouterr().out
     for name in ("eps_skip", "eps_equal"):
         lo, hi = doc["participants"]["p"]["params"][name]["ci"]
         assert lo <= getattr(true, name) <= hi, (name, lo, hi)
+    # a margin column with a session missing (a worker that did not send it): those pairs' margins are estimated,
+    # and the file says how many
+    df.loc[df["session"] == 3, "margin"] = np.nan
+    (tmp_path / "part").mkdir()
+    df.to_parquet(tmp_path / "part/pairs.parquet")
+    doc = json.loads(
+        fit_teacher_command(FitTeacherOptions(release=str(tmp_path / "part"), out=str(tmp_path / "c.json"))).read_text()
+    )
+    assert doc["margin_estimated"] is True and doc["margin_estimated_pairs"] == SESSION
+    assert f"{SESSION} pair(s) without one" in doc["margin"] and "WARNING" in capsys.readouterr().out
 
 
 def test_a_bad_margin_fails_only_where_a_threshold_is_fitted(tmp_path):

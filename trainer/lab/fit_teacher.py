@@ -25,9 +25,9 @@ hull of the values that explain them all, with inconsistent labels it widens wit
 point, so its cut is chi2_2(0.95) / 2 = 3.00 (:data:`THRESHOLD_CUT`, calibrated by simulation), not 1.92. A threshold
 whose estimate explains under half of its labels is reported as not identified.
 
-The margin of a pair is a ``margin`` column of the release when it has one, else ``--margin``, else the mean
-undiscounted return of the segments of the pair's feedback session (``run_id``, ``session``). That last one is an
-estimate, and a biased one: the trainer's margin is the mean return of the last 10 training episodes scaled to a
+The margin of a pair is ``--margin`` when given, else a ``margin`` column of the release where it has a value, else
+the mean undiscounted return of the segments of the pair's feedback session (``run_id``, ``session``). That last one
+is an estimate, and a biased one: the trainer's margin is the mean return of the last 10 training episodes scaled to a
 segment, while a session's segments are chosen (by disagreement) from the last 100 episodes. The file then says so
 (``margin_estimated``, ``warnings``) and so does the table. A margin is needed only where a threshold is fitted
 (a participant with skip or equal labels).
@@ -175,8 +175,9 @@ def has_values(cell: Any) -> bool:
     return cell is not None and not (isinstance(cell, float) and math.isnan(cell)) and len(cell) > 0
 
 
-def pairs_of(df: Any, margin: float = 0.0, where: str = "pairs") -> tuple[Pairs, str]:
-    """The rows of ``df`` as :class:`Pairs`, with the margin rule used (see the module docstring)."""
+def pairs_of(df: Any, margin: float = 0.0, where: str = "pairs") -> tuple[Pairs, str, int]:
+    """The rows of ``df`` as :class:`Pairs`, with the margin rule used (see the module docstring) and how many pairs'
+    margins are the session-mean estimate (a margin column's missing values are estimated too)."""
     r0 = pad_rewards(list(df["privileged_reward0"]), f"{where}: privileged_reward0")
     r1 = pad_rewards(list(df["privileged_reward1"]), f"{where}: privileged_reward1")
     if r0.shape != r1.shape:
@@ -184,19 +185,28 @@ def pairs_of(df: Any, margin: float = 0.0, where: str = "pairs") -> tuple[Pairs,
         r0 = np.pad(r0, ((0, 0), (h - r0.shape[1], 0)))
         r1 = np.pad(r1, ((0, 0), (h - r1.shape[1], 0)))
     y = df["y"].to_numpy(dtype=np.float64, na_value=np.nan)
-    if margin > 0:
-        m, rule = np.full(len(df), float(margin)), f"constant {margin:g} (--margin)"
-    elif "margin" in df.columns:
-        m, rule = df["margin"].to_numpy(dtype=np.float64), "the release's margin column"
+    seg = 0.5 * (r0.sum(axis=1) + r1.sum(axis=1))
+    keys = [c for c in ("run_id", "session") if c in df.columns]
+    if keys:
+        est = df.assign(_seg=seg).groupby(keys, dropna=False)["_seg"].transform("mean").to_numpy(dtype=np.float64)
+        est_rule = f"mean segment return per {' and '.join(keys)}"
     else:
-        seg = 0.5 * (r0.sum(axis=1) + r1.sum(axis=1))
-        keys = [c for c in ("run_id", "session") if c in df.columns]
-        if keys:
-            m = df.assign(_seg=seg).groupby(keys, dropna=False)["_seg"].transform("mean").to_numpy(dtype=np.float64)
-            rule = f"mean segment return per {' and '.join(keys)}"
-        else:
-            m, rule = np.full(len(df), float(seg.mean())), "mean segment return of all pairs"
-    return Pairs(r0, r1, y, m), rule
+        est, est_rule = np.full(len(df), float(seg.mean())), "mean segment return of all pairs"
+    if margin > 0:
+        return Pairs(r0, r1, y, np.full(len(df), float(margin))), f"constant {margin:g} (--margin)", 0
+    if "margin" in df.columns:
+        m = pd_floats(df["margin"])
+        missing = ~np.isfinite(m)
+        if not missing.any():
+            return Pairs(r0, r1, y, m), "the release's margin column", 0
+        rule = f"the release's margin column; {int(missing.sum())} pair(s) without one: {est_rule}"
+        return Pairs(r0, r1, y, np.where(missing, est, m)), rule, int(missing.sum())
+    return Pairs(r0, r1, y, est), est_rule, len(df)
+
+
+def pd_floats(col: Any) -> FloatArray:
+    """A pandas column as float64 with NaN for missing values (nullable dtypes included)."""
+    return np.asarray(col.astype("Float64").to_numpy(dtype=np.float64, na_value=np.nan), dtype=np.float64)
 
 
 # =============================================================================================================
@@ -709,7 +719,7 @@ MARGIN_WARNING = (
 
 def fit_release(df: Any, opts: FitTeacherOptions, source: str) -> dict[str, Any]:
     """The teacher file's content for the query rows ``df`` of a release."""
-    pairs, rule = pairs_of(df, opts.margin, source)
+    pairs, rule, n_estimated = pairs_of(df, opts.margin, source)
     parts = df["participant"].astype(str).to_numpy()
     groups: dict[str, npt.NDArray[np.bool_]] = {p: parts == p for p in sorted(set(parts))}
     arm_groups: dict[str, npt.NDArray[np.bool_]] = {}
@@ -731,7 +741,7 @@ def fit_release(df: Any, opts: FitTeacherOptions, source: str) -> dict[str, Any]
         if col in df.columns:
             hashes = sorted({str(h) for h in df[col].dropna()})
             break
-    estimated = rule.startswith("mean segment return")
+    estimated = n_estimated > 0
     return {
         "format": FORMAT,
         "source": source,
@@ -739,6 +749,7 @@ def fit_release(df: Any, opts: FitTeacherOptions, source: str) -> dict[str, Any]
         "study_version_hashes": hashes,
         "margin": rule,
         "margin_estimated": estimated,
+        "margin_estimated_pairs": n_estimated,
         "warnings": [MARGIN_WARNING.format(rule=rule)] if estimated else [],
         "interval_method": (
             "95% profile likelihood (drop of chi2_1(0.95)/2 = 1.92 from the maximum, the other parameters maximised); "

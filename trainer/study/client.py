@@ -6,11 +6,14 @@ rides out a server restart; 4xx answers raise :class:`ApiError` at once.
 
 from __future__ import annotations
 
+import logging
 import time
 from pathlib import Path
 from typing import Any
 
 import httpx
+
+log = logging.getLogger(__name__)
 
 
 class ApiError(RuntimeError):
@@ -83,6 +86,7 @@ class RunClient:
         self.p, self.run_id = parent, run_id
         self._auth = {"Authorization": f"Bearer {token}"}
         self._base = f"/api/trainer/runs/{run_id}"
+        self._warned_no_segments = False
 
     def _call(self, method: str, path: str, headers: dict[str, str] | None = None, **kw: Any) -> httpx.Response:
         h = {**self._auth, **(headers or {})}
@@ -107,16 +111,26 @@ class RunClient:
     def add_pair(self, index: int, pair: dict[str, Any]) -> None:
         self._call("POST", f"/sessions/{index}/pairs", json=pair)
 
-    def put_segments(self, index: int, position: int, segment0: str, segment1: str, body: bytes) -> None:
+    def put_segments(self, index: int, position: int, segment0: str, segment1: str, body: bytes) -> bool:
         """Upload the arrays of a pair's two segments (an ``np.savez_compressed`` archive) before the pair itself;
-        idempotent."""
-        self._call(
-            "PUT",
-            f"/sessions/{index}/pairs/{position}/segments",
-            params={"segment0": segment0, "segment1": segment1},
-            content=body,
-            headers={"content-type": "application/octet-stream"},
-        )
+        idempotent. A server from before the segment upload has no such route (a plain 404 "Not Found"): the
+        worker goes on without it, with a warning once (a release of that study has no arrays); False then."""
+        try:
+            self._call(
+                "PUT",
+                f"/sessions/{index}/pairs/{position}/segments",
+                params={"segment0": segment0, "segment1": segment1},
+                content=body,
+                headers={"content-type": "application/octet-stream"},
+            )
+        except ApiError as e:
+            if e.status != 404 or e.detail != "Not Found":
+                raise
+            if not self._warned_no_segments:
+                self._warned_no_segments = True
+                log.warning("the server takes no segment uploads (an older server): pairs go up without their arrays")
+            return False
+        return True
 
     def add_behaviour(self, index: int, clips: list[str], success: list[float]) -> None:
         self._call("POST", f"/sessions/{index}/behaviour", json={"clips": clips, "success": success})
