@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import functools
+from collections.abc import Callable
 from dataclasses import dataclass
 from datetime import datetime
 from typing import Any, cast
@@ -236,22 +237,14 @@ def _store_at_once(
     """:func:`_store` on PostgreSQL for a study without controls (nothing else written with the label)."""
     now = utcnow()
     values = label_values(participant=participant, study=study, pair=pair, data=data, now=now)
-    try:
-        stored = _store_in_one_statement(
-            session, participant=participant, pair=pair, run_id=run_id, values=values, now=now
-        )
-    except IntegrityError:  # the pair (or participant) was deleted meanwhile: its foreign key fails
-        session.rollback()
-        raise HTTPException(status.HTTP_404_NOT_FOUND, f"no query {data.query_id} for this participant") from None
+    stored = _written(_store_in_one_statement, session, participant=participant, pair=pair, run_id=run_id,
+                      values=values, now=now, query_id=data.query_id)  # fmt: skip
     if stored is None:
         ack = _duplicate(session, query_id=pair.id, choice=data.choice)
         session.commit()
         return ack
-    label_id, labelled, size, fs_status, fs_index = stored
     session.commit()  # nothing to send: the statement committed itself
-    if fs_status == "labelled" and labelled >= size:
-        notifier.wake(session_key(pair.run_id, fs_index))  # the worker's long-poll for this session answers now
-    return LabelAck(label_id=label_id, query_id=pair.id, choice=data.choice, duplicate=False, created_at=now)
+    return _acknowledged(pair, data, stored, now)
 
 
 @writes
@@ -260,18 +253,32 @@ def _store(
 ) -> LabelAck:
     now = utcnow()
     values = label_values(participant=participant, study=study, pair=pair, data=data, now=now)
-    try:
-        stored = _store_three_statements(
-            session, participant=participant, pair=pair, run_id=run_id, values=values, now=now
-        )
-    except IntegrityError:  # the pair (or participant) was deleted meanwhile: its foreign key fails
-        session.rollback()
-        raise HTTPException(status.HTTP_404_NOT_FOUND, f"no query {data.query_id} for this participant") from None
+    stored = _written(_store_three_statements, session, participant=participant, pair=pair, run_id=run_id,
+                      values=values, now=now, query_id=data.query_id)  # fmt: skip
     if stored is None:
         return _duplicate(session, query_id=pair.id, choice=data.choice)
-    label_id, labelled, size, fs_status, fs_index = stored
-    controls.after_label(session=session, study=study, participant=participant, pair=pair, labelled=labelled)
+    controls.after_label(session=session, study=study, participant=participant, pair=pair, labelled=stored[1])
     session.commit()
+    return _acknowledged(pair, data, stored, now)
+
+
+Stored = tuple[int, int, int, str, int]
+"""A stored label: its id, the session's labelled count, its size, its status and its index."""
+
+
+def _written(write: Callable[..., Stored | None], session: Session, *, query_id: int, **kw: Any) -> Stored | None:
+    """One of the label's writes (:func:`_store_in_one_statement`, :func:`_store_three_statements`); a foreign key
+    that fails (the pair or the participant was deleted meanwhile) is a 404 and nothing is written."""
+    try:
+        return write(session, **kw)
+    except IntegrityError:
+        session.rollback()
+        raise HTTPException(status.HTTP_404_NOT_FOUND, f"no query {query_id} for this participant") from None
+
+
+def _acknowledged(pair: QueryPair, data: LabelIn, stored: Stored, now: datetime) -> LabelAck:
+    """The answer to a stored (committed) label; the session's last label wakes the worker's long-poll at once."""
+    label_id, labelled, size, fs_status, fs_index = stored
     if fs_status == "labelled" and labelled >= size:
-        notifier.wake(session_key(pair.run_id, fs_index))  # the worker's long-poll for this session answers now
+        notifier.wake(session_key(pair.run_id, fs_index))
     return LabelAck(label_id=label_id, query_id=pair.id, choice=data.choice, duplicate=False, created_at=now)
