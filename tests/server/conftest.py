@@ -52,6 +52,20 @@ def pg_template() -> Iterator[str]:
     admin.dispose()
 
 
+def scratch_database(prefix: str, template: str | None = None) -> Iterator[str]:
+    """A PostgreSQL database of its own for one test (a copy of ``template`` when given, else empty): yields its URL,
+    then drops it."""
+    name = f"{prefix}{uuid.uuid4().hex[:10]}"
+    admin = create_engine(PG_ADMIN_URL, isolation_level="AUTOCOMMIT")
+    copy = f' TEMPLATE "{template}"' if template else ""
+    with admin.connect() as c:
+        c.execute(text(f'CREATE DATABASE "{name}"{copy}'))
+    yield _pg_url(name)
+    with admin.connect() as c:
+        c.execute(text(f'DROP DATABASE IF EXISTS "{name}" WITH (FORCE)'))
+    admin.dispose()
+
+
 @pytest.fixture(params=["sqlite", "postgresql"])
 def db_url(request, tmp_path) -> Iterator[str]:
     if request.param == "sqlite":
@@ -59,15 +73,7 @@ def db_url(request, tmp_path) -> Iterator[str]:
         migrate(url)
         yield url
         return
-    template = request.getfixturevalue("pg_template")
-    name = f"prefstudy_t_{uuid.uuid4().hex[:10]}"
-    admin = create_engine(PG_ADMIN_URL, isolation_level="AUTOCOMMIT")
-    with admin.connect() as c:
-        c.execute(text(f'CREATE DATABASE "{name}" TEMPLATE "{template}"'))
-    yield _pg_url(name)
-    with admin.connect() as c:
-        c.execute(text(f'DROP DATABASE IF EXISTS "{name}" WITH (FORCE)'))
-    admin.dispose()
+    yield from scratch_database("prefstudy_t_", template=request.getfixturevalue("pg_template"))
 
 
 @pytest.fixture(params=["sqlite", "postgresql"])
@@ -78,14 +84,7 @@ def empty_url(request, tmp_path) -> Iterator[str]:
         return
     if not PG_ADMIN_URL:
         pytest.skip("PostgreSQL not configured (set PREFSTUDY_TEST_POSTGRES)")
-    name = f"prefstudy_m_{uuid.uuid4().hex[:10]}"
-    admin = create_engine(PG_ADMIN_URL, isolation_level="AUTOCOMMIT")
-    with admin.connect() as c:
-        c.execute(text(f'CREATE DATABASE "{name}"'))
-    yield _pg_url(name)
-    with admin.connect() as c:
-        c.execute(text(f'DROP DATABASE IF EXISTS "{name}" WITH (FORCE)'))
-    admin.dispose()
+    yield from scratch_database("prefstudy_m_")
 
 
 @pytest.fixture
