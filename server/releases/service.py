@@ -33,7 +33,7 @@ import json
 import os
 import shutil
 import tempfile
-from collections.abc import Callable, Iterator
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from datetime import UTC, datetime
 from pathlib import Path
@@ -51,6 +51,7 @@ from server.participants.models import Participant
 from server.queries import segments
 from server.queries.models import FeedbackSession, PairSegments, QueryPair
 from server.queries.service import clip_path, fsync_dir
+from server.releases.files import ReleaseError, check_out, files, fsync_tree, remove_stale_partials, sha256_file
 from server.runs.models import Run
 from server.runs.service import run_config
 from server.studies import arms, controls, placement
@@ -59,10 +60,6 @@ from server.studies.models import ControlPair, Study, StudyVersion, new_release_
 BATCH = 256
 """Pairs decoded and written per Parquet row group (and per progress line)."""
 FORMAT_VERSION = 1
-
-
-class ReleaseError(ValueError):
-    """The release cannot be made as asked (the message says why); nothing was written."""
 
 
 def participant_hash(salt: str, external_id: str) -> str:
@@ -487,77 +484,6 @@ def copy_clips(
     counts.clips = len(index)
 
 
-def sha256_file(path: Path) -> str:
-    h = hashlib.sha256()
-    with path.open("rb") as f:
-        for block in iter(lambda: f.read(1 << 20), b""):
-            h.update(block)
-    return h.hexdigest()
-
-
-def _files(root: Path) -> Iterator[Path]:
-    for p in sorted(root.rglob("*")):
-        if p.is_file():
-            yield p
-
-
-def is_release(path: Path) -> bool:
-    """Whether ``path`` holds a release (its ``release.json`` says ``"format": "prefstudy-release"``)."""
-    try:
-        meta = json.loads((path / "release.json").read_text())
-    except (OSError, ValueError):
-        return False
-    return isinstance(meta, dict) and meta.get("format") == "prefstudy-release"
-
-
-def check_out(out: Path, force: bool, protected: list[Path]) -> None:
-    """Refuse an ``out`` that is a file, that equals or contains any of ``protected`` (the server's data
-    directory, clip store, SQLite file), or a non-empty directory unless ``force`` and it is a release."""
-    for p in protected:
-        p = p.resolve()
-        if p == out or out in p.parents:
-            raise ReleaseError(f"{out} holds the server's data ({p}): a release is never written there")
-    if out.exists() and not out.is_dir():
-        raise ReleaseError(f"{out} exists and is not a directory")
-    if out.is_dir() and any(out.iterdir()):
-        if not force:
-            raise ReleaseError(f"{out} exists and is not empty (use --force to replace it)")
-        if not is_release(out):
-            raise ReleaseError(
-                f"{out} is not a prefstudy release (no release.json of format prefstudy-release): --force replaces "
-                "only a release or an empty directory"
-            )
-
-
-def remove_stale_partials(out: Path) -> None:
-    """Remove what a release into ``out`` killed midway left beside it (``.<name>.partial-<pid>-*`` of a process
-    that no longer runs); another release's that is still being written stays."""
-    for p in out.parent.glob(f".{out.name}.partial-*"):
-        pid = p.name.removeprefix(f".{out.name}.partial-").split("-", 1)[0]
-        if pid.isdigit() and int(pid) != os.getpid() and not _alive(int(pid)):
-            shutil.rmtree(p, ignore_errors=True)
-
-
-def _alive(pid: int) -> bool:
-    try:
-        os.kill(pid, 0)
-    except ProcessLookupError:
-        return False
-    except PermissionError:
-        return True
-    return True
-
-
-def fsync_tree(root: Path) -> None:
-    """fsync every file and directory under ``root`` (and ``root``)."""
-    for p in [*root.rglob("*"), root]:
-        fd = os.open(p, os.O_RDONLY | (getattr(os, "O_DIRECTORY", 0) if p.is_dir() else 0))
-        try:
-            os.fsync(fd)
-        finally:
-            os.close(fd)
-
-
 def snapshot(session: Session) -> None:
     """Read everything after this in one snapshot, so the release's files agree with one another while workers and
     participants go on writing: the transaction so far (the study's lookup, its salt) ends, and the next one is,
@@ -670,7 +596,7 @@ def release(
         }
         (tmp / "README.md").write_text(card.render(study=study, meta=meta, arms=infos, people=people, counts=counts))
         meta["files"] = {
-            str(p.relative_to(tmp)): {"bytes": p.stat().st_size, "sha256": sha256_file(p)} for p in _files(tmp)
+            str(p.relative_to(tmp)): {"bytes": p.stat().st_size, "sha256": sha256_file(p)} for p in files(tmp)
         }
         (tmp / "release.json").write_text(json.dumps(meta, indent=2) + "\n")
         os.chmod(tmp, 0o755)

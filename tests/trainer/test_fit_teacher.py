@@ -20,12 +20,11 @@ import pandas as pd
 import pytest
 
 from trainer.config import TrainConfig, resolve
-from trainer.lab.fit_teacher import (
-    FitTeacherOptions,
+from trainer.lab.fit_teacher import FitTeacherOptions, fit_teacher_command
+from trainer.lab.teacher_likelihood import (
     Pairs,
     best_eps,
     fit,
-    fit_teacher_command,
     fit_threshold,
     label_probabilities,
     lapse_profile,
