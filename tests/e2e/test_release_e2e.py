@@ -9,7 +9,6 @@ import json
 import subprocess
 import sys
 
-import httpx
 import numpy as np
 import pandas as pd
 import pytest
@@ -17,30 +16,13 @@ from sqlalchemy import create_engine, select
 from sqlalchemy.orm import Session
 
 from server.core.all_models import PairSegments, QueryPair
-from tests.e2e.test_study_e2e import ROOT, TINY, serve, start, stop_all
-from tests.server.conftest import study_body
+from tests.e2e.test_study_e2e import ROOT, oracle_study
 from tests.server.test_release import decoded_text
 
 
 def test_a_simulated_study_released_from_the_server_alone(db_url, tmp_path):
-    server, base, env = serve(db_url, tmp_path, lease_s=10)
-    procs = [server]
-    try:
-        body = study_body(feedback_budget=4, queries_per_session=2, feedback_every=500, segment_length=10, steps=3000,
-                          trainer_options=TINY, clips=False, licence="CC0-1.0")  # fmt: skip
-        r = httpx.post(f"{base}/api/admin/studies", headers={"Authorization": "Bearer dev-admin-token"}, json=body)
-        assert r.status_code == 201, r.text
-        procs.append(start(["worker", "--server", base, "--data-dir", str(tmp_path / "worker"), "--poll-s", "0.3",
-                            "--max-idle-s", "15"], env, tmp_path / "w.log"))  # fmt: skip
-        out = subprocess.run(
-            [sys.executable, "-m", "prefstudy", "oracle-labeller", "--server", base, "--study", "demo",
-             "--participants", "2", "--timeout-s", "400"], env=env, cwd=ROOT, capture_output=True, text=True,
-            timeout=460,
-        )  # fmt: skip
-        assert out.returncode == 0, out.stdout + out.stderr + (tmp_path / "w.log").read_text()
-        assert procs[1].wait(timeout=90) == 0
-    finally:
-        stop_all(procs)
+    with oracle_study(db_url, tmp_path, participants=2, worker_args=("--max-idle-s", "15"), licence="CC0-1.0") as study:
+        env = study.env
 
     # the worker uploaded every queried pair's segments, with the true rewards that sum to the pair's true returns
     engine = create_engine(db_url)

@@ -3,6 +3,7 @@ with 2 participants on Meta-World window-open with tiny budgets, on SQLite and o
 
 from __future__ import annotations
 
+import contextlib
 import csv
 import itertools
 import os
@@ -11,7 +12,9 @@ import subprocess
 import sys
 import threading
 import time
+from collections.abc import Iterator
 from pathlib import Path
+from typing import NamedTuple
 
 import httpx
 import pytest
@@ -93,6 +96,46 @@ def stop_all(procs: list[subprocess.Popen]) -> None:
             p.wait(timeout=20)
         except subprocess.TimeoutExpired:
             p.kill()
+
+
+class SimulatedStudy(NamedTuple):
+    base: str
+    env: dict[str, str]
+    """The server's environment (its database and data directory): CLI commands run with it read the same data."""
+    stdout: str
+    """What `prefstudy oracle-labeller` printed."""
+
+
+@contextlib.contextmanager
+def oracle_study(
+    db_url: str, tmp_path: Path, *, participants: int = 1, worker_args: tuple[str, ...] = ("--once",), **study: object
+) -> Iterator[SimulatedStudy]:
+    """A simulated study run to its end: `prefstudy serve`, a tiny clip-less study (4 labels, 2 a session, a session
+    every 500 steps; ``study`` overrides), one `prefstudy worker` (``worker_args`` added) and `prefstudy
+    oracle-labeller` with ``participants``; yields the server's URL and environment and the labeller's stdout once
+    the labeller has finished and the worker has exited 0, with the server still up; every process is stopped on
+    exit."""
+    server, base, env = serve(db_url, tmp_path, lease_s=10)
+    procs = [server]
+    try:
+        tiny = {"feedback_budget": 4, "queries_per_session": 2, "feedback_every": 500, "segment_length": 10,
+                "steps": 3000, "trainer_options": TINY, "clips": False}  # fmt: skip
+        body = study_body(**(tiny | study))
+        r = httpx.post(f"{base}/api/admin/studies", headers={"Authorization": "Bearer dev-admin-token"}, json=body)
+        assert r.status_code == 201, r.text
+        procs.append(start(["worker", "--server", base, "--data-dir", str(tmp_path / "worker"), "--poll-s", "0.3",
+                            *worker_args], env, tmp_path / "w.log"))  # fmt: skip
+        timeout_s = 200 + 100 * participants
+        out = subprocess.run(
+            [sys.executable, "-m", "prefstudy", "oracle-labeller", "--server", base, "--study", "demo",
+             "--participants", str(participants), "--timeout-s", str(timeout_s)], env=env, cwd=ROOT,
+            capture_output=True, text=True, timeout=timeout_s + 60,
+        )  # fmt: skip
+        assert out.returncode == 0, out.stdout + out.stderr + (tmp_path / "w.log").read_text()
+        assert procs[1].wait(timeout=90) == 0
+        yield SimulatedStudy(base, env, out.stdout)
+    finally:
+        stop_all(procs)
 
 
 @pytest.fixture
@@ -347,23 +390,8 @@ def test_oracle_only_study_renders_nothing(db_url, tmp_path):
     placeholder clip stored once, and the oracle labeller still finishes the run, learning from every label."""
     if not db_url.startswith("sqlite"):
         pytest.skip("the worker's side does not depend on the database; SQLite is enough")
-    server, base, env = serve(db_url, tmp_path, lease_s=10)
-    procs = [server]
-    try:
-        body = study_body(feedback_budget=4, queries_per_session=2, feedback_every=500, segment_length=10, steps=3000,
-                          trainer_options=TINY, clips=False)  # fmt: skip
-        r = httpx.post(f"{base}/api/admin/studies", headers={"Authorization": "Bearer dev-admin-token"}, json=body)
-        assert r.status_code == 201, r.text
-        procs.append(start(["worker", "--server", base, "--data-dir", str(tmp_path / "worker"), "--poll-s", "0.3",
-                            "--once"], env, tmp_path / "w.log"))  # fmt: skip
-        out = subprocess.run(
-            [sys.executable, "-m", "prefstudy", "oracle-labeller", "--server", base, "--study", "demo",
-             "--participants", "1", "--timeout-s", "300"], env=env, cwd=ROOT, capture_output=True, text=True,
-            timeout=360,
-        )  # fmt: skip
-        assert out.returncode == 0, out.stdout + out.stderr + (tmp_path / "w.log").read_text()
-        assert "oracle-1: 4 labels over 2 sessions (finished)" in out.stdout
-        assert procs[1].wait(timeout=60) == 0
+    with oracle_study(db_url, tmp_path) as study:
+        assert "oracle-1: 4 labels over 2 sessions (finished)" in study.stdout
         engine = create_engine(db_url)
         with Session(engine) as s:
             (run,) = s.scalars(select(Run)).all()
@@ -377,5 +405,3 @@ def test_oracle_only_study_renders_nothing(db_url, tmp_path):
         assert [p.name for p in (run_dir / "clips").iterdir()] == ["placeholder.mp4"]
         with (run_dir / "queries.csv").open() as f:
             assert len(list(csv.DictReader(f))) == 4
-    finally:
-        stop_all(procs)
