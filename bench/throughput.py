@@ -16,6 +16,17 @@ batches) under each OpenMP waiting setting in :data:`WAITING` (libgomp's default
 GOMP_SPINCOUNT values, 1 thread), each in its own process, alternating for ``--rounds`` rounds; no env, no SB3:
 
     python bench/throughput.py --waiting [--rounds 3]
+
+``--tree DIR`` adds the trainer of another checkout (``DIR/trainer``, e.g. ``git worktree add /tmp/before HEAD``
+before an edit) as further sides ("tree", and "tree-bf16" with ``--bf16``), run the same way in the same rounds, so a
+change is measured against the code before it in one run; the summary gives this tree's ratio to it. Every side
+prints the trainer it imported.
+
+``--idle`` is the idle-machine rerun in one command: ``--steps 1000 --rounds 5 --bf16`` (with ``--tree`` if given),
+then ``--waiting`` with 2 rounds; it prints the load average before, between and after, and says so when the machine
+was not idle (1-minute load average above 1.5 at the start):
+
+    python bench/throughput.py --idle [--tree DIR]
 """
 
 from __future__ import annotations
@@ -73,7 +84,9 @@ def run_ours(env_id: str, steps: int, seed: int, precision: str = "float32", thr
 WAITING: dict[str, tuple[int, dict[str, str]]] = {
     "2 threads, libgomp default": (2, {}),
     "2 threads, OMP_WAIT_POLICY=PASSIVE": (2, {"OMP_WAIT_POLICY": "PASSIVE"}),
+    "2 threads, GOMP_SPINCOUNT=300": (2, {"GOMP_SPINCOUNT": "300"}),
     "2 threads, GOMP_SPINCOUNT=1000": (2, {"GOMP_SPINCOUNT": "1000"}),
+    "2 threads, GOMP_SPINCOUNT=3000": (2, {"GOMP_SPINCOUNT": "3000"}),
     "2 threads, GOMP_SPINCOUNT=10000": (2, {"GOMP_SPINCOUNT": "10000"}),
     "2 threads, GOMP_SPINCOUNT=100000": (2, {"GOMP_SPINCOUNT": "100000"}),
     "1 thread": (1, {}),
@@ -178,7 +191,20 @@ def main() -> None:
     p.add_argument("--bf16", action="store_true", help="also measure prefstudy's bfloat16 update (a third side)")
     p.add_argument("--threads", type=int, default=0, help="torch threads of every side (0: torch's default, the cores)")
     p.add_argument("--waiting", action="store_true", help="time one update under each OpenMP waiting setting instead")
+    p.add_argument("--tree", help="another checkout whose trainer/ runs as further sides (the code before a change)")
+    p.add_argument("--idle", action="store_true", help="the idle rerun: --steps 1000 --rounds 5 --bf16, then --waiting")
     args = p.parse_args()
+    if args.tree:
+        args.tree = os.path.abspath(args.tree)
+        if not os.path.isfile(os.path.join(args.tree, "trainer", "sac.py")):
+            sys.exit(f"--tree {args.tree}: no trainer/sac.py there (give the root of a prefstudy checkout)")
+    if args.idle:
+        if args.waiting or args.side:
+            sys.exit(
+                "--idle runs the throughput rounds and then --waiting itself; give it neither --waiting nor --side"
+            )
+        idle(args)
+        return
     if args.side == "update":
         print(json.dumps({"ms": update_ms(args.threads)}))
         return
@@ -191,9 +217,29 @@ def main() -> None:
         else:
             precision = "bfloat16" if args.side == "ours-bf16" else "float32"
             v = run_ours(args.env, args.steps, args.seed, precision, args.threads)
-        print(json.dumps({"steps_per_s": v}))
-        return
+        import trainer
 
+        print(json.dumps({"steps_per_s": v, "trainer": os.path.dirname(trainer.__file__)}))
+        return
+    throughput(args)
+
+
+def idle(args: argparse.Namespace) -> None:
+    """The idle-machine rerun: the throughput rounds at the idle settings, then the waiting probe."""
+    load = os.getloadavg()
+    print(f"--idle: load average {load[0]:.2f} {load[1]:.2f} {load[2]:.2f} at the start", flush=True)
+    if load[0] > 1.5:
+        print("--idle: WARNING the machine is not idle (1-minute load average above 1.5); figures are not idle ones")
+    args.steps, args.rounds, args.bf16 = 1000, 5, True
+    throughput(args)
+    load = os.getloadavg()
+    print(f"\n--idle: load average {load[0]:.2f} {load[1]:.2f} {load[2]:.2f} before the waiting probe", flush=True)
+    waiting(2)
+    load = os.getloadavg()
+    print(f"--idle: load average {load[0]:.2f} {load[1]:.2f} {load[2]:.2f} at the end")
+
+
+def throughput(args: argparse.Namespace) -> None:
     if importlib.util.find_spec("stable_baselines3") is None:
         sys.exit(
             "bench/throughput.py compares against stable-baselines3, which is not installed: "
@@ -205,15 +251,28 @@ def main() -> None:
     openmp_defaults(env)  # what `prefstudy train` would run with; the caller's own setting wins
     omp = ", ".join(f"{v}={env[v]}" for v in OPENMP_WAIT_VARIABLES if v in env)
     sides = ["ours", "sb3"] + (["ours-bf16"] if args.bf16 else [])
+
+    def with_path(root: str) -> dict[str, str]:  # the sides import trainer/ from root, not from the installed one
+        return env | {"PYTHONPATH": os.pathsep.join([root, *filter(None, [env.get("PYTHONPATH")])])}
+
+    ours_env = with_path(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+    tree_env = with_path(args.tree) if args.tree else env
+    if args.tree:
+        sides += ["tree"] + (["tree-bf16"] if args.bf16 else [])
     results: dict[str, list[float]] = {s: [] for s in sides}
     for r in range(args.rounds):
         for side in sides if r % 2 == 0 else sides[::-1]:
-            cmd = [sys.executable, __file__, "--side", side, "--env", args.env, "--steps", str(args.steps),
+            run_side = {"tree": "ours", "tree-bf16": "ours-bf16"}.get(side, side)
+            cmd = [sys.executable, __file__, "--side", run_side, "--env", args.env, "--steps", str(args.steps),
                    "--seed", str(args.seed + r), "--threads", str(args.threads)]  # fmt: skip
-            out = subprocess.run(cmd, check=True, capture_output=True, text=True, env=env).stdout
-            v = json.loads(out.strip().splitlines()[-1])["steps_per_s"]
+            load = os.getloadavg()[0]
+            side_env = tree_env if side.startswith("tree") else ours_env if side.startswith("ours") else env
+            out = subprocess.run(cmd, check=True, capture_output=True, text=True, env=side_env).stdout
+            got = json.loads(out.strip().splitlines()[-1])
+            v = got["steps_per_s"]
             results[side].append(v)
-            print(f"round {r + 1} {side:9s}: {v:6.1f} env steps/s", flush=True)
+            where = f", trainer {got['trainer']}" if "trainer" in got else ""
+            print(f"round {r + 1} {side:9s}: {v:6.1f} env steps/s (load {load:4.1f}{where})", flush=True)
     med = {s: statistics.median(v) for s, v in results.items()}
     threads = args.threads or "default (cores)"
     print(f"\nenv={args.env} batch=512 net=3x256, one update per env step, torch threads {threads}, "
@@ -226,11 +285,18 @@ def main() -> None:
             f"prefstudy SAC bfloat16  {med['ours-bf16']:6.1f} env steps/s, "
             f"ratio to SB3 {med['ours-bf16'] / med['sb3']:.2f}x (target >= 2.5x){spread(results, 'ours-bf16')}"
         )
+    for tree_side, ours in (("tree", "ours"), ("tree-bf16", "ours-bf16")):
+        if tree_side in med:
+            print(
+                f"--tree {args.tree} {'bfloat16' if 'bf16' in tree_side else 'float32'}: {med[tree_side]:6.1f} env "
+                f"steps/s, ratio to SB3 {med[tree_side] / med['sb3']:.2f}x; this tree / --tree "
+                f"{med[ours] / med[tree_side]:.2f}x{spread(results, ours, tree_side)}"
+            )
 
 
-def spread(results: dict[str, list[float]], side: str) -> str:
-    """The per-round ratios to SB3: their median and range."""
-    ratios = [a / b for a, b in zip(results[side], results["sb3"], strict=True)]
+def spread(results: dict[str, list[float]], side: str, peer: str = "sb3") -> str:
+    """The per-round ratios of ``side`` to ``peer`` (SB3 unless given): their median and range."""
+    ratios = [a / b for a, b in zip(results[side], results[peer], strict=True)]
     return f"; per-round ratios median {statistics.median(ratios):.2f}x, range {min(ratios):.2f}-{max(ratios):.2f}x"
 
 
