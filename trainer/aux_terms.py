@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 import torch
@@ -227,13 +228,34 @@ class PersistentPairPool:
             self._x = self._x.to(device)
         return self._x
 
+    def state_dict(self) -> dict[str, Any]:
+        """What a checkpoint keeps: the pairs held (on the CPU), the capacity, the segment length, the sessions."""
+        x = None if self._x is None else self._x.detach().cpu().clone()
+        return {"capacity": self.capacity, "length": self.length, "sessions": self.sessions, "x": x}
+
+    @classmethod
+    def from_state_dict(cls, sd: dict[str, Any]) -> PersistentPairPool:
+        pool = cls(int(sd["capacity"]), int(sd["length"]))
+        pool._x, pool.sessions = sd["x"], int(sd["sessions"])
+        return pool
+
 
 @dataclass
 class TermState:
     """What auxiliary terms keep across feedback sessions (terms themselves are rebuilt every session): SURF's
-    unlabelled pool. Held by the loop (not checkpointed: a resumed SURF run starts a fresh pool)."""
+    unlabelled pool. Held by the loop and saved in its checkpoints (:meth:`state_dict`), so a resumed SURF run goes
+    on with the pool it had; a checkpoint from before the pool was saved restores none (that run's pool starts
+    afresh at its next session, as every resumed run's did then)."""
 
     surf_pool: PersistentPairPool | None = None
+
+    def state_dict(self) -> dict[str, Any]:
+        return {"surf_pool": None if self.surf_pool is None else self.surf_pool.state_dict()}
+
+    def load_state_dict(self, sd: dict[str, Any] | None) -> None:
+        """Restore :meth:`state_dict`'s output; ``None`` (an older checkpoint without it) leaves nothing kept."""
+        pool = (sd or {}).get("surf_pool")
+        self.surf_pool = None if pool is None else PersistentPairPool.from_state_dict(pool)
 
 
 def temporal_crop_masks(

@@ -72,7 +72,7 @@ class Run:
     env_rng_at_reset: dict[str, Any] | None = None
     """The env's generator just before the current episode's reset (what a checkpoint restores)."""
     term_state: TermState = field(default_factory=TermState)
-    """What auxiliary terms keep across feedback sessions (SURF's unlabelled pool; not checkpointed)."""
+    """What auxiliary terms keep across feedback sessions (SURF's unlabelled pool; in every checkpoint)."""
 
     pipelined: bool = field(init=False)
     """The agent trains on while people label (only people answer later; a scripted teacher answers at once)."""
@@ -102,7 +102,15 @@ class Run:
             self.feedback_log.rows,
             self.query_log.rows,
         )
-        save_checkpoint(self.run_dir, self.cfg, state, self.learner, self.pending, self.env_rng_at_reset or {})
+        save_checkpoint(
+            self.run_dir,
+            self.cfg,
+            state,
+            self.learner,
+            self.pending,
+            self.env_rng_at_reset or {},
+            self.term_state.state_dict(),
+        )
 
 
 def train(
@@ -478,10 +486,10 @@ def open_run(cfg: TrainConfig, teacher: Teacher | AsyncTeacher | None, on_progre
         reward_gen=torch.Generator().manual_seed(cfg.seed + 2),
     )
     run_dir = Path(cfg.out or ".")
-    state, pending = RunState(), None
+    state, pending, term_state = RunState(), None, TermState()
     run_dir.mkdir(parents=True, exist_ok=True)
     if cfg.resume and (run_dir / "checkpoint.pt").exists():
-        state, pending = load_checkpoint(run_dir, learner)
+        state, pending = load_checkpoint(run_dir, learner, term_state)  # SURF's pool too (none in old checkpoints)
         if pending is not None:
             pending.resumed = True  # the killed worker may not have uploaded all its pairs
         truncate_rows(run_dir / "metrics.csv", METRIC_COLUMNS, state.metrics_rows)
@@ -506,6 +514,7 @@ def open_run(cfg: TrainConfig, teacher: Teacher | AsyncTeacher | None, on_progre
         on_progress=on_progress,
         pending=pending,
         env_rng_at_reset=env.rng_state(),
+        term_state=term_state,
     )
 
 

@@ -439,11 +439,13 @@ def save_checkpoint(
     learner: Learner,
     pending: QuerySession | None,
     env_rng: dict[str, Any],
+    term_state: dict[str, Any] | None = None,
 ) -> None:
     """Everything to continue exactly: written to a temporary file and renamed, so a kill never leaves half.
 
     Checkpoints are taken at episode ends, before the env's reset; ``env_rng`` is the env's generator state then,
     so a resumed run resets into the same next episode. ``pending`` is a session asked of people, not yet answered.
+    ``term_state``: what the auxiliary terms keep across sessions (``TermState.state_dict()``: SURF's pool).
     """
     state.buffer_saved_upto, chunk = learner.buffer.save_new_rows(run_dir, state.buffer_saved_upto)
     if chunk is not None:
@@ -466,14 +468,19 @@ def save_checkpoint(
         "teacher_rng": teacher_rng.bit_generator.state if teacher_rng is not None else None,
         "env_rng": env_rng,
         "eval_env_rng": learner.eval_env.rng_state(),
+        "term_state": term_state,
     }
     tmp = run_dir / "checkpoint.pt.tmp"
     torch.save(ckpt, tmp)
     os.replace(tmp, run_dir / "checkpoint.pt")
 
 
-def load_checkpoint(run_dir: Path, learner: Learner) -> tuple[RunState, QuerySession | None]:
+def load_checkpoint(run_dir: Path, learner: Learner, term_state: Any = None) -> tuple[RunState, QuerySession | None]:
+    """Restore ``learner`` (and ``term_state``, a ``TermState``, when given: ``None`` from a checkpoint written
+    before it was saved) from the run directory's checkpoint; returns the run state and the pending session."""
     ckpt = torch.load(run_dir / "checkpoint.pt", weights_only=False)
+    if term_state is not None:
+        term_state.load_state_dict(ckpt.get("term_state"))
     state = RunState(**{f.name: ckpt["state"][f.name] for f in fields(RunState) if f.name in ckpt["state"]})
     learner.agent.load_state_dict(ckpt["agent"])
     learner.model.load_state_dict(ckpt["reward_model"])

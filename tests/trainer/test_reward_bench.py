@@ -6,6 +6,7 @@ and resumed after a stop."""
 import csv
 import json
 import math
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -223,7 +224,9 @@ def test_smoke_protocol_generates_trains_evaluates_and_reports(tmp_path, capsys)
     out = tmp_path / "out"
     text = report.read_text()
     progress = log.getvalue().splitlines()
-    assert len(progress) == 2 and progress[0].startswith("[1/2] window-open seed 0 (generated data;")
+    assert len(progress) == 2 and progress[0].startswith(
+        "[1/2] window-open seed 0 (generated data, mean true return per level expert "
+    )
     # every (method, seed, budget) row, with finite metrics in range
     rows = summary_without_wall(out / "summary.csv")
     assert sorted({(r["method"], r["seed"], r["budget"]) for r in rows}) == sorted(
@@ -369,7 +372,9 @@ def test_every_option_has_a_docstring_and_the_dispatcher_knows_the_command(capsy
     assert "reward-bench" in capsys.readouterr().out
     with pytest.raises(SystemExit):
         prefstudy_main(["reward-bench", "--help"])
-    assert "--report-only" in capsys.readouterr().out
+    text = capsys.readouterr().out
+    assert "--report-only" in text and "--dmc-sac-checkpoints" in text
+    assert "option_strings" not in text  # a bare % in a docstring makes argparse dump the action instead
 
 
 # ---------------------------------------------------------------------------------------------------------------
@@ -495,3 +500,100 @@ def test_runs_split_by_task_merge_into_the_report_of_one_run(tmp_path):
         report_only(smoke(tmp_path, "x", merge=str(tmp_path / "a")))
     with pytest.raises(ValueError, match="--merge only goes with --report-only"):
         run_bench(smoke(tmp_path, "x", merge=f"{tmp_path / 'a'},{tmp_path / 'b'}"), log=io.StringIO())
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# DMC quadruped: data from checkpoints of a SAC run on the true reward
+# ---------------------------------------------------------------------------------------------------------------
+
+QUADRUPED = "quadruped-lift-front-right-leg"
+TINY_SAC = dict(dmc_sac_checkpoints="60,120", dmc_sac_seed_steps=50, dmc_sac_hidden=16, dmc_sac_depth=1,
+                dmc_sac_batch=16)  # fmt: skip
+
+
+def test_dmc_smoke_trains_sac_then_generates_trains_evaluates_and_reports(tmp_path):
+    import io
+
+    log = io.StringIO()
+    opts = smoke(tmp_path, tasks=QUADRUPED, **TINY_SAC)
+    report = run_bench(opts, log=log)
+    lines = log.getvalue().splitlines()
+    # the SAC run first, with progress lines (steps/s, time left), then one line per seed with the level returns
+    assert lines[0].startswith(f"SAC on {QUADRUPED}'s true reward") and "checkpoints at 60, 120" in lines[0]
+    assert f"SAC {QUADRUPED}: step 120/120," in lines[1] and "env steps/s" in lines[1] and "min left" in lines[1]
+    assert lines[2].startswith(f"[1/2] {QUADRUPED} seed 0 (generated data, mean true return per level sac-120 ")
+    assert lines[3].startswith(f"[2/2] {QUADRUPED} seed 1 (generated data,") and len(lines) == 4
+    cache = tmp_path / "cache"
+    assert len(list(cache.glob("sac-*.pt"))) == 1 and len(list(cache.glob(f"{QUADRUPED}-*.npz"))) == 2
+    rows = summary_without_wall(tmp_path / "out" / "summary.csv")
+    assert len(rows) == 3 * 2 * 2 and all(0 <= float(r["accuracy"]) <= 1 for r in rows)
+    assert all(r["labels"] == r["budget"] for r in rows)
+    meta = json.loads((tmp_path / "out" / "bench.json").read_text())
+    sac = meta["dmc_sac"][QUADRUPED]
+    assert (sac["checkpoints"], sac["hidden"], sac["depth"], sac["cached"]) == ([60, 120], 16, 1, False)
+    assert sac["steps_per_s"] > 0 and set(sac["train_return_at"]) == {"60", "120"}
+    levels = ["sac-120", "sac-60", "sac-120-mix-0.5", "random"]
+    assert meta["data"][QUADRUPED]["levels"] == levels and set(meta["data"][QUADRUPED]["return"]) == {"0", "1"}
+    text = report.read_text()
+    for heading in (f"## {QUADRUPED}", "the stochastic policies of one SAC run on the true reward",
+                    "| sac-120-mix-0.5 |", "### success AUC", "Paired against pebble (accuracy)"):  # fmt: skip
+        assert heading in text, heading
+    assert "Meta-World observation mode" not in text
+    assert (tmp_path / "out" / f"curves-{QUADRUPED}.png").read_bytes()[:4] == b"\x89PNG"
+    # again with the same seeds: the SAC run and the data come from the cache, the tables are identical
+    log = io.StringIO()
+    report2 = run_bench(smoke(tmp_path, "again", tasks=QUADRUPED, **TINY_SAC), log=log)
+    again = log.getvalue().splitlines()
+    assert len(again) == 2 and all("(cached data," in line for line in again)
+    assert json.loads((tmp_path / "again" / "bench.json").read_text())["dmc_sac"][QUADRUPED]["cached"] is True
+    assert table_lines(report2.read_text()) == table_lines(text)
+    assert summary_without_wall(tmp_path / "again" / "summary.csv") == rows
+
+
+def test_dmc_data_is_fixed_by_its_seed_keyed_by_the_sac_run_and_never_repeats_a_segment(tmp_path):
+    from trainer.lab.reward_data import DMCDataSpec, SACDataSpec, load_or_train_sac
+
+    sac = SACDataSpec(QUADRUPED, checkpoints=(60, 120), seed_steps=50, hidden=16, depth=1, batch_size=16)
+    spec = DMCDataSpec(QUADRUPED, 3, sac, episode_length=30, per_level=2, test_per_level=2, k=2)
+    data, cached = load_or_generate(spec, tmp_path)
+    assert not cached and data.obs.shape == (4 * 4 + 2, 30, 78) and data.act.shape == (18, 30, 12)
+    assert np.abs(data.act).max() <= 1 and set(np.unique(data.success)) <= {0.0, 1.0}
+    # a fresh SAC run and fresh data (no cache) are the same, bit for bit: the seeds fix both
+    run_a, _ = load_or_train_sac(sac, None)
+    run_b, hit = load_or_train_sac(sac, tmp_path)
+    assert hit and all(torch.equal(run_a["actors"][120][k], run_b["actors"][120][k]) for k in run_a["actors"][120])
+    fresh, _ = load_or_generate(spec, None)
+    assert np.array_equal(fresh.obs, data.obs) and np.array_equal(fresh.reward, data.reward)
+    # the cache key holds everything that determines the data: another SAC setting is another file
+    other = DMCDataSpec(QUADRUPED, 3, replace(sac, lr=1e-4), episode_length=30, per_level=2, test_per_level=2, k=2)
+    assert other.key() != spec.key() and replace(sac, lr=1e-4).key() != sac.key()
+    assert DMCDataSpec(QUADRUPED, 3, sac, episode_length=30, per_level=2, test_per_level=2, k=2).key() == spec.key()
+    # no held-out segment repeats a training or policy one, nor comes close (the obs are egocentric, so a
+    # deterministic policy would repeat itself from every heading; these policies sample their actions)
+    held = segment_keys(data, "test", 8)
+    assert len(held) == 8 * 23
+    assert not held & segment_keys(data, "train", 8) and not held & segment_keys(data, "policy", 8)
+
+    def segs(split):
+        p = data.part(split)
+        x = np.concatenate([p.obs, p.act], -1)
+        return np.stack([x[i, t : t + 8].ravel() for i in range(p.n) for t in range(x.shape[1] - 7)])
+
+    test, train = segs("test"), segs("train")
+    nearest = np.sqrt(((test[:, None, :] - train[None, :, :]) ** 2).sum(-1)).min()
+    assert nearest > 0.1
+    # another seed: other data
+    seed4, _ = load_or_generate(DMCDataSpec(QUADRUPED, 4, sac, episode_length=30, per_level=2, test_per_level=2, k=2),
+                                tmp_path)  # fmt: skip
+    assert not np.array_equal(seed4.act, data.act)
+
+
+def test_dmc_options_are_checked_with_the_option_named():
+    from trainer.lab.reward_bench import check_options
+
+    with pytest.raises(ValueError, match="--dmc-sac-checkpoints must be positive and strictly increasing"):
+        check_options(RewardBenchOptions(tasks=QUADRUPED, dmc_sac_checkpoints="200,100"))
+    with pytest.raises(ValueError, match="SAC seed steps must be in"):
+        check_options(RewardBenchOptions(tasks=QUADRUPED, dmc_sac_checkpoints="100", dmc_sac_seed_steps=100))
+    with pytest.raises(ValueError, match=r"reward bench task must be one of .*quadruped-lift-front-right-leg"):
+        check_options(RewardBenchOptions(tasks="quadruped-walk"))

@@ -32,6 +32,7 @@ import sys
 import time
 from dataclasses import asdict, dataclass, replace
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import torch
@@ -39,7 +40,18 @@ import torch
 from trainer.aux_terms import TermState, reward_update
 from trainer.buffer import EpisodeWindow
 from trainer.config import ALGOS, TrainConfig
-from trainer.lab.reward_data import BenchData, DataSpec, load_or_generate
+from trainer.envs import DMC_TASKS
+from trainer.lab.reward_data import (
+    LEVEL_NAMES,
+    BenchData,
+    DataSpec,
+    DMCDataSpec,
+    SACDataSpec,
+    level_returns,
+    level_success,
+    load_or_generate,
+    load_or_train_sac,
+)
 from trainer.lab.reward_metrics import auc, pair_accuracy, spearman
 from trainer.lab.reward_report import SUMMARY_COLUMNS, read_summary, write_report, write_summary
 from trainer.queries import SAMPLINGS, select_queries, take
@@ -58,7 +70,8 @@ class RewardBenchOptions:
     cache: str = "runs/reward-bench-cache"
     """Directory of the generated trajectories (one npz per task, seed and data settings; reused when present)."""
     tasks: str = "window-open,door-open,button-press,drawer-open"
-    """Comma-separated Meta-World tasks."""
+    """Comma-separated tasks: Meta-World ones (window-open, ...) and quadruped-lift-front-right-leg (DMC, whose data
+    come from checkpoints of a SAC run on the true reward, made first and cached: the --dmc-sac-* options)."""
     methods: str = "pebble,adloss,adloss-norm,surf"
     """Comma-separated methods: an --algo of prefstudy train (not sac), optionally with -norm (ADLoss's normalised
     Eq. 7 targets) and -l<lambda> (the weight of its auxiliary term), e.g. adloss-norm-l3."""
@@ -93,7 +106,7 @@ class RewardBenchOptions:
     ensemble: int = 3
     """Reward-model ensemble members."""
     reward_epochs: int = 10
-    """Maximum reward-model epochs per session for every method but SURF (97% accuracy stop)."""
+    """Maximum reward-model epochs per session for every method but SURF (stopping at 97 percent accuracy)."""
     surf_reward_update: int = 20
     """SURF's epochs per session (no accuracy stop)."""
     reward_batch: int = 128
@@ -106,6 +119,21 @@ class RewardBenchOptions:
     """torch threads."""
     progress: bool = True
     """Print a line per (task, seed) with the time left."""
+    dmc_sac_checkpoints: str = "2500,5000,10000,20000"
+    """DMC data: env steps at which the SAC run on the true reward keeps its actor (the last ends the run); the
+    levels are these policies latest first, the latest with half its actions random, and random actions."""
+    dmc_sac_hidden: int = 256
+    """DMC data: hidden units per layer of the SAC run's actor and critic (the paper's DMC agent: 1024)."""
+    dmc_sac_depth: int = 3
+    """DMC data: hidden layers of the SAC run's actor and critic (the paper's DMC agent: 2)."""
+    dmc_sac_batch: int = 512
+    """DMC data: the SAC run's minibatch."""
+    dmc_sac_lr: float = 3e-4
+    """DMC data: the SAC run's learning rate."""
+    dmc_sac_seed_steps: int = 1000
+    """DMC data: uniform random steps before the SAC run's first update."""
+    dmc_sac_seed: int = 0
+    """DMC data: the SAC run's seed (one run serves every seed of the bench)."""
     merge: str = ""
     """With --report-only: comma-separated --out directories of runs with the same settings on other (task, seed)
     jobs (e.g. the tasks split over two processes), merged into --out's summary.csv and bench.json first."""
@@ -175,7 +203,31 @@ def check_options(o: RewardBenchOptions) -> tuple[list[str], list[Method], list[
     return tasks, methods, budgets
 
 
-def data_spec(o: RewardBenchOptions, task: str, seed: int) -> DataSpec:
+def sac_spec(o: RewardBenchOptions, task: str) -> SACDataSpec:
+    """The SAC run whose checkpoints make the DMC ``task``'s data."""
+    return SACDataSpec(
+        task=task,
+        checkpoints=tuple(parse_ints(o.dmc_sac_checkpoints, "--dmc-sac-checkpoints")),
+        seed=o.dmc_sac_seed,
+        seed_steps=o.dmc_sac_seed_steps,
+        hidden=o.dmc_sac_hidden,
+        depth=o.dmc_sac_depth,
+        batch_size=o.dmc_sac_batch,
+        lr=o.dmc_sac_lr,
+    )
+
+
+def data_spec(o: RewardBenchOptions, task: str, seed: int) -> DataSpec | DMCDataSpec:
+    if task in DMC_TASKS:
+        return DMCDataSpec(
+            task=task,
+            seed=seed,
+            sac=sac_spec(o, task),
+            episode_length=o.episode_length,
+            per_level=o.per_level,
+            test_per_level=o.test_per_level,
+            k=o.ad_window,
+        )
     return DataSpec(
         task=task,
         seed=seed,
@@ -192,7 +244,7 @@ def train_config(o: RewardBenchOptions, m: Method, task: str, seed: int) -> Trai
     """The TrainConfig whose reward-learning fields the online trainer would use for this method."""
     cfg = TrainConfig(
         algo=m.algo,
-        env=f"metaworld/{task}",
+        env=f"dmc/{task}" if task in DMC_TASKS else f"metaworld/{task}",
         metaworld_obs=o.obs_mode,
         teacher=o.teacher,
         seed=seed,
@@ -343,7 +395,7 @@ def run_bench(o: RewardBenchOptions, log=None) -> Path:
     jobs = [(t, s) for s in seeds for t in tasks]  # seed by seed: a stopped run has every task at fewer seeds
     rows = earlier_rows(out, o, methods, budgets)
     finished = {(r["task"], r["seed"]) for r in rows}
-    meta = {
+    meta: dict[str, Any] = {
         "options": asdict(o),
         "budgets": budgets,
         "methods": [asdict(m) for m in methods],
@@ -356,8 +408,19 @@ def run_bench(o: RewardBenchOptions, log=None) -> Path:
     todo = [j for j in jobs if j not in finished]
     if finished and o.progress:
         print(f"{len(finished)} of {len(jobs)} (task, seed) jobs already in {out / 'summary.csv'}", file=log)
+    for task in tasks:  # the DMC data's SAC runs first (cached; progress lines while they train)
+        if task in DMC_TASKS:
+            run_spec = sac_spec(o, task)
+            sac, was_cached = load_or_train_sac(run_spec, cache, log)
+            meta.setdefault("dmc_sac", {})[task] = {**asdict(run_spec), **sac["log"], "cached": was_cached}
+    meta["data"] = {}
+    for task, seed in jobs:  # the behaviour levels' mean true returns, also of the jobs an earlier run finished
+        if (task, seed) in finished:
+            describe_data(meta, task, seed, load_or_generate(data_spec(o, task, seed), cache, log)[0])
     for done, (task, seed) in enumerate(todo):
-        data, cached = load_or_generate(data_spec(o, task, seed), cache)
+        spec = data_spec(o, task, seed)
+        data, cached = load_or_generate(spec, cache, log)
+        level_line = describe_data(meta, task, seed, data)
         ev = held_out(data, o.segment_length, o.eval_pairs, seed)
         times = []
         for m in methods:
@@ -388,8 +451,8 @@ def run_bench(o: RewardBenchOptions, log=None) -> Path:
             accs = " ".join(f"{k}={v:.3f}" for k, v in last.items())
             src = "cached" if cached else "generated"
             print(
-                f"[{len(jobs) - len(todo) + done + 1}/{len(jobs)}] {task} seed {seed} ({src} data; "
-                f"{', '.join(times)}): accuracy at "
+                f"[{len(jobs) - len(todo) + done + 1}/{len(jobs)}] {task} seed {seed} ({src} data, mean true return "
+                f"per level {level_line}; {', '.join(times)}): accuracy at "
                 f"{budgets[-1]} labels {accs}; {elapsed / 60:.1f} min so far, about {left / 60:.1f} min left",
                 file=log,
                 flush=True,
@@ -398,6 +461,21 @@ def run_bench(o: RewardBenchOptions, log=None) -> Path:
     meta["wall_s"] = round(wall0 + time.perf_counter() - t0, 1)
     (out / "bench.json").write_text(json.dumps(meta, indent=2) + "\n")
     return write_report(out, rows, o, [m.name for m in methods], budgets, meta)
+
+
+def level_names(spec: DataSpec | DMCDataSpec) -> tuple[str, ...]:
+    return tuple(lv.name for lv in spec.levels) if isinstance(spec, DMCDataSpec) else LEVEL_NAMES
+
+
+def describe_data(meta: dict, task: str, seed: int, data: BenchData) -> str:
+    """Record the mean true return and success fraction of each behaviour level of one (task, seed) data set in
+    ``meta["data"][task]`` (per seed) and return them as a progress-line fragment."""
+    names = level_names(data_spec(RewardBenchOptions(**meta["options"]), task, seed))
+    ret, suc = level_returns(data, names), level_success(data, names)
+    meta["data"].setdefault(task, {"levels": list(names), "return": {}, "success": {}})
+    meta["data"][task]["return"][str(seed)] = ret
+    meta["data"][task]["success"][str(seed)] = suc
+    return ", ".join(f"{k} {v:.1f}" for k, v in ret.items())
 
 
 RESULT_OPTIONS = ("out", "cache", "seeds", "first_seed", "tasks", "threads", "progress", "merge")
@@ -465,6 +543,10 @@ def merge_runs(out: Path, sources: list[Path]) -> None:
         "wall_s": round(sum(m["wall_s"] for m in metas), 1),
         "merged_from": [str(s) for s in sources],
     }
+    for key in ("data", "dmc_sac"):  # per task: each source's own tasks
+        parts = {t: v for m in metas for t, v in m.get(key, {}).items()}
+        if parts:
+            merged[key] = parts
     out.mkdir(parents=True, exist_ok=True)
     write_summary(out / "summary.csv", rows)
     (out / "bench.json").write_text(json.dumps(merged, indent=2) + "\n")

@@ -22,18 +22,31 @@ placement from the env's generator (seeded by the data seed), so the splits neve
 
 With ``obs_mode='goal-hidden'`` the goal is zeroed in what the reward model sees, but the expert is handed the true
 goal (the scripted policies read it from obs[36:39]; :func:`expert_input`).
+
+DMC (``quadruped-lift-front-right-leg``, :class:`DMCDataSpec`) has no scripted expert: the command first trains SAC
+on the true reward (:func:`train_sac`: ``trainer/sac.py``, the env wrapper and the replay buffer of online runs,
+one update per env step after random seed steps) and keeps its actor at a few step counts (:class:`SACDataSpec`,
+cached as one ``.pt`` named by a hash of everything that determines it). The behaviour levels (:func:`dmc_levels`)
+are those checkpoints' stochastic policies, latest first, the latest with 50% random actions, and random actions;
+the action-distance policy is the latest checkpoint. Every reset draws a new heading from the env's generator
+(seeded from the data seed), and the policies sample their actions, so no two trajectories repeat. Success is the
+task's own (``trainer/envs.py``: the front-right toe at 0.25 m or higher with the torso upright), the flag online
+evaluation counts.
 """
 
 from __future__ import annotations
 
 import hashlib
 import json
-from dataclasses import asdict, dataclass
+import sys
+import time
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
+from typing import TextIO
 
 import numpy as np
 
-from trainer.envs import METAWORLD_TASKS, MetaWorldEnv
+from trainer.envs import DMC_TASKS, METAWORLD_TASKS, MetaWorldEnv, make_env
 
 POLICIES = {
     "hammer": "SawyerHammerV3Policy",
@@ -86,7 +99,8 @@ class DataSpec:
 
     def check(self) -> None:
         if self.task not in POLICIES or self.task not in METAWORLD_TASKS:
-            raise ValueError(f"reward bench task must be one of {', '.join(POLICIES)}, got {self.task!r}")
+            known = ", ".join((*POLICIES, *DMC_TASKS))
+            raise ValueError(f"reward bench task must be one of {known}, got {self.task!r}")
         if self.ad_level not in LEVEL_NAMES:
             raise ValueError(f"action-distance policy level must be one of {', '.join(LEVEL_NAMES)}")
         for name in ("episode_length", "per_level", "test_per_level", "k"):
@@ -233,17 +247,284 @@ def generate(spec: DataSpec) -> BenchData:
     return BenchData(o, a, r, s, levels, splits)
 
 
-def load_or_generate(spec: DataSpec, cache: Path | None) -> tuple[BenchData, bool]:
-    """The data of ``spec`` from ``cache`` (an npz named by :meth:`DataSpec.key`), generated and written there when
-    absent; returns (data, whether it came from the cache). ``cache=None`` always generates."""
+def load_or_generate(
+    spec: DataSpec | DMCDataSpec, cache: Path | None, log: TextIO | None = None
+) -> tuple[BenchData, bool]:
+    """The data of ``spec`` from ``cache`` (an npz named by its ``key()``), generated and written there when
+    absent; returns (data, whether it came from the cache). ``cache=None`` always generates (a DMC spec then also
+    trains its SAC run afresh). ``log``: where a DMC spec's SAC run prints its progress."""
     path = None if cache is None else cache / f"{spec.key()}.npz"
     if path is not None and path.is_file():
         with np.load(path) as z:
             return BenchData(*(z[k] for k in ("obs", "act", "reward", "success", "level", "split"))), True
-    data = generate(spec)
+    data = generate(spec) if isinstance(spec, DataSpec) else generate_dmc(spec, cache, log)
     if path is not None:
         path.parent.mkdir(parents=True, exist_ok=True)
         tmp = path.with_suffix(".tmp.npz")
         np.savez_compressed(tmp, **asdict(data))
         tmp.replace(path)  # a killed run never leaves a half-written cache file under the real name
     return data, False
+
+
+def level_returns(data: BenchData, names: tuple[str, ...]) -> dict[str, float]:
+    """Mean true return of each behaviour level's trajectories (training and held-out), by level name."""
+    keep = data.split != SPLITS["policy"]
+    out = {}
+    for li, name in enumerate(names):
+        m = keep & (data.level == li)
+        if m.any():
+            out[name] = float(data.reward[m].sum(1).mean())
+    return out
+
+
+def level_success(data: BenchData, names: tuple[str, ...]) -> dict[str, float]:
+    """Fraction of each level's trajectories (training and held-out) that reach success at some step."""
+    keep = data.split != SPLITS["policy"]
+    out = {}
+    for li, name in enumerate(names):
+        m = keep & (data.level == li)
+        if m.any():
+            out[name] = float((data.success[m].max(1) > 0).mean())
+    return out
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# DMC: graded trajectories from checkpoints of a SAC run on the true reward
+# ---------------------------------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class SACDataSpec:
+    """The SAC run on a DMC task's true reward whose actors make the reward bench's graded trajectories: actor and
+    critic ``depth`` x ``hidden``, minibatch ``batch_size``, Adam ``lr``, ``seed_steps`` uniform random actions,
+    then one update per env step, the actor kept after each of ``checkpoints`` env steps (the last ends the run).
+    Smaller and shorter than the paper's DMC agent (2 x 1024, 1M steps): the bench needs graded behaviour, not a
+    solved task. Its hash names the cache file; one run serves every seed of the bench."""
+
+    task: str
+    checkpoints: tuple[int, ...] = (2500, 5000, 10000, 20000)
+    seed: int = 0
+    seed_steps: int = 1000
+    hidden: int = 256
+    depth: int = 3
+    batch_size: int = 512
+    lr: float = 3e-4
+    init: str = "orthogonal"
+
+    def check(self) -> None:
+        if self.task not in DMC_TASKS:
+            raise ValueError(f"a SAC data run needs a DMC task ({', '.join(DMC_TASKS)}), got {self.task!r}")
+        c = list(self.checkpoints)
+        if not c or any(v <= 0 for v in c) or c != sorted(set(c)):
+            raise ValueError(f"SAC checkpoints must be positive and strictly increasing, got {self.checkpoints}")
+        if not 0 < self.seed_steps < c[-1]:
+            raise ValueError(f"SAC seed steps must be in (0, {c[-1]}), got {self.seed_steps}")
+        for name in ("hidden", "depth", "batch_size"):
+            if getattr(self, name) <= 0:
+                raise ValueError(f"SAC {name} must be positive, got {getattr(self, name)}")
+        if not self.lr > 0:
+            raise ValueError(f"SAC lr must be positive, got {self.lr}")
+
+    @property
+    def steps(self) -> int:
+        return self.checkpoints[-1]
+
+    def key(self) -> str:
+        blob = json.dumps({**asdict(self), "v": 1}, sort_keys=True)
+        return f"sac-{self.task}-s{self.seed}-{hashlib.sha256(blob.encode()).hexdigest()[:10]}"
+
+
+@dataclass(frozen=True)
+class PolicyLevel:
+    """A DMC behaviour: the stochastic policy of the SAC actor kept at env step ``checkpoint`` (None: no policy),
+    its action replaced with probability ``random`` by a uniform action in [-1, 1]^A."""
+
+    name: str
+    checkpoint: int | None
+    random: float
+
+
+def dmc_levels(sac: SACDataSpec) -> tuple[PolicyLevel, ...]:
+    """The checkpoints' policies from the latest to the earliest, the latest with 50% random actions, random."""
+    last = sac.checkpoints[-1]
+    own = tuple(PolicyLevel(f"sac-{c}", c, 0.0) for c in reversed(sac.checkpoints))
+    return (*own, PolicyLevel(f"sac-{last}-mix-0.5", last, 0.5), PolicyLevel("random", None, 1.0))
+
+
+@dataclass(frozen=True)
+class DMCDataSpec:
+    """One (DMC task, seed) data set: ``per_level`` training and ``test_per_level`` held-out trajectories of
+    ``episode_length`` steps per :func:`dmc_levels` level, and ``k`` rollouts of the action-distance policy (the
+    latest checkpoint's). Its hash, which includes the SAC run's, names the cache file."""
+
+    task: str
+    seed: int
+    sac: SACDataSpec = field(default_factory=lambda: SACDataSpec("quadruped-lift-front-right-leg"))
+    episode_length: int = 250
+    per_level: int = 3
+    test_per_level: int = 2
+    k: int = 5
+
+    @property
+    def levels(self) -> tuple[PolicyLevel, ...]:
+        return dmc_levels(self.sac)
+
+    @property
+    def ad_level(self) -> str:
+        return self.levels[0].name
+
+    def check(self) -> None:
+        if self.task not in DMC_TASKS or self.sac.task != self.task:
+            raise ValueError(f"DMC reward bench task must be one of {', '.join(DMC_TASKS)}, got {self.task!r}")
+        self.sac.check()
+        for name in ("episode_length", "per_level", "test_per_level", "k"):
+            if getattr(self, name) <= 0:
+                raise ValueError(f"{name} must be positive, got {getattr(self, name)}")
+
+    def key(self) -> str:
+        blob = json.dumps({**asdict(self), "levels": [asdict(lv) for lv in self.levels], "v": 1}, sort_keys=True)
+        return f"{self.task}-s{self.seed}-{hashlib.sha256(blob.encode()).hexdigest()[:10]}"
+
+
+def train_sac(spec: SACDataSpec, log: TextIO | None = None, every: int = 1000) -> dict:
+    """Train SAC on ``spec.task``'s true reward and return ``{"actors": {step: actor state dict}, "log": {...}}``
+    (the log: wall time, env steps/s, the mean return of the last 5 training episodes at each checkpoint). The loop
+    is the online trainer's for algo ``sac`` (``trainer/pebble.py``): uniform random actions for the seed steps,
+    then the policy's sampled action and one SAC update per env step on minibatches of the replay buffer, whose
+    rows get their (true) reward at each episode end. A progress line every ``every`` steps goes to ``log``."""
+    import torch
+
+    from trainer.buffer import ReplayBuffer
+    from trainer.sac import SAC, SACConfig
+
+    spec.check()
+    log = sys.stderr if log is None else log
+    torch.manual_seed(spec.seed)
+    env = make_env(f"dmc/{spec.task}", seed=spec.seed)
+    cfg = SACConfig(hidden=spec.hidden, depth=spec.depth, batch_size=spec.batch_size, lr=spec.lr, init=spec.init)
+    agent = SAC(env.obs_dim, env.act_dim, cfg)
+    buffer = ReplayBuffer(spec.steps, env.obs_dim, env.act_dim)
+    rng = np.random.default_rng(spec.seed)
+    sample_gen = torch.Generator().manual_seed(spec.seed + 1)
+    actors: dict[int, dict] = {}
+    at: dict[str, float] = {}
+    returns: list[float] = []
+    episode_return = 0.0
+    obs, _ = env.reset()
+    t0 = time.perf_counter()
+    last = (0, t0)
+    print(
+        f"SAC on {spec.task}'s true reward for the reward bench's data ({spec.depth} x {spec.hidden}, batch "
+        f"{spec.batch_size}, lr {spec.lr}, {spec.steps} steps, checkpoints at {', '.join(map(str, spec.checkpoints))})",
+        file=log,
+        flush=True,
+    )
+    for step in range(spec.steps):
+        if step < spec.seed_steps:
+            action = rng.uniform(-1.0, 1.0, env.act_dim).astype(np.float32)
+        else:
+            action = agent.act(obs)
+        next_obs, reward, terminated, truncated, _ = env.step(action)
+        buffer.add(obs, action, reward, next_obs, done=terminated)
+        episode_return += reward
+        obs = next_obs
+        if step >= spec.seed_steps and buffer.n_labelled > 0:
+            agent.update(buffer.sample(cfg.batch_size, sample_gen))
+        if terminated or truncated:
+            buffer.label_pending(None)
+            returns.append(episode_return)
+            episode_return = 0.0
+            obs, _ = env.reset()
+        done = step + 1
+        recent = float(np.mean(returns[-5:])) if returns else float("nan")
+        if done in spec.checkpoints:
+            actors[done] = {k: v.detach().clone() for k, v in agent.actor.state_dict().items()}
+            at[str(done)] = recent
+        if done % every == 0 or done == spec.steps:
+            now = time.perf_counter()
+            rate = (done - last[0]) / max(now - last[1], 1e-9)  # since the last line: the updates set the pace
+            last = (done, now)
+            print(
+                f"  SAC {spec.task}: step {done}/{spec.steps}, {rate:.1f} env steps/s, mean return of the last 5 "
+                f"episodes {recent:.1f}; about {(spec.steps - done) / rate / 60:.1f} min left",
+                file=log,
+                flush=True,
+            )
+    env.close()
+    wall = time.perf_counter() - t0
+    info = {"wall_s": round(wall, 1), "steps_per_s": round(spec.steps / wall, 2), "train_return_at": at}
+    return {"actors": actors, "log": info}
+
+
+def load_or_train_sac(spec: SACDataSpec, cache: Path | None, log: TextIO | None = None) -> tuple[dict, bool]:
+    """:func:`train_sac`'s result from ``cache`` (``<key>.pt``), trained and written there (atomically) when
+    absent; returns (result, whether it came from the cache)."""
+    import torch
+
+    path = None if cache is None else cache / f"{spec.key()}.pt"
+    if path is not None and path.is_file():
+        return torch.load(path, weights_only=True), True
+    got = train_sac(spec, log)
+    if path is not None:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        tmp = path.with_suffix(".tmp.pt")
+        torch.save({**got, "spec": asdict(spec)}, tmp)
+        tmp.replace(path)
+    return got, False
+
+
+def generate_dmc(spec: DMCDataSpec, cache: Path | None, log: TextIO | None = None) -> BenchData:
+    """Roll out every trajectory of ``spec`` (train: levels in turn; test likewise; then the policy's k) in the
+    task's env seeded from the data seed; each level's policy samples its action from a generator of the data
+    seed (tanh of mean + std x N(0, 1), the SAC actor's own distribution)."""
+    import torch
+
+    from trainer.sac import Actor, SACConfig
+
+    spec.check()
+    sac, _ = load_or_train_sac(spec.sac, cache, log)
+    env = make_env(f"dmc/{spec.task}", seed=1_000_003 + spec.seed)
+    if spec.episode_length > env.max_episode_steps:
+        raise ValueError(f"episode_length {spec.episode_length} exceeds the env's {env.max_episode_steps} steps")
+    cfg = SACConfig(hidden=spec.sac.hidden, depth=spec.sac.depth)
+    actors = {}
+    for step, sd in sac["actors"].items():
+        net = Actor(env.obs_dim, env.act_dim, cfg)
+        net.load_state_dict(sd)
+        actors[int(step)] = net.eval()
+    rng = np.random.default_rng([spec.seed, 19, 3])
+    levels = spec.levels
+    plan: list[tuple[int, int]] = []
+    for split, count in (("train", spec.per_level), ("test", spec.test_per_level)):
+        plan += [(li, SPLITS[split]) for li in range(len(levels)) for _ in range(count)]
+    plan += [(0, SPLITS["policy"])] * spec.k
+    a_dim, length = env.act_dim, spec.episode_length
+    parts = []
+    with torch.no_grad():
+        for li, _ in plan:
+            level = levels[li]
+            actor = actors[level.checkpoint] if level.checkpoint is not None else None
+            obs, _ = env.reset()
+            out = (
+                np.zeros((length, env.obs_dim), np.float32),
+                np.zeros((length, a_dim), np.float32),
+                np.zeros(length, np.float32),
+                np.zeros(length, np.float32),
+            )
+            for t in range(length):
+                if actor is not None:
+                    mu, log_std = actor.dist_params(torch.from_numpy(obs).unsqueeze(0))
+                    u = mu[0].numpy() + np.exp(log_std[0].numpy()) * rng.standard_normal(a_dim)
+                    a = np.tanh(u)
+                else:
+                    a = rng.uniform(-1.0, 1.0, a_dim)
+                if 0 < level.random < 1 and rng.random() < level.random:
+                    a = rng.uniform(-1.0, 1.0, a_dim)
+                a = np.clip(a, -1.0, 1.0).astype(np.float32)
+                out[0][t], out[1][t] = obs, a
+                obs, reward, _, _, info = env.step(a)
+                out[2][t], out[3][t] = reward, info["success"]
+            parts.append(out)
+    env.close()
+    o, a, r, s = (np.stack(x) for x in zip(*parts, strict=True))
+    return BenchData(o, a, r, s, np.array([li for li, _ in plan], np.int64), np.array([sp for _, sp in plan], np.int64))

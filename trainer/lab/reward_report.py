@@ -78,18 +78,44 @@ def write_report(out: Path, rows: list[dict], o: Any, methods: list[str], budget
     (typed loosely: this module must not import reward_bench, which imports it)."""
     tasks = list(dict.fromkeys(r["task"] for r in rows))
     seeds = sorted({r["seed"] for r in rows})
+    dmc = [t for t in tasks if t.startswith("quadruped")]
+    metaworld = [t for t in tasks if t not in dmc]
+    data_lines: list[str] = []
+    if metaworld:
+        data_lines.append(
+            f"Data per (Meta-World task, seed): {o.per_level} training and {o.test_per_level} held-out trajectories "
+            f"of {o.episode_length} steps per behaviour level (scripted expert, expert + N(0, 0.5^2), + N(0, 2^2), "
+            f"50% and 85% random actions, random), and {o.ad_window} rollouts of the action-distance policy "
+            f"(`{o.ad_level}`: the noisy expert stands for the agent's current policy); the three sets never share "
+            "an object placement. "
+            if dmc
+            else f"Data per (task, seed): {o.per_level} training and {o.test_per_level} held-out trajectories of "
+            f"{o.episode_length} steps per behaviour level (scripted expert, expert + N(0, 0.5^2), + N(0, 2^2), 50% "
+            f"and 85% random actions, random), and {o.ad_window} rollouts of the action-distance policy "
+            f"(`{o.ad_level}`: the noisy expert stands for the agent's current policy); the three sets never share "
+            "an object placement. "
+        )
+    for t in dmc:
+        sac = meta.get("dmc_sac", {}).get(t, {})
+        steps = ", ".join(map(str, sac.get("checkpoints", [])))
+        data_lines.append(
+            f"Data per ({t}, seed): {o.per_level} training and {o.test_per_level} held-out trajectories of "
+            f"{o.episode_length} steps per behaviour level, the stochastic policies of one SAC run on the true reward "
+            f"(seed {sac.get('seed', '?')}, {sac.get('depth', '?')} x {sac.get('hidden', '?')}, batch "
+            f"{sac.get('batch_size', '?')}, lr {sac.get('lr', '?')}, {sac.get('seed_steps', '?')} random steps) kept "
+            f"at {steps} env steps (latest first), the latest with 50% random actions, and random actions; "
+            f"{o.ad_window} rollouts of the latest policy stand for the agent's current policy. Every reset draws a "
+            "new heading and the policies sample their actions. Success (for the AUC) is the task's own flag "
+            "(trainer/envs.py: the front-right toe at 0.25 m or higher with the torso upright). "
+        )
     lines = [
         "# Reward bench",
         "",
         f"Tasks {', '.join(tasks)}; methods {', '.join(methods)}; {len(seeds)} seeds ({seeds[0]}..{seeds[-1]}); "
         f"budgets {', '.join(map(str, budgets))} labels; teacher `{o.teacher}`; query sampling `{o.sampling}` "
-        f"(first session uniform); Meta-World observation mode `{o.obs_mode}`.",
+        "(first session uniform)" + (f"; Meta-World observation mode `{o.obs_mode}`." if metaworld else "."),
         "",
-        f"Data per (task, seed): {o.per_level} training and {o.test_per_level} held-out trajectories of "
-        f"{o.episode_length} steps per behaviour level (scripted expert, expert + N(0, 0.5^2), + N(0, 2^2), 50% and "
-        f"85% random actions, random), and {o.ad_window} rollouts of the action-distance policy (`{o.ad_level}`: "
-        "the noisy expert stands for the agent's current policy); the three sets never share an object placement. "
-        "Segments of "
+        "".join(data_lines) + "Segments of "
         f"{o.segment_length} steps; reward model: ensemble of {o.ensemble}, 3 x 256, minibatch {o.reward_batch}; "
         f"up to {o.reward_epochs} epochs per session with the 97% stop, SURF {o.surf_reward_update} epochs without "
         f"it; {o.eval_pairs} held-out pairs per seed. Sessions: "
@@ -105,6 +131,7 @@ def write_report(out: Path, rows: list[dict], o: Any, methods: list[str], budget
     summary_rows = []
     for task in tasks:
         lines += [f"## {task}", ""]
+        lines += level_lines(meta.get("data", {}).get(task))
         for metric, title in METRICS.items():
             lines += [
                 f"### {title}",
@@ -148,6 +175,27 @@ def write_report(out: Path, rows: list[dict], o: Any, methods: list[str], budget
     report = out / "report.md"
     report.write_text("\n".join(lines))
     return report
+
+
+def level_lines(data: dict | None) -> list[str]:
+    """The behaviour levels' mean true return per trajectory and fraction of trajectories reaching success, each
+    the mean over seeds of the per-seed values (training and held-out trajectories)."""
+    if not data:
+        return []
+    rets, sucs = data["return"], data["success"]
+    lines = [
+        f"Behaviour levels (training and held-out trajectories, mean over {len(rets)} seeds): true return per "
+        "trajectory [min, max over seeds], fraction of trajectories reaching success:",
+        "",
+        "| level | true return | success |",
+        "| --- | --- | --- |",
+    ]
+    for name in data["levels"]:
+        r = [v[name] for v in rets.values() if name in v]
+        s = [v[name] for v in sucs.values() if name in v]
+        if r:
+            lines.append(f"| {name} | {np.mean(r):.1f} [{np.min(r):.1f}, {np.max(r):.1f}] | {np.mean(s):.2f} |")
+    return [*lines, ""]
 
 
 def reach_lines(rows: list[dict], task: str, methods: list[str], budgets: list[int]) -> list[str]:

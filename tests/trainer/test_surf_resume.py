@@ -1,0 +1,125 @@
+"""SURF's unlabelled pool, kept across feedback sessions, is checkpointed with the run: a stopped and resumed SURF
+run goes on with the same pool and makes the same reward updates as an uninterrupted one; a checkpoint from before
+the pool was saved still loads (the pool then starts afresh)."""
+
+import csv
+import json
+from dataclasses import replace
+from pathlib import Path
+
+import pytest
+import torch
+
+from trainer.aux_terms import PersistentPairPool, TermState
+from trainer.config import TrainConfig
+from trainer.pebble import train
+
+
+def surf_cfg(out: Path, **kw) -> TrainConfig:
+    # sessions at 1000, 1500 and 2000 (5 queries each); checkpoints at the episode ends 500, 1000, ..., 2500: the one
+    # at 1500 is taken after the first session (whose pool it holds) and before the second
+    base = dict(
+        algo="surf",
+        env="metaworld/window-open",
+        steps=2500,
+        seed_steps=500,
+        pretrain_steps=500,
+        feedback_every=500,
+        queries_per_session=5,
+        feedback_budget=15,
+        eval_every=500,
+        eval_episodes=1,
+        hidden=32,
+        depth=2,
+        batch_size=32,
+        segment_length=10,
+        reward_epochs=2,
+        surf_reward_update=3,
+        reward_batch=8,
+        unlabelled_ratio=4,
+        surf_tau=0.5,  # a low threshold, so pseudo-labels are kept and the pool shapes the loss at this scale
+        reset_updates=5,
+        checkpoint_every=500,
+        progress=False,
+        out=str(out),
+        seed=5,
+        threads=1,
+    )
+    base.update(kw)
+    return TrainConfig(**base)
+
+
+@pytest.fixture(scope="module")
+def ref(tmp_path_factory) -> Path:
+    """The uninterrupted run both resume tests compare with."""
+    return train(surf_cfg(tmp_path_factory.mktemp("surf") / "ref"))
+
+
+def feedback(run: Path) -> list[dict[str, str]]:
+    with (run / "feedback.csv").open() as f:
+        return list(csv.DictReader(f))
+
+
+def pool_of(run: Path) -> dict:
+    return torch.load(run / "checkpoint.pt", weights_only=False)["term_state"]["surf_pool"]
+
+
+def stop_after_second_session(run: Path):
+    """Stops the run at its next step once the second session (at 1500, after the checkpoint there) is logged."""
+
+    def stop() -> bool:
+        path = run / "feedback.csv"
+        return path.exists() and len(feedback(run)) >= 2
+
+    return stop
+
+
+def test_pool_state_dict_round_trip_by_hand():
+    pool = PersistentPairPool(capacity=3, length=2)
+    pool._x = torch.arange(2 * 3 * 2 * 1, dtype=torch.float32).reshape(2, 3, 2, 1)
+    pool.sessions = 2
+    state = TermState(surf_pool=pool)
+    back = TermState()
+    back.load_state_dict(state.state_dict())
+    assert back.surf_pool is not None and back.surf_pool is not pool
+    assert (back.surf_pool.capacity, back.surf_pool.length, back.surf_pool.sessions) == (3, 2, 2)
+    assert torch.equal(back.surf_pool.get(), pool.get())
+    empty = TermState(surf_pool=PersistentPairPool(4, 2))
+    assert empty.state_dict() == {"surf_pool": {"capacity": 4, "length": 2, "sessions": 0, "x": None}}
+    old = TermState(surf_pool=pool)
+    old.load_state_dict(None)  # a checkpoint written before the pool was saved
+    assert old.surf_pool is None
+
+
+def test_resumed_surf_run_keeps_its_pool_and_makes_the_same_reward_updates(tmp_path, ref):
+    out = tmp_path / "stopped"
+    train(surf_cfg(out), stop=stop_after_second_session(out))
+    kept = torch.load(out / "checkpoint.pt", weights_only=False)
+    assert kept["state"]["step"] == 1500 and kept["state"]["rounds"] == 1  # stopped after the checkpoint at 1500
+    pool = kept["term_state"]["surf_pool"]
+    assert pool["sessions"] == 1 and pool["x"].shape[:2] == (2, 4 * 5)  # the first session's 4 x 5 pairs
+    train(replace(surf_cfg(out), resume=True))
+    # the same three reward updates (accuracy, cross-entropy, SURF's loss and gradient norms) and evaluations
+    assert feedback(out) == feedback(ref) and len(feedback(ref)) == 3
+    assert (out / "metrics.csv").read_text() == (ref / "metrics.csv").read_text()
+    a, b = pool_of(out), pool_of(ref)
+    assert a["sessions"] == b["sessions"] == 3 and torch.equal(a["x"], b["x"])
+    assert a["x"].shape[1] == 3 * 4 * 5
+    assert any(json.loads(r["aux_losses"])["surf"] > 0 for r in feedback(ref))  # the pool enters the loss
+
+
+def test_a_checkpoint_without_the_pool_resumes_with_a_fresh_pool(tmp_path, ref):
+    out = tmp_path / "old"
+    train(surf_cfg(out), stop=stop_after_second_session(out))
+    ckpt = torch.load(out / "checkpoint.pt", weights_only=False)
+    del ckpt["term_state"]  # as a checkpoint written before the pool was saved
+    torch.save(ckpt, out / "checkpoint.pt")
+    train(replace(surf_cfg(out), resume=True))
+    # it loads and finishes; the first session (before the checkpoint) is the same, the later ones learn from a
+    # pool that lost the first session's pairs, so SURF's loss there differs
+    got, want = feedback(out), feedback(ref)
+    assert len(got) == 3 and got[0] == want[0]
+    assert [r["feedback_used"] for r in got] == [r["feedback_used"] for r in want]
+    assert got[1]["aux_losses"] != want[1]["aux_losses"]
+    pool = pool_of(out)
+    assert pool["sessions"] == 2 and pool["x"].shape[1] == 2 * 4 * 5
