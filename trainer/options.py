@@ -55,7 +55,7 @@ def parser_for(cls: type, prog: str) -> argparse.ArgumentParser:
         kind = _base_type(hints[f.name])
         required = f.default is dataclasses.MISSING and f.default_factory is dataclasses.MISSING
         default = None if required else f.default
-        help_ = docs.get(f.name, "")
+        help_ = docs.get(f.name, "").replace("%", "%%")  # argparse %-formats help: a docstring's "97%" is text
         if required:
             p.add_argument(flag, type=kind, required=True, help=help_, metavar=kind.__name__.upper())
         elif kind is bool:

@@ -375,6 +375,10 @@ def test_every_option_has_a_docstring_and_the_dispatcher_knows_the_command(capsy
     text = capsys.readouterr().out
     assert "--report-only" in text and "--dmc-sac-checkpoints" in text
     assert "option_strings" not in text  # a bare % in a docstring makes argparse dump the action instead
+    with pytest.raises(SystemExit):
+        prefstudy_main(["train", "--help"])
+    text = capsys.readouterr().out
+    assert "(early stop at 97% accuracy)" in " ".join(text.split()) and "option_strings" not in text
 
 
 # ---------------------------------------------------------------------------------------------------------------
