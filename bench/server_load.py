@@ -4,10 +4,11 @@ Starts `prefstudy serve` (a separate process) on SQLite and, when a PostgreSQL U
 PREFSTUDY_TEST_POSTGRES is set, as .ci/run sets it), on PostgreSQL too, in the same run. It makes one study with a
 claimed run per participant; then, for a bounded time (it stops by itself), the participants fetch their next pair and
 post labels (about one pair per --think-s seconds each, as people do), while a simulated worker per run does what a
-trainer worker does meanwhile: it keeps --ahead pairs uploaded ahead of its participant (in chunks of --chunk) and holds
-a long-poll open for the session's labels (GET .../labels?wait=20, renewed when it returns).
+trainer worker does meanwhile: it keeps --ahead pairs uploaded ahead of its participant (in chunks of --chunk, each in
+one request as trainer/study/client.py sends them; --uploads single: one request per pair, as workers before the batch
+upload did) and holds a long-poll open for the session's labels (GET .../labels?wait=20, renewed when it returns).
 
-Prints, per database: p50/p99 latency of each request kind (next, label, pair upload, long-poll), requests/s, the
+Prints, per database: p50/p99 latency of each request kind (next, label, upload request, long-poll), requests/s, the
 server's CPU seconds per request (utime + stime of the server processes over the measured phase, from /proc), errors,
 and lost or duplicated labels (acknowledged labels checked against the database; all must be 0). Ends with one line
 ``label p99 ms: sqlite=X postgresql=Y``. Target with 50 participants: label p99 <= 25 ms and next p99 <= 25 ms. The
@@ -48,6 +49,7 @@ ROOT = Path(__file__).resolve().parents[1]
 ADMIN = {"Authorization": "Bearer bench-admin"}
 WORKER = {"Authorization": "Bearer bench-worker"}
 MAX_SESSION = 1000  # the trainer API's largest feedback session (SessionIn.size)
+BATCH_PAIRS = 100  # the most pairs of one batch upload (server/queries/schemas.py: MAX_BATCH_PAIRS)
 
 
 def free_port() -> int:
@@ -96,20 +98,27 @@ class Timings:
 
 
 async def add_pairs(
-    http: httpx.AsyncClient, claim: dict, start: int, stop: int, timings: Timings | None = None
+    http: httpx.AsyncClient,
+    claim: dict,
+    start: int,
+    stop: int,
+    timings: Timings | None = None,
+    *,
+    single: bool = False,
 ) -> None:
-    """Upload pairs ``start`` to ``stop`` (positions) of session 0 of a claimed run, in order, as a worker does."""
+    """Upload pairs ``start`` to ``stop`` (positions) of session 0 of a claimed run, in order, as a worker does: in
+    one request (POST .../pairs/batch, as trainer/study/client.py does), or with ``single`` one request per pair
+    (the workers before the batch upload). Timed as kind "pair": one upload request."""
     h = {"Authorization": f"Bearer {claim['token']}"}
-    for pos in range(start, stop):
-        body = {
-            "position": pos,
-            "segment0": f"a{pos}",
-            "segment1": f"b{pos}",
-            "clip0": CLIPS[0][0],
-            "clip1": CLIPS[1][0],
-        }
+    url = f"/api/trainer/runs/{claim['run_id']}/sessions/0/pairs"
+    bodies = [
+        {"position": pos, "segment0": f"a{pos}", "segment1": f"b{pos}", "clip0": CLIPS[0][0], "clip1": CLIPS[1][0]}
+        for pos in range(start, stop)
+    ]
+    batches = [{"pairs": bodies[k : k + BATCH_PAIRS]} for k in range(0, len(bodies), BATCH_PAIRS)]
+    for body in bodies if single else batches:
         with timings.time("pair") if timings else contextlib.nullcontext():
-            r = await http.post(f"/api/trainer/runs/{claim['run_id']}/sessions/0/pairs", headers=h, json=body)
+            r = await http.post(url if single else f"{url}/batch", headers=h, json=body)
         r.raise_for_status()
 
 
@@ -262,9 +271,11 @@ async def feed(
     chunk: int,
     stop_at: float,
     timings: Timings,
+    single: bool = False,
 ) -> list[str]:
     """A worker per run (claims[i] is participant i's): once only ``ahead - chunk`` of its uploaded pairs are left
-    unlabelled, it uploads the next ``chunk``, up to the session's ``size``. Returns its errors."""
+    unlabelled, it uploads the next ``chunk``, up to the session's ``size`` (in one request; with ``single`` one
+    request per pair). Returns its errors."""
     errors: list[str] = []
 
     async def one(i: int, claim: dict, w: httpx.AsyncClient) -> None:
@@ -272,7 +283,7 @@ async def feed(
             if uploaded[i] < size and uploaded[i] - progress[i] <= ahead - chunk:
                 stop = min(size, uploaded[i] + chunk)
                 try:
-                    await add_pairs(w, claim, uploaded[i], stop, timings)
+                    await add_pairs(w, claim, uploaded[i], stop, timings, single=single)
                     uploaded[i] = stop
                 except httpx.HTTPError as e:  # a status error or a transport error: counted, then tried again
                     errors.append(f"pair {type(e).__name__}")
@@ -580,7 +591,51 @@ def summarize_profile(path: Path, top: int = 15) -> list[tuple[float, str]]:
     rows = [(100 * k / total, f) for f, k in incl.most_common() if k < 0.9 * total]
     for share, f in rows[: top + 10]:
         print(f"  {share:5.1f}%  {f}")
+    print("by request kind and layer (first matching rule of PROFILE_KINDS; request threads, then the event loop):")
+    for share, kind in profile_kinds(path):
+        print(f"  {share:5.1f}%  {kind}")
     return rows
+
+
+PROFILE_KINDS = (
+    # (what, a pattern of the stack): request threads by the request they serve, then the event loop's layers
+    ("thread: GET next", r"next_for_cookie"),
+    ("thread: POST label", r"server/labels/service\.py"),
+    ("thread: pair uploads (one-pair and batch)", r"add_pairs? \(server/queries/(router|service)"),
+    ("thread: segment uploads", r"store_segments"),
+    ("thread: long-polls' looks at the database", r"check \(server/queries/router"),
+    ("thread: the run token's check", r"authenticate_run"),
+    ("thread: handing results back (anyio)", r"WorkerThread\.run \(anyio/_backends/_asyncio\.py:1133\)$"),
+    ("loop: long-poll coroutines", r"session_labels \(server/queries/router"),
+    ("loop: FastAPI dependency solving", r"solve_dependencies"),
+    ("loop: request body reading and validation", r"request_body_to_args|Request\.(json|body)|_validate"),
+    ("loop: response serialization", r"serialize_response|jsonable_encoder|dump_json"),
+    ("loop: hand-off to the thread pool (anyio)", r"run_sync|CapacityLimiter|run_in_threadpool"),
+    ("loop: routing and middleware", r"Router\.|APIRouter|Middleware|middleware"),
+    ("loop: uvicorn and httptools", r"uvicorn"),
+)
+
+
+def profile_kinds(path: Path) -> list[tuple[float, str]]:
+    """Shares of a py-spy raw profile's samples (idle leaves left out) by :data:`PROFILE_KINDS`, largest first."""
+    import re
+
+    rules = [(what, re.compile(rx)) for what, rx in PROFILE_KINDS]
+    got: Counter[str] = Counter()
+    total = 0
+    for line in path.read_text().splitlines():
+        stack, _, count = line.rpartition(" ")
+        if not stack or not count.isdigit() or stack.rsplit(";", 1)[-1].split(" (")[0] in IDLE_LEAVES:
+            continue
+        total += int(count)
+        thread = "Thread._bootstrap" in stack
+        for what, rx in rules:
+            if what.startswith("thread" if thread else "loop") and rx.search(stack):
+                got[what] += int(count)
+                break
+        else:
+            got["thread: other" if thread else "loop: other"] += int(count)
+    return [(100 * k / total, what) for what, k in got.most_common()] if total else []
 
 
 # ---- one database
@@ -679,6 +734,7 @@ async def measure(base: str, claims: list[dict], args: argparse.Namespace, size:
             chunk=args.chunk,
             stop_at=stop_at,
             timings=timings,
+            single=args.uploads == "single",
         ),
         long_polls(base, claims, stop_at=stop_at, wait_s=20.0, timings=timings),
     )
@@ -727,6 +783,12 @@ def main() -> None:
     )
     p.add_argument("--ahead", type=int, default=20, help="unlabelled pairs each simulated worker keeps uploaded")
     p.add_argument("--chunk", type=int, default=10, help="pairs a simulated worker uploads at a time")
+    p.add_argument(
+        "--uploads",
+        choices=("batch", "single"),
+        default="batch",
+        help="the simulated workers upload a chunk in one request (as trainer/study/client.py does), or pair by pair",
+    )
     p.add_argument(
         "--participants-only",
         action="store_true",

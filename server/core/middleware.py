@@ -20,8 +20,12 @@ from server.core.templates import error_page
 CLIP_UPLOAD = re.compile(r"^/api/trainer/runs/[^/]+/clips/[^/]+$")
 CONSENT_FORM = re.compile(r"^/study/[^/]+/consent$")
 SEGMENT_UPLOAD = re.compile(r"^/api/trainer/runs/[^/]+/sessions/[^/]+/pairs/[^/]+/segments$")
+PAIRS_BATCH = re.compile(r"^/api/trainer/runs/[^/]+/sessions/[^/]+/pairs/batch$")
 MAX_SEGMENT_BYTES = 4_000_000
 """Largest accepted upload of a pair's segment arrays (compressed .npz; 50 steps of Meta-World's are about 30 KB)."""
+MAX_BATCH_BYTES = 16_000_000
+"""Largest accepted batch of pairs with their segment arrays (JSON, the archives base64-encoded); the worker's client
+keeps its batches under :data:`trainer.study.client.BATCH_BYTES`, and a single pair always fits."""
 MAX_BODY_BYTES = 1_000_000
 """Largest accepted request body other than a clip upload (JSON, forms); the largest a client sends is a few KB."""
 MAX_FORM_BYTES = 16_384
@@ -41,11 +45,14 @@ class Limit:
 
 def limit_for(method: str, path: str, settings: Settings) -> Limit:
     """How large the body of a request may be: ``max_clip_bytes`` for a clip upload, :data:`MAX_SEGMENT_BYTES` for a
-    pair's segment arrays, :data:`MAX_FORM_BYTES` for the consent form, :data:`MAX_BODY_BYTES` for anything else."""
+    pair's segment arrays, :data:`MAX_BATCH_BYTES` for a batch of pairs, :data:`MAX_FORM_BYTES` for the consent form,
+    :data:`MAX_BODY_BYTES` for anything else."""
     if method == "PUT" and CLIP_UPLOAD.match(path):
         return Limit(settings.max_clip_bytes, f"clip larger than {settings.max_clip_bytes} bytes")
     if method == "PUT" and SEGMENT_UPLOAD.match(path):
         return Limit(MAX_SEGMENT_BYTES, f"segment arrays larger than {MAX_SEGMENT_BYTES} bytes (compressed)")
+    if method == "POST" and PAIRS_BATCH.match(path):
+        return Limit(MAX_BATCH_BYTES, f"batch of pairs larger than {MAX_BATCH_BYTES} bytes")
     if method == "POST" and CONSENT_FORM.match(path):
         return Limit(MAX_FORM_BYTES, "the form sent was too large", page=True)
     return Limit(MAX_BODY_BYTES, f"request body larger than {MAX_BODY_BYTES} bytes")

@@ -24,7 +24,17 @@ from server.core.security import COOKIE_NAME, ParticipantCookie, clip_signature_
 from server.participants.schemas import DecisionRequest
 from server.participants.service import require_consent
 from server.queries import service
-from server.queries.schemas import BehaviourIn, NextView, PairIn, SessionIn, SessionLabels, SessionOut, TrainedIn
+from server.queries.schemas import (
+    BehaviourIn,
+    NextView,
+    PairIn,
+    PairsIn,
+    PairsOut,
+    SessionIn,
+    SessionLabels,
+    SessionOut,
+    TrainedIn,
+)
 from server.runs.service import authenticate_run
 
 router = APIRouter(route_class=OneHopRoute)
@@ -80,6 +90,25 @@ def create_session(data: SessionIn, run: RunDep, session: SessionDep, response: 
 def add_pair(index: PathId, data: PairIn, run: RunDep, session: SessionDep) -> None:
     """Add one pair (its two clips already uploaded); the participant can label it at once."""
     service.add_pair(session=session, run=run, index=index, data=data)
+
+
+@router.post(
+    "/api/trainer/runs/{run_id}/sessions/{index}/pairs/batch",
+    response_model=PairsOut,
+    tags=["trainer"],
+    responses={
+        **ERUN,
+        409: {"description": "a place holds another pair, or other segments"},
+        413: {"description": "larger than the batch limit, or a pair's segments larger than theirs"},
+        422: {"description": "a position outside the session or named twice, a clip missing, bad segments"},
+    },
+)
+def add_pairs(index: PathId, data: PairsIn, run: RunDep, session: SessionDep) -> PairsOut:
+    """Add a chunk of pairs, each with its segment arrays (``segments``: base64 of the archive that PUT
+    .../pairs/{position}/segments takes) or without, in one request: one token check and one write transaction
+    instead of two requests per pair. All or nothing (the error names the pair refused); idempotent on positions,
+    as the one-pair endpoints are; the archives are checked before the write begins."""
+    return service.add_pairs(session=session, run=run, index=index, pairs=data.pairs)
 
 
 @router.put(

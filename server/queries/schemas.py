@@ -49,6 +49,29 @@ class PairIn(Input):
     true_return1: float | None = None
 
 
+MAX_BATCH_PAIRS = 100
+"""Most pairs in one batch upload (a worker sends a chunk of about ten)."""
+
+
+class PairUploadIn(PairIn):
+    segments: str | None = Field(
+        None,
+        description="base64 of the pair's segment arrays (the archive PUT .../pairs/{position}/segments takes), "
+        "stored before the pair; None: the pair alone",
+    )
+
+
+class PairsIn(Input):
+    """A chunk of pairs, with their segments, uploaded in one request: one token check, one write transaction."""
+
+    pairs: list[PairUploadIn] = Field(min_length=1, max_length=MAX_BATCH_PAIRS)
+
+
+class PairsOut(BaseModel):
+    created: list[int]
+    """The positions whose pair this upload stored (the others were there already: a repeat)."""
+
+
 class TrainedIn(Input):
     """The worker has learned from a session's labels: which loop ran, and the env steps of each stage."""
 

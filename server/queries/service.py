@@ -2,24 +2,28 @@
 
 from __future__ import annotations
 
+import base64
+import binascii
+import functools
 import hashlib
 import hmac
 import os
 import tempfile
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from datetime import timedelta
 from pathlib import Path
 from typing import Any
 
 from fastapi import HTTPException, status
-from sqlalchemy import and_, exists, func, or_, select, update
+from sqlalchemy import and_, bindparam, exists, func, insert, or_, select, update
 from sqlalchemy.engine import CursorResult
 from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session
 
 from server.core.cache import studies
 from server.core.db import autocommit_reads, begin_write, retry_dropped, writes
+from server.core.middleware import MAX_SEGMENT_BYTES
 from server.core.models_base import utcnow
 from server.core.notify import notifier, run_key
 from server.core.security import ParticipantCookie, signed_clip_url
@@ -33,6 +37,8 @@ from server.queries.schemas import (
     LabelOut,
     NextView,
     PairIn,
+    PairsOut,
+    PairUploadIn,
     QueryView,
     RunProgressView,
     SessionIn,
@@ -179,38 +185,32 @@ def add_pair(*, session: Session, run: Run, index: int, data: PairIn) -> bool:
     pair whose place holds uploaded segments of other ids (a pair that can be labelled has its own segments). A
     place without uploaded segments takes the pair (a worker from before the segment upload)."""
     fs = get_session_row(session=session, run=run, index=index)
-    if data.position >= fs.size:
-        raise HTTPException(
-            status.HTTP_422_UNPROCESSABLE_CONTENT, f"position {data.position} outside session of {fs.size}"
-        )
+    _check_place(fs, data.position)
     for sha in (data.clip0, data.clip1):
         if session.get(Clip, sha) is None:
             raise HTTPException(status.HTTP_422_UNPROCESSABLE_CONTENT, f"clip {sha} was not uploaded")
-    stored = session.scalar(select(QueryPair).where(QueryPair.session_id == fs.id, QueryPair.position == data.position))
-    if stored is None:
-        uploaded = session.execute(
-            select(PairSegments.segment0, PairSegments.segment1).where(
-                PairSegments.session_id == fs.id, PairSegments.position == data.position
-            )
-        ).first()
-        if uploaded is not None and tuple(uploaded) != (data.segment0, data.segment1):
-            raise HTTPException(
-                status.HTTP_409_CONFLICT,
-                f"the segments uploaded at position {data.position} of session {index} of run {run.id} are "
-                f"{uploaded[0]}, {uploaded[1]}, not {data.segment0}, {data.segment1}: upload the pair's segments first",
-            )
-        swapped = placement.is_swapped(session=session, run=run, session_index=index, position=data.position)
-        session.add(QueryPair(session_id=fs.id, run_id=run.id, swapped=swapped, **data.model_dump()))
-        run.phase = "waiting for labels"
-        try:
-            session.commit()
-            return True
-        except IntegrityError:  # the same position uploaded concurrently
-            session.rollback()
-            stored = session.scalar(
-                select(QueryPair).where(QueryPair.session_id == fs.id, QueryPair.position == data.position)
-            )
-            assert stored is not None
+    if not _place_pair(session=session, run=run, fs=fs, index=index, data=data):
+        return False
+    try:
+        session.commit()
+        return True
+    except IntegrityError:  # the same position uploaded concurrently
+        session.rollback()
+        stored = session.scalar(
+            select(QueryPair).where(QueryPair.session_id == fs.id, QueryPair.position == data.position)
+        )
+        assert stored is not None
+        _same_pair(stored, data, run=run, index=index)
+        return False
+
+
+def _check_place(fs: FeedbackSession, position: int) -> None:
+    if position >= fs.size:
+        raise HTTPException(status.HTTP_422_UNPROCESSABLE_CONTENT, f"position {position} outside session of {fs.size}")
+
+
+def _same_pair(stored: QueryPair, data: PairIn, *, run: Run, index: int) -> None:
+    """409 unless the stored pair is the one uploaded again."""
     if (stored.segment0, stored.segment1, stored.clip0, stored.clip1) != (
         data.segment0,
         data.segment1,
@@ -222,7 +222,160 @@ def add_pair(*, session: Session, run: Run, index: int, data: PairIn) -> bool:
             f"session {index} of run {run.id} holds another pair at position {data.position} "
             f"(segments {stored.segment0}, {stored.segment1})",
         )
-    return False
+
+
+PAIR_FIELDS = set(PairIn.model_fields)
+"""A pair's columns as uploaded (a batch's items carry their segments besides)."""
+
+
+def _place_pair(
+    *,
+    session: Session,
+    run: Run,
+    fs: FeedbackSession,
+    index: int,
+    data: PairIn,
+    reads: _PlaceReads | None = None,
+    study: Study | None = None,
+) -> bool:
+    """:func:`add_pair`'s rules inside the caller's write transaction (the place and the clips checked): the pair
+    added (True, not yet committed), or the same pair already there (False), or a 409. ``reads``: what the place
+    holds, when the caller read it (a batch reads all its places at once); ``study``: the run's."""
+    reads = reads or _read_places(session, fs, [data.position])
+    stored = reads.pairs.get(data.position)
+    if stored is not None:
+        _same_pair(stored, data, run=run, index=index)
+        return False
+    uploaded = reads.segments.get(data.position)
+    if uploaded is not None and (uploaded[1], uploaded[2]) != (data.segment0, data.segment1):
+        raise HTTPException(
+            status.HTTP_409_CONFLICT,
+            f"the segments uploaded at position {data.position} of session {index} of run {run.id} are "
+            f"{uploaded[1]}, {uploaded[2]}, not {data.segment0}, {data.segment1}: upload the pair's segments first",
+        )
+    if study is None:
+        swapped = placement.is_swapped(session=session, run=run, session_index=index, position=data.position)
+    else:
+        swapped = placement.swapped(study, run=run, session_index=index, position=data.position)
+    values = {"session_id": fs.id, "run_id": run.id, "swapped": swapped, **data.model_dump(include=PAIR_FIELDS)}
+    if reads.bulk:
+        reads.new_pairs.append(values)  # inserted by the caller, all in one statement
+    else:
+        session.add(QueryPair(**values))
+    run.phase = "waiting for labels"
+    return True
+
+
+@dataclass
+class _PlaceReads:
+    """What places of a session hold: their pairs and their uploaded segments' (id, segment0, segment1)."""
+
+    pairs: dict[int, QueryPair]
+    segments: dict[int, tuple[int | None, str, str]]
+    bulk: bool = False
+    """New rows are collected (:attr:`new_pairs`, :attr:`new_segments`) for one INSERT each, not added one by one."""
+    new_pairs: list[dict[str, Any]] = field(default_factory=list)
+    new_segments: list[dict[str, Any]] = field(default_factory=list)
+
+
+def _read_places(session: Session, fs: FeedbackSession, positions: list[int]) -> _PlaceReads:
+    """The pairs and uploaded segments at ``positions`` of session ``fs``: two statements however many places."""
+    pairs = session.scalars(
+        select(QueryPair).where(QueryPair.session_id == fs.id, QueryPair.position.in_(positions))
+    ).all()
+    segs = session.execute(  # the ids only: the stored archives (up to the upload limit each) are not read
+        select(PairSegments.position, PairSegments.id, PairSegments.segment0, PairSegments.segment1).where(
+            PairSegments.session_id == fs.id, PairSegments.position.in_(positions)
+        )
+    ).all()
+    return _PlaceReads({p.position: p for p in pairs}, {r[0]: (r[1], r[2], r[3]) for r in segs})
+
+
+def check_segments(*, session: Session, run: Run, body: bytes, where: str = "") -> segments.SegmentShapes:
+    """The shapes of a pair's segment archive (:func:`server.queries.segments.check`), or a 422 naming what is wrong
+    (``where``: which pair of a batch). Called before any write transaction begins: SQLite's single writer is
+    never held while an archive is read."""
+    study = studies.get(session, run.study_id)
+    length = int(run_config(study, run)["segment_length"])
+    try:
+        return segments.check(body, length=length)
+    except segments.BadSegments as e:
+        raise HTTPException(status.HTTP_422_UNPROCESSABLE_CONTENT, f"{where}segments: {e}") from None
+
+
+def add_pairs(*, session: Session, run: Run, index: int, pairs: list[PairUploadIn]) -> PairsOut:
+    """A chunk of pairs, each with its segment arrays (base64 of the archive :func:`store_segments` takes) or
+    without, in one write transaction with one token check: for each pair in order, what :func:`store_segments`
+    and then :func:`add_pair` do for it. All or nothing: a pair refused (a 422, 409 or 413 naming its position)
+    stores none of the chunk. Idempotent as those are: a repeated chunk (a retry after a lost answer) stores
+    nothing again. The archives are decoded and checked whole before the write transaction begins."""
+    positions = [p.position for p in pairs]
+    if len(set(positions)) != len(positions):
+        raise HTTPException(status.HTTP_422_UNPROCESSABLE_CONTENT, "the batch names a position more than once")
+    checked: list[tuple[segments.SegmentShapes, bytes] | None] = []
+    for p in pairs:
+        if p.segments is None:
+            checked.append(None)
+            continue
+        where = f"pair at position {p.position}: "
+        try:
+            body = base64.b64decode(p.segments, validate=True)
+        except (binascii.Error, ValueError):
+            raise HTTPException(
+                status.HTTP_422_UNPROCESSABLE_CONTENT, f"{where}segments are not base64 (of the .npz archive)"
+            ) from None
+        if len(body) > MAX_SEGMENT_BYTES:
+            raise HTTPException(
+                status.HTTP_413_CONTENT_TOO_LARGE,
+                f"{where}segment arrays larger than {MAX_SEGMENT_BYTES} bytes (compressed)",
+            )
+        checked.append((check_segments(session=session, run=run, body=body, where=where), body))
+    return _store_pairs(session=session, run=run, index=index, pairs=pairs, checked=checked)
+
+
+@run_writes
+def _store_pairs(
+    *,
+    session: Session,
+    run: Run,
+    index: int,
+    pairs: list[PairUploadIn],
+    checked: list[tuple[segments.SegmentShapes, bytes] | None],
+) -> PairsOut:
+    fs = get_session_row(session=session, run=run, index=index)
+    for p in pairs:
+        _check_place(fs, p.position)
+    shas = {sha for p in pairs for sha in (p.clip0, p.clip1)}
+    have = set(session.scalars(select(Clip.sha256).where(Clip.sha256.in_(shas))))
+    for p in pairs:
+        for sha in (p.clip0, p.clip1):
+            if sha not in have:
+                raise HTTPException(
+                    status.HTTP_422_UNPROCESSABLE_CONTENT, f"pair at position {p.position}: clip {sha} was not uploaded"
+                )
+    created = []
+    reads = _read_places(session, fs, [p.position for p in pairs])
+    reads.bulk = True
+    study = studies.get(session, run.study_id)
+    try:
+        for p, seg in zip(pairs, checked, strict=True):
+            if seg is not None:
+                _put_segments(session=session, run=run, fs=fs, index=index, position=p.position,
+                              ids=(p.segment0, p.segment1), shapes=seg[0], body=seg[1], reads=reads)  # fmt: skip
+            if _place_pair(session=session, run=run, fs=fs, index=index, data=p, reads=reads, study=study):
+                created.append(p.position)
+        if reads.new_segments:
+            session.execute(insert(PairSegments), reads.new_segments)
+        if reads.new_pairs:
+            session.execute(insert(QueryPair), reads.new_pairs)
+        session.commit()
+    except IntegrityError:  # the same places uploaded concurrently (the run's row lock makes this all but moot)
+        session.rollback()
+        raise HTTPException(
+            status.HTTP_409_CONFLICT,
+            f"pairs of session {index} of run {run.id} were uploaded concurrently; upload them again",
+        ) from None
+    return PairsOut(created=created)
 
 
 def store_segments(
@@ -236,12 +389,7 @@ def store_segments(
     whose pair names other segments is a 409. While no pair exists at the place, the latest upload replaces what
     is there (ids and arrays: it comes from the run's current token holder, and no pair, so no label, ever named
     the old ones). (The body's size limit is the middleware's: :mod:`server.core.middleware`.)"""
-    study = studies.get(session, run.study_id)
-    length = int(run_config(study, run)["segment_length"])
-    try:
-        shapes = segments.check(body, length=length)
-    except segments.BadSegments as e:
-        raise HTTPException(status.HTTP_422_UNPROCESSABLE_CONTENT, f"segments: {e}") from None
+    shapes = check_segments(session=session, run=run, body=body)
     return _store_checked_segments(
         session=session, run=run, index=index, position=position, ids=(segment0, segment1), shapes=shapes, body=body
     )
@@ -259,24 +407,45 @@ def _store_checked_segments(
     body: bytes,
 ) -> bool:
     fs = get_session_row(session=session, run=run, index=index)
-    if position >= fs.size:
-        raise HTTPException(status.HTTP_422_UNPROCESSABLE_CONTENT, f"position {position} outside session of {fs.size}")
-    pair = session.execute(
-        select(QueryPair.segment0, QueryPair.segment1).where(
-            QueryPair.session_id == fs.id, QueryPair.position == position
-        )
-    ).first()
-    if pair is not None and tuple(pair) != ids:
+    _check_place(fs, position)
+    changed = _put_segments(
+        session=session, run=run, fs=fs, index=index, position=position, ids=ids, shapes=shapes, body=body
+    )
+    try:
+        session.commit()
+    except IntegrityError:  # the same place uploaded concurrently: the run's lock and hold() ended with the
+        session.rollback()  # rollback, so nothing is written here; the worker's retry enters again cleanly
         raise HTTPException(
             status.HTTP_409_CONFLICT,
-            f"session {index} of run {run.id} holds a pair of segments {pair[0]}, {pair[1]} at position "
+            f"segments of session {index} position {position} of run {run.id} were uploaded concurrently; "
+            "upload them again",
+        ) from None
+    return changed
+
+
+def _put_segments(
+    *,
+    session: Session,
+    run: Run,
+    fs: FeedbackSession,
+    index: int,
+    position: int,
+    ids: tuple[str, str],
+    shapes: segments.SegmentShapes,
+    body: bytes,
+    reads: _PlaceReads | None = None,
+) -> bool:
+    """:func:`store_segments`'s rules inside the caller's write transaction (the place checked): whether anything
+    was written (not yet committed), or a 409. ``reads``: what the place holds, when the caller read it."""
+    reads = reads or _read_places(session, fs, [position])
+    pair = reads.pairs.get(position)
+    if pair is not None and (pair.segment0, pair.segment1) != ids:
+        raise HTTPException(
+            status.HTTP_409_CONFLICT,
+            f"session {index} of run {run.id} holds a pair of segments {pair.segment0}, {pair.segment1} at position "
             f"{position}, not {ids[0]}, {ids[1]}",
         )
-    stored = session.execute(  # the ids only: the stored archive (up to the upload limit) is not read
-        select(PairSegments.id, PairSegments.segment0, PairSegments.segment1).where(
-            PairSegments.session_id == fs.id, PairSegments.position == position
-        )
-    ).first()
+    stored = reads.segments.get(position)
     values = {
         "segment0": ids[0],
         "segment1": ids[1],
@@ -287,19 +456,14 @@ def _store_checked_segments(
         "data": body,
     }
     if stored is None:
-        session.add(PairSegments(run_id=run.id, session_id=fs.id, position=position, **values))
-        try:
-            session.commit()
-        except IntegrityError:  # the same place uploaded concurrently: the run's lock and hold() ended with the
-            session.rollback()  # rollback, so nothing is written here; the worker's retry enters again cleanly
-            raise HTTPException(
-                status.HTTP_409_CONFLICT,
-                f"segments of session {index} position {position} of run {run.id} were uploaded concurrently; "
-                "upload them again",
-            ) from None
+        row = {"run_id": run.id, "session_id": fs.id, "position": position, **values}
+        if reads.bulk:
+            reads.new_segments.append(row)
+        else:
+            session.add(PairSegments(**row))
+        reads.segments[position] = (None, ids[0], ids[1])  # inserted at the commit
         return True
     if pair is not None:  # the pair names these segments: what it was labelled against is kept
-        session.commit()
         return False
     changed: CursorResult[Any] = session.execute(  # type: ignore[assignment]
         update(PairSegments)
@@ -309,7 +473,7 @@ def _store_checked_segments(
         )
         .values(**values)
     )
-    session.commit()
+    reads.segments[position] = (stored[0], ids[0], ids[1])
     return bool(changed.rowcount)  # the same archive again: nothing changed (204)
 
 
@@ -411,12 +575,10 @@ def check_session_nonce(participant: Participant | None, nonce: str) -> Particip
     return participant
 
 
-def load_participant(
-    *, session: Session, participant_id: int, nonce: str | None = None, query_id: int | None = None
-) -> ParticipantState:
-    """The participant (their cookie's nonce checked when given: 401), their current run and its current session,
-    and with ``query_id`` that pair if it is the run's, in one statement (the run's ``session_count`` names the
-    current session: no ORDER BY over the sessions)."""
+@functools.cache
+def _participant_statement(with_pair: bool) -> Any:
+    """:func:`load_participant`'s statement, built once (bind parameters ``pid`` and, ``with_pair``, ``qid``): a
+    request pays SQLAlchemy a cache lookup for it, not building it again."""
     q = (
         select(Participant, Run, FeedbackSession)
         .outerjoin(Run, Run.id == current_run_id(Participant.id))
@@ -424,18 +586,31 @@ def load_participant(
             FeedbackSession,
             and_(FeedbackSession.run_id == Run.id, FeedbackSession.index == Run.session_count - 1),
         )
-        .where(Participant.id == participant_id)
+        .where(Participant.id == bindparam("pid"))
     )
-    if query_id is not None:
-        q = q.add_columns(QueryPair).outerjoin(QueryPair, and_(QueryPair.id == query_id, QueryPair.run_id == Run.id))
-    row = session.execute(q).first()
+    if with_pair:
+        q = q.add_columns(QueryPair).outerjoin(
+            QueryPair, and_(QueryPair.id == bindparam("qid"), QueryPair.run_id == Run.id)
+        )
+    return q
+
+
+def load_participant(
+    *, session: Session, participant_id: int, nonce: str | None = None, query_id: int | None = None
+) -> ParticipantState:
+    """The participant (their cookie's nonce checked when given: 401), their current run and its current session,
+    and with ``query_id`` that pair if it is the run's, in one statement (the run's ``session_count`` names the
+    current session: no ORDER BY over the sessions)."""
+    with_pair = query_id is not None
+    params = {"pid": participant_id, "qid": query_id} if with_pair else {"pid": participant_id}
+    row = session.execute(_participant_statement(with_pair), params).first()
     if row is None:
         raise HTTPException(status.HTTP_401_UNAUTHORIZED, "participant session refers to no participant")
     parts: tuple[Any, ...] = tuple(row)
     participant, run, fs = parts[0], parts[1], parts[2]
     if nonce is not None:
         check_session_nonce(participant, nonce)
-    return ParticipantState(participant=participant, run=run, fs=fs, pair=parts[3] if query_id is not None else None)
+    return ParticipantState(participant=participant, run=run, fs=fs, pair=parts[3] if with_pair else None)
 
 
 def sign_clips(view: NextView, *, settings: Settings, participant_id: int) -> NextView:
@@ -518,13 +693,7 @@ def next_for(
         return NextView(
             state="session_end", behaviour_clips=clips, labels_given=labels_given, progress=_progress(session, run)
         )
-    pending = session.scalars(
-        select(QueryPair)
-        .outerjoin(Label, Label.query_id == QueryPair.id)
-        .where(QueryPair.session_id == fs.id, Label.id.is_(None))
-        .order_by(QueryPair.position)
-        .limit(2)
-    ).all()
+    pending = session.scalars(_pending_statement(), {"sid": fs.id}).all()
     if not pending:  # the next pair is still rendering
         return NextView(state="preparing", progress=_progress(session, run), labels_given=labels_given)
     return NextView(
@@ -532,6 +701,18 @@ def next_for(
         query=_view(pending[0], fs),
         labels_given=labels_given,
         next_query=_view(pending[1], fs) if len(pending) > 1 else None,
+    )
+
+
+@functools.cache
+def _pending_statement() -> Any:
+    """The first two unlabelled pairs of session ``sid``, built once (as :func:`_participant_statement`)."""
+    return (
+        select(QueryPair)
+        .outerjoin(Label, Label.query_id == QueryPair.id)
+        .where(QueryPair.session_id == bindparam("sid"), Label.id.is_(None))
+        .order_by(QueryPair.position)
+        .limit(2)
     )
 
 

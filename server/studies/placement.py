@@ -19,7 +19,11 @@ from server.studies.models import Study
 
 
 def is_swapped(*, session: Session, run: Run, session_index: int, position: int) -> bool:
-    study = session.get(Study, run.study_id)
+    return swapped(session.get(Study, run.study_id), run=run, session_index=session_index, position=position)
+
+
+def swapped(study: Study | None, *, run: Run, session_index: int, position: int) -> bool:
+    """:func:`is_swapped` with the run's study at hand (a batch of pairs draws for each of its pairs)."""
     if study is None or not study.randomise_placement:
         return False
     key = f"{study.assignment_seed}:{run.participant_id}:{run.sequence}:{session_index}:{position}"

@@ -183,3 +183,43 @@ def test_hot_path_statements_stay_within_budget_whatever_the_tables_hold(client,
         client.get("/api/me/next")
         client.post("/api/me/labels", json={"query_id": q["query_id"] + 1, "choice": "right", "response_ms": 700})
     assert not [s for s in seen if "count(" in s.lower()], seen
+
+
+BATCH_BUDGET = {"sqlite": 11, "postgresql": 12}
+"""Statements (PostgreSQL: round trips) of one batch upload of pairs with their segments, whatever its size: the
+run token's check (SQLite: with its read's BEGIN; PostgreSQL: psycopg's BEGIN and COMMIT), the write's BEGIN, the
+token held again (the run's row locked), the session, the clips (one IN), the places' pairs and segments (two INs),
+the run's phase, the segments' and the pairs' inserts (one executemany each however many rows), COMMIT (SQLite's
+is not a cursor statement). The one-pair endpoints cost about ten per pair."""
+
+
+@pytest.mark.parametrize("pairs", [1, 10])
+def test_a_batch_upload_costs_the_same_statements_for_one_pair_as_for_ten(client, app, db_url, pairs, monkeypatch):
+    """The batch upload's statements do not grow with its pairs (the one-pair endpoints: several per pair)."""
+    monkeypatch.setattr(studies, "ttl_s", 3600.0)  # the study is read once per process, not per request
+    import base64
+
+    from tests.server.conftest import fake_mp4
+    from tests.server.test_release import arrays, npz
+
+    db = "sqlite" if db_url.startswith("sqlite") else "postgresql"
+    assert client.post("/api/admin/studies", json=study_body(queries_per_session=11), headers=ADMIN).status_code == 201
+    enter(client, "alice")
+    run = claim(client)
+    h = {"Authorization": f"Bearer {run['token']}"}
+    base = f"/api/trainer/runs/{run['run_id']}"
+    assert client.post(f"{base}/sessions", json={"index": 0, "step": 1, "size": 11}, headers=h).status_code == 201
+    shas = []
+    for k in range(2):
+        sha, body = fake_mp4(300 + k)
+        assert client.put(f"{base}/clips/{sha}", content=body, headers=h).status_code == 204
+        shas.append(sha)
+    segments = base64.b64encode(npz(arrays(1))).decode()
+    batch = [{"position": k, "segment0": f"e{k}:t0", "segment1": f"e{k}:t5", "clip0": shas[0], "clip1": shas[1],
+              "segments": segments} for k in range(pairs + 1)]  # fmt: skip
+    warm = {"pairs": [{**batch.pop(), "position": 10}]}  # the study read into the process's cache
+    assert client.post(f"{base}/sessions/0/pairs/batch", json=warm, headers=h).status_code == 200
+    with counting(app) as seen:
+        r = client.post(f"{base}/sessions/0/pairs/batch", json={"pairs": batch}, headers=h)
+    assert r.status_code == 200 and r.json()["created"] == list(range(pairs)), r.text
+    assert len(seen) <= BATCH_BUDGET[db], seen

@@ -6,6 +6,7 @@ rides out a server restart; 4xx answers raise :class:`ApiError` at once.
 
 from __future__ import annotations
 
+import base64
 import logging
 import time
 from pathlib import Path
@@ -14,6 +15,10 @@ from typing import Any
 import httpx
 
 log = logging.getLogger(__name__)
+BATCH_PAIRS = 50
+"""Most pairs :meth:`RunClient.add_pairs` sends in one request (the server takes up to 100)."""
+BATCH_BYTES = 8_000_000
+"""Most bytes of base64-encoded segment arrays it sends in one request (the server takes bodies up to 16 MB)."""
 
 
 class ApiError(RuntimeError):
@@ -87,6 +92,7 @@ class RunClient:
         self._auth = {"Authorization": f"Bearer {token}"}
         self._base = f"/api/trainer/runs/{run_id}"
         self._warned_no_segments = False
+        self._no_batches = False
 
     def _call(self, method: str, path: str, headers: dict[str, str] | None = None, **kw: Any) -> httpx.Response:
         h = {**self._auth, **(headers or {})}
@@ -110,6 +116,42 @@ class RunClient:
 
     def add_pair(self, index: int, pair: dict[str, Any]) -> None:
         self._call("POST", f"/sessions/{index}/pairs", json=pair)
+
+    def add_pairs(self, index: int, pairs: list[tuple[dict[str, Any], bytes | None]]) -> None:
+        """Upload pairs, each with its segment arrays (an ``np.savez_compressed`` archive, or None), in as few requests
+        as the batch limits allow (:data:`BATCH_PAIRS`, :data:`BATCH_BYTES`): one token check and one write
+        transaction on the server per request instead of two requests per pair. Each request is all or nothing and
+        idempotent, so a retry after a lost answer stores nothing twice. A server from before the batch upload (a
+        plain 404 "Not Found") gets the pairs one by one (:meth:`put_segments` then :meth:`add_pair`)."""
+        batch: list[dict[str, Any]] = []
+        size = 0
+        for pair, body in pairs:
+            encoded = None if body is None else base64.b64encode(body).decode("ascii")
+            n = len(encoded or "")
+            if batch and (len(batch) >= BATCH_PAIRS or size + n > BATCH_BYTES):
+                self._send_pairs(index, batch)
+                batch, size = [], 0
+            batch.append({**pair, "segments": encoded})
+            size += n
+        if batch:
+            self._send_pairs(index, batch)
+
+    def _send_pairs(self, index: int, batch: list[dict[str, Any]]) -> None:
+        if not self._no_batches:
+            try:
+                self._call("POST", f"/sessions/{index}/pairs/batch", json={"pairs": batch})
+                return
+            except ApiError as e:
+                if e.status not in (404, 405) or e.detail not in ("Not Found", "Method Not Allowed"):
+                    raise
+                self._no_batches = True
+                log.warning("the server takes no batches of pairs (an older server): pairs go up one by one")
+        for item in batch:
+            pair = {k: v for k, v in item.items() if k != "segments"}
+            if item["segments"] is not None:
+                body = base64.b64decode(item["segments"])
+                self.put_segments(index, pair["position"], pair["segment0"], pair["segment1"], body)
+            self.add_pair(index, pair)
 
     def put_segments(self, index: int, position: int, segment0: str, segment1: str, body: bytes) -> bool:
         """Upload the arrays of a pair's two segments (an ``np.savez_compressed`` archive) before the pair itself;

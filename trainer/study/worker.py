@@ -118,19 +118,30 @@ class RemoteTeacher:
                 "true_return1": float(r1[pos]),
             }
 
+        # pairs go up with their segments' arrays (a pair a participant can label has them on the server: a release
+        # needs them), as many at a time as are ready: one request and one write transaction on the server each
+        ready: list[tuple[dict[str, Any], bytes | None]] = []
+
         def add(pos: int, clip0: str, clip1: str) -> None:
-            # the segments' arrays first: a pair a participant can label has them on the server (a release needs them)
-            self.run.put_segments(session.index, pos, ids[pos][0], ids[pos][1], segment_arrays(session, pos))
-            self.run.add_pair(session.index, pair(pos, clip0, clip1))
+            ready.append((pair(pos, clip0, clip1), segment_arrays(session, pos)))
+
+        def flush() -> None:
+            if ready:
+                self.run.add_pairs(session.index, ready)
+                ready.clear()
+                session.first_pair_up.set()
 
         if self.pool is None:  # an oracle-only study: nothing is rendered (only the oracle labeller answers)
             sha = self.placeholder_clip()
             for position in range(on_server, m):
                 if position == m - 1 and len(session.behaviour_states) >= 2:
+                    flush()  # the pairs before it first
                     success = [float(x) for x in session.behaviour_success[-2:]]
                     self.run.add_behaviour(session.index, [sha, sha], success)
                 add(position, sha, sha)
-                session.first_pair_up.set()
+                if position == on_server:
+                    flush()  # the first pair at once: the participant starts with it
+            flush()
             return
         reqs = [
             PairRequest(
@@ -161,15 +172,24 @@ class RemoteTeacher:
         # pairs go up in position order, so a resumed session needs only those from ``on_server`` on
         todo = [i for i, pos in enumerate(slots) if pos is None or pos >= on_server]
         reqs, slots = [reqs[i] for i in todo], [slots[i] for i in todo]
-        for pos, rendered in zip(slots, self.pool.iter_session(reqs, self.clip_dir), strict=True):
+        futures = self.pool.render_session(reqs, self.clip_dir)
+        for k, (pos, future) in enumerate(zip(slots, futures, strict=True)):
+            try:
+                rendered = future.result()
+            except BaseException:
+                flush()  # what was rendered before goes up
+                raise
             self.run.put_clip(rendered.clip0, rendered.sha256_0)
             self.run.put_clip(rendered.clip1, rendered.sha256_1)
             if pos is None:
+                flush()  # the pairs before it first
                 success = [float(x) for x in session.behaviour_success[-2:]]
                 self.run.add_behaviour(session.index, [rendered.sha256_0, rendered.sha256_1], success)
                 continue
             add(pos, rendered.sha256_0, rendered.sha256_1)
-            session.first_pair_up.set()
+            if k + 1 == len(futures) or not futures[k + 1].done():
+                flush()  # nothing more is ready: what is goes up now, no pair waits for a render
+        flush()
 
     def render_settings(self) -> dict[str, Any] | None:
         """How this worker renders the session's clips (the server keeps them with the session; a release names
