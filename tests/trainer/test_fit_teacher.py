@@ -21,6 +21,7 @@ import pytest
 
 from trainer.config import TrainConfig, resolve
 from trainer.lab.fit_teacher import FitTeacherOptions, fit_teacher_command
+from trainer.lab.sweep import plan, state_of
 from trainer.lab.teacher_likelihood import (
     Pairs,
     best_eps,
@@ -30,7 +31,6 @@ from trainer.lab.teacher_likelihood import (
     lapse_profile,
     log_likelihood,
 )
-from trainer.lab.sweep import plan, state_of
 from trainer.pebble import train
 from trainer.rundir import check_run_dir, run_config
 from trainer.teachers import ScriptedTeacher, TeacherParams, load_fitted, load_fitted_teacher, make_teacher
