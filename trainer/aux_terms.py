@@ -257,6 +257,24 @@ class TermState:
         pool = (sd or {}).get("surf_pool")
         self.surf_pool = None if pool is None else PersistentPairPool.from_state_dict(pool)
 
+    def fit_config(self, cfg: TrainConfig) -> None:
+        """Check a restored pool against the resumed run's settings: its segments' stored length must be what
+        ``--segment-length`` and ``--surf-crop`` give now (else ValueError naming them; nothing is changed), and it
+        takes the run's ``--surf-pool-size`` (a smaller one drops the oldest pairs, as the pool does when full)."""
+        pool = self.surf_pool
+        if pool is None or cfg.algo != "surf":
+            return
+        stored = cfg.segment_length + (2 * SURF_CROP if cfg.surf_crop else 0)
+        if pool.length != stored:
+            raise ValueError(
+                f"the checkpoint's SURF pool holds {pool.length}-step segments, but --segment-length "
+                f"{cfg.segment_length} with --surf-crop {cfg.surf_crop} stores {stored}-step ones: resume with the "
+                "settings the run was started with"
+            )
+        pool.capacity = cfg.surf_pool_size
+        if pool._x is not None and pool.size > pool.capacity:
+            pool._x = pool._x[:, -pool.capacity :].contiguous()
+
 
 def temporal_crop_masks(
     shape: tuple[int, ...], stored: int, length: int, crop: int, generator: torch.Generator

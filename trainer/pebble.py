@@ -490,6 +490,7 @@ def open_run(cfg: TrainConfig, teacher: Teacher | AsyncTeacher | None, on_progre
     run_dir.mkdir(parents=True, exist_ok=True)
     if cfg.resume and (run_dir / "checkpoint.pt").exists():
         state, pending = load_checkpoint(run_dir, learner, term_state)  # SURF's pool too (none in old checkpoints)
+        term_state.fit_config(cfg)  # a pool of other segment lengths is refused here, before any file changes
         if pending is not None:
             pending.resumed = True  # the killed worker may not have uploaded all its pairs
         truncate_rows(run_dir / "metrics.csv", METRIC_COLUMNS, state.metrics_rows)

@@ -265,6 +265,13 @@ def test_smoke_protocol_generates_trains_evaluates_and_reports(tmp_path, capsys)
     assert table_lines(report_only(smoke(tmp_path)).read_text()) == table_lines(text)
 
 
+def strip_dmc_options(bench_json) -> None:
+    """Make ``bench_json`` look like one written before the ``dmc_sac_*`` options were added."""
+    meta = json.loads(bench_json.read_text())
+    meta["options"] = {k: v for k, v in meta["options"].items() if not k.startswith("dmc_sac_")}
+    bench_json.write_text(json.dumps(meta))
+
+
 def test_a_stopped_bench_goes_on_where_it_was(tmp_path):
     import io
 
@@ -281,6 +288,12 @@ def test_a_stopped_bench_goes_on_where_it_was(tmp_path):
         w = csv.DictWriter(f, fieldnames=fields)
         w.writeheader()
         w.writerows(kept)
+    # and as a run made before the dmc_sac_* options existed recorded its options (they take their defaults)
+    strip_dmc_options(tmp_path / "out" / "bench.json")
+    levels = json.loads((tmp_path / "out" / "bench.json").read_text())["data"]
+    # the finished job's level figures come from bench.json: its data are not generated again to fill them
+    (seed0,) = (tmp_path / "cache").glob("window-open-goal-observable-s0-*.npz")
+    seed0.unlink()
     log = io.StringIO()
     run_bench(opts, log=log)
     lines = log.getvalue().splitlines()
@@ -288,6 +301,7 @@ def test_a_stopped_bench_goes_on_where_it_was(tmp_path):
         "[2/2] window-open seed 1"
     )
     assert summary_without_wall(path) == full
+    assert not seed0.exists() and json.loads((tmp_path / "out" / "bench.json").read_text())["data"] == levels
     # other settings: the earlier rows do not count
     log = io.StringIO()
     run_bench(smoke(tmp_path, methods="pebble,adloss", reward_epochs=1), log=log)
@@ -506,12 +520,31 @@ def test_runs_split_by_task_merge_into_the_report_of_one_run(tmp_path):
         run_bench(smoke(tmp_path, "x", merge=f"{tmp_path / 'a'},{tmp_path / 'b'}"), log=io.StringIO())
 
 
+def test_runs_split_by_seed_merge_with_every_seeds_levels_also_from_an_old_bench_json(tmp_path):
+    import io
+
+    whole = run_bench(smoke(tmp_path, "whole", methods="pebble,adloss-norm"), log=io.StringIO()).read_text()
+    run_bench(smoke(tmp_path, "a", methods="pebble,adloss-norm", seeds=1), log=io.StringIO())
+    run_bench(smoke(tmp_path, "b", methods="pebble,adloss-norm", seeds=1, first_seed=1), log=io.StringIO())
+    strip_dmc_options(tmp_path / "a" / "bench.json")  # one source from before the dmc_sac_* options
+    text = report_only(smoke(tmp_path, "merged", merge=f"{tmp_path / 'a'},{tmp_path / 'b'}")).read_text()
+    assert table_lines(text) == table_lines(whole)
+    assert summary_without_wall(tmp_path / "merged" / "summary.csv") == summary_without_wall(
+        tmp_path / "whole" / "summary.csv"
+    )
+    got = json.loads((tmp_path / "merged" / "bench.json").read_text())["data"]["window-open"]
+    want = json.loads((tmp_path / "whole" / "bench.json").read_text())["data"]["window-open"]
+    assert sorted(got["return"]) == ["0", "1"] and got == want  # both sources' seeds, not the last one's
+
+
 # ---------------------------------------------------------------------------------------------------------------
 # DMC quadruped: data from checkpoints of a SAC run on the true reward
 # ---------------------------------------------------------------------------------------------------------------
 
 QUADRUPED = "quadruped-lift-front-right-leg"
-TINY_SAC = dict(dmc_sac_checkpoints="60,120", dmc_sac_seed_steps=50, dmc_sac_hidden=16, dmc_sac_depth=1,
+# the quadruped's episodes are 500 steps and rows get their reward at episode ends, so the first update is at
+# step 501: both checkpoints come after it (20 and 60 updates), so they are two trained, different actors
+TINY_SAC = dict(dmc_sac_checkpoints="520,560", dmc_sac_seed_steps=500, dmc_sac_hidden=16, dmc_sac_depth=1,
                 dmc_sac_batch=16)  # fmt: skip
 
 
@@ -523,24 +556,28 @@ def test_dmc_smoke_trains_sac_then_generates_trains_evaluates_and_reports(tmp_pa
     report = run_bench(opts, log=log)
     lines = log.getvalue().splitlines()
     # the SAC run first, with progress lines (steps/s, time left), then one line per seed with the level returns
-    assert lines[0].startswith(f"SAC on {QUADRUPED}'s true reward") and "checkpoints at 60, 120" in lines[0]
-    assert f"SAC {QUADRUPED}: step 120/120," in lines[1] and "env steps/s" in lines[1] and "min left" in lines[1]
-    assert lines[2].startswith(f"[1/2] {QUADRUPED} seed 0 (generated data, mean true return per level sac-120 ")
+    assert lines[0].startswith(f"SAC on {QUADRUPED}'s true reward") and "checkpoints at 520, 560" in lines[0]
+    assert f"SAC {QUADRUPED}: step 560/560," in lines[1] and "env steps/s" in lines[1] and "min left" in lines[1]
+    assert lines[2].startswith(f"[1/2] {QUADRUPED} seed 0 (generated data, mean true return per level sac-560 ")
     assert lines[3].startswith(f"[2/2] {QUADRUPED} seed 1 (generated data,") and len(lines) == 4
     cache = tmp_path / "cache"
     assert len(list(cache.glob("sac-*.pt"))) == 1 and len(list(cache.glob(f"{QUADRUPED}-*.npz"))) == 2
+    assert not list(cache.glob("*.tmp.*"))
+    actors = torch.load(next(cache.glob("sac-*.pt")), weights_only=True)["actors"]
+    assert not all(torch.equal(actors[520][k], actors[560][k]) for k in actors[560])  # the updates ran
     rows = summary_without_wall(tmp_path / "out" / "summary.csv")
     assert len(rows) == 3 * 2 * 2 and all(0 <= float(r["accuracy"]) <= 1 for r in rows)
     assert all(r["labels"] == r["budget"] for r in rows)
     meta = json.loads((tmp_path / "out" / "bench.json").read_text())
     sac = meta["dmc_sac"][QUADRUPED]
-    assert (sac["checkpoints"], sac["hidden"], sac["depth"], sac["cached"]) == ([60, 120], 16, 1, False)
-    assert sac["steps_per_s"] > 0 and set(sac["train_return_at"]) == {"60", "120"}
-    levels = ["sac-120", "sac-60", "sac-120-mix-0.5", "random"]
+    assert (sac["checkpoints"], sac["hidden"], sac["depth"], sac["cached"]) == ([520, 560], 16, 1, False)
+    assert sac["steps_per_s"] > 0 and set(sac["train_return_at"]) == {"520", "560"}
+    assert all(math.isfinite(v) for v in sac["train_return_at"].values())  # an episode had ended
+    levels = ["sac-560", "sac-520", "sac-560-mix-0.5", "random"]
     assert meta["data"][QUADRUPED]["levels"] == levels and set(meta["data"][QUADRUPED]["return"]) == {"0", "1"}
     text = report.read_text()
     for heading in (f"## {QUADRUPED}", "the stochastic policies of one SAC run on the true reward",
-                    "| sac-120-mix-0.5 |", "### success AUC", "Paired against pebble (accuracy)"):  # fmt: skip
+                    "| sac-560-mix-0.5 |", "### success AUC", "Paired against pebble (accuracy)"):  # fmt: skip
         assert heading in text, heading
     assert "Meta-World observation mode" not in text
     assert (tmp_path / "out" / f"curves-{QUADRUPED}.png").read_bytes()[:4] == b"\x89PNG"
@@ -557,7 +594,7 @@ def test_dmc_smoke_trains_sac_then_generates_trains_evaluates_and_reports(tmp_pa
 def test_dmc_data_is_fixed_by_its_seed_keyed_by_the_sac_run_and_never_repeats_a_segment(tmp_path):
     from trainer.lab.reward_data import DMCDataSpec, SACDataSpec, load_or_train_sac
 
-    sac = SACDataSpec(QUADRUPED, checkpoints=(60, 120), seed_steps=50, hidden=16, depth=1, batch_size=16)
+    sac = SACDataSpec(QUADRUPED, checkpoints=(520, 560), seed_steps=500, hidden=16, depth=1, batch_size=16)
     spec = DMCDataSpec(QUADRUPED, 3, sac, episode_length=30, per_level=2, test_per_level=2, k=2)
     data, cached = load_or_generate(spec, tmp_path)
     assert not cached and data.obs.shape == (4 * 4 + 2, 30, 78) and data.act.shape == (18, 30, 12)
@@ -565,7 +602,10 @@ def test_dmc_data_is_fixed_by_its_seed_keyed_by_the_sac_run_and_never_repeats_a_
     # a fresh SAC run and fresh data (no cache) are the same, bit for bit: the seeds fix both
     run_a, _ = load_or_train_sac(sac, None)
     run_b, hit = load_or_train_sac(sac, tmp_path)
-    assert hit and all(torch.equal(run_a["actors"][120][k], run_b["actors"][120][k]) for k in run_a["actors"][120])
+    assert hit and all(torch.equal(run_a["actors"][560][k], run_b["actors"][560][k]) for k in run_a["actors"][560])
+    # ... and it trained: the two kept actors differ (60 updates against 20), after a finished episode
+    assert not all(torch.equal(run_a["actors"][520][k], run_a["actors"][560][k]) for k in run_a["actors"][560])
+    assert all(math.isfinite(v) for v in run_a["log"]["train_return_at"].values())
     fresh, _ = load_or_generate(spec, None)
     assert np.array_equal(fresh.obs, data.obs) and np.array_equal(fresh.reward, data.reward)
     # the cache key holds everything that determines the data: another SAC setting is another file
@@ -597,7 +637,58 @@ def test_dmc_options_are_checked_with_the_option_named():
 
     with pytest.raises(ValueError, match="--dmc-sac-checkpoints must be positive and strictly increasing"):
         check_options(RewardBenchOptions(tasks=QUADRUPED, dmc_sac_checkpoints="200,100"))
-    with pytest.raises(ValueError, match="SAC seed steps must be in"):
+    with pytest.raises(ValueError, match=r"--dmc-sac-seed-steps must be in \(0, 100\)"):
         check_options(RewardBenchOptions(tasks=QUADRUPED, dmc_sac_checkpoints="100", dmc_sac_seed_steps=100))
+    # checkpoints before the first update (step 501 here: 500-step episodes, rewards at episode ends) are the
+    # initial actor: all of them, or two of them, are refused; one, then trained ones, is fine
+    for bad in ("100,200,400", "100,400,900", "300,500"):
+        with pytest.raises(ValueError, match=rf"--dmc-sac-checkpoints {bad}: the SAC run's first update is at env "
+                                             r"step 501 .* would all be its initial actor"):  # fmt: skip
+            check_options(RewardBenchOptions(tasks=QUADRUPED, dmc_sac_checkpoints=bad, dmc_sac_seed_steps=50))
+    check_options(RewardBenchOptions(tasks=QUADRUPED, dmc_sac_checkpoints="100,501", dmc_sac_seed_steps=50))
+    with pytest.raises(ValueError, match="first update is at env step 2001"):
+        check_options(
+            RewardBenchOptions(tasks=QUADRUPED, dmc_sac_checkpoints="1000,1500,3000", dmc_sac_seed_steps=2000)
+        )
+    for option, kw in (("--dmc-sac-hidden", {"dmc_sac_hidden": 0}), ("--dmc-sac-depth", {"dmc_sac_depth": -1}),
+                       ("--dmc-sac-batch", {"dmc_sac_batch": 0}), ("--dmc-sac-lr", {"dmc_sac_lr": 0.0})):  # fmt: skip
+        with pytest.raises(ValueError, match=f"{option} must be positive"):
+            check_options(RewardBenchOptions(tasks=QUADRUPED, **kw))
+    # the episode is the env's 500 steps at most: refused here, before the SAC run
+    with pytest.raises(ValueError, match=f"--episode-length 501 exceeds the {QUADRUPED} env's 500 steps"):
+        check_options(RewardBenchOptions(tasks=QUADRUPED, episode_length=501))
     with pytest.raises(ValueError, match=r"reward bench task must be one of .*quadruped-lift-front-right-leg"):
         check_options(RewardBenchOptions(tasks="quadruped-walk"))
+
+
+def test_processes_sharing_a_cache_train_the_sac_run_once_and_never_leave_a_partial_file(tmp_path, monkeypatch):
+    import io
+    import threading
+    import time
+
+    from trainer.lab import reward_data
+    from trainer.lab.reward_data import SACDataSpec, load_or_train_sac
+
+    spec = SACDataSpec(QUADRUPED, checkpoints=(520, 560), seed_steps=500, hidden=16, depth=1, batch_size=16)
+    calls = []
+
+    def slow_train(s, log=None):  # stands in for the 17-minute run; what it returns is written and read back
+        calls.append(s)
+        time.sleep(0.5)
+        return {"actors": {560: {"w": torch.arange(3.0)}}, "log": {"wall_s": 0.5}}
+
+    monkeypatch.setattr(reward_data, "train_sac", slow_train)
+    got: list = [None, None]
+
+    def one(i):  # each call opens the lock file itself, as another process would (flock is per open file)
+        got[i] = load_or_train_sac(spec, tmp_path, log=io.StringIO())
+
+    threads = [threading.Thread(target=one, args=(i,)) for i in range(2)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    assert len(calls) == 1  # the second waited for the first and read its file
+    assert sorted(cached for _, cached in got) == [False, True]
+    assert all(torch.equal(r["actors"][560]["w"], torch.arange(3.0)) for r, _ in got)
+    assert [p.name for p in tmp_path.iterdir() if p.suffix == ".pt"] == [f"{spec.key()}.pt"]  # no temporary left

@@ -91,6 +91,28 @@ def test_pool_state_dict_round_trip_by_hand():
     assert old.surf_pool is None
 
 
+def test_a_restored_pool_takes_the_resumed_runs_capacity_and_refuses_another_segment_length(tmp_path):
+    def restored(capacity=3, **kw) -> TermState:
+        pool = PersistentPairPool(capacity=3, length=10)
+        pool._x = torch.arange(2 * 3 * 10, dtype=torch.float32).reshape(2, 3, 10, 1)
+        state = TermState()
+        state.load_state_dict(TermState(surf_pool=pool).state_dict())
+        state.fit_config(surf_cfg(tmp_path, surf_pool_size=capacity, **kw))
+        return state
+
+    x = torch.arange(2 * 3 * 10, dtype=torch.float32).reshape(2, 3, 10, 1)
+    bigger = restored(capacity=5).surf_pool
+    assert bigger is not None and bigger.capacity == 5 and torch.equal(bigger.get(), x)
+    smaller = restored(capacity=2).surf_pool  # the oldest pair goes, as when the pool is full
+    assert smaller is not None and smaller.capacity == 2 and torch.equal(smaller.get(), x[:, 1:])
+    with pytest.raises(ValueError, match=r"holds 10-step segments, but --segment-length 10 with --surf-crop True"):
+        restored(surf_crop=True)  # the crop stores 2 x SURF_CROP more steps per segment
+    with pytest.raises(ValueError, match="--segment-length 12"):
+        restored(segment_length=12)
+    other = restored(algo="pebble")  # a pool a run of another algorithm does not use is left as it was
+    assert other.surf_pool is not None and other.surf_pool.capacity == 3
+
+
 def test_resumed_surf_run_keeps_its_pool_and_makes_the_same_reward_updates(tmp_path, ref):
     out = tmp_path / "stopped"
     train(surf_cfg(out), stop=stop_after_second_session(out))
@@ -98,6 +120,12 @@ def test_resumed_surf_run_keeps_its_pool_and_makes_the_same_reward_updates(tmp_p
     assert kept["state"]["step"] == 1500 and kept["state"]["rounds"] == 1  # stopped after the checkpoint at 1500
     pool = kept["term_state"]["surf_pool"]
     assert pool["sessions"] == 1 and pool["x"].shape[:2] == (2, 4 * 5)  # the first session's 4 x 5 pairs
+    # a resume whose pool segments would be stored at another length (here: the crop's margin) is refused, naming
+    # the options, before any file changes
+    before = {p.name: p.read_bytes() for p in out.iterdir() if p.is_file()}
+    with pytest.raises(ValueError, match=r"SURF pool holds 10-step segments, but --segment-length 10 with --surf-crop"):
+        train(replace(surf_cfg(out, surf_crop=True), resume=True))
+    assert {p.name: p.read_bytes() for p in out.iterdir() if p.is_file()} == before
     train(replace(surf_cfg(out), resume=True))
     # the same three reward updates (accuracy, cross-entropy, SURF's loss and gradient norms) and evaluations
     assert feedback(out) == feedback(ref) and len(feedback(ref)) == 3

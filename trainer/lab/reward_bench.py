@@ -68,7 +68,9 @@ class RewardBenchOptions:
     out: str = "runs/reward-bench"
     """Directory for report.md, summary.csv, curves-<task>.png and bench.json."""
     cache: str = "runs/reward-bench-cache"
-    """Directory of the generated trajectories (one npz per task, seed and data settings; reused when present)."""
+    """Directory of the generated trajectories (one npz per task, seed and data settings) and of the DMC data's SAC
+    runs (one sac-*.pt per run settings); reused when present. Processes may share it: each file is written under a
+    name of the writer's own and renamed, and a SAC run another process is training is waited for, not repeated."""
     tasks: str = "window-open,door-open,button-press,drawer-open"
     """Comma-separated tasks: Meta-World ones (window-open, ...) and quadruped-lift-front-right-leg (DMC, whose data
     come from checkpoints of a SAC run on the true reward, made first and cached: the --dmc-sac-* options)."""
@@ -408,15 +410,26 @@ def run_bench(o: RewardBenchOptions, log=None) -> Path:
     todo = [j for j in jobs if j not in finished]
     if finished and o.progress:
         print(f"{len(finished)} of {len(jobs)} (task, seed) jobs already in {out / 'summary.csv'}", file=log)
+    # what the earlier run (same settings) recorded of its finished jobs: reused, so that resuming with a cleared
+    # cache neither trains the SAC run again nor regenerates data only to fill the level table
+    before = json.loads((out / "bench.json").read_text()) if finished else {}
     for task in tasks:  # the DMC data's SAC runs first (cached; progress lines while they train)
         if task in DMC_TASKS:
+            if all((task, s) in finished for s in seeds) and task in before.get("dmc_sac", {}):
+                meta.setdefault("dmc_sac", {})[task] = before["dmc_sac"][task]
+                continue
             run_spec = sac_spec(o, task)
             sac, was_cached = load_or_train_sac(run_spec, cache, log)
             meta.setdefault("dmc_sac", {})[task] = {**asdict(run_spec), **sac["log"], "cached": was_cached}
     meta["data"] = {}
     for task, seed in jobs:  # the behaviour levels' mean true returns, also of the jobs an earlier run finished
         if (task, seed) in finished:
-            describe_data(meta, task, seed, load_or_generate(data_spec(o, task, seed), cache, log)[0])
+            old = before.get("data", {}).get(task, {})
+            if str(seed) in old.get("return", {}) and str(seed) in old.get("success", {}):
+                d = meta["data"].setdefault(task, {"levels": old["levels"], "return": {}, "success": {}})
+                d["return"][str(seed)], d["success"][str(seed)] = old["return"][str(seed)], old["success"][str(seed)]
+            else:
+                describe_data(meta, task, seed, load_or_generate(data_spec(o, task, seed), cache, log)[0])
     for done, (task, seed) in enumerate(todo):
         spec = data_spec(o, task, seed)
         data, cached = load_or_generate(spec, cache, log)
@@ -491,7 +504,7 @@ def earlier_rows(out: Path, o: RewardBenchOptions, methods: list[Method], budget
     old = json.loads(bench.read_text())
     now = asdict(o)
     if (
-        differing_options(old["options"], now)
+        differing_options(with_defaults(old["options"]), now)
         or old.get("budgets") != budgets
         or [m["name"] for m in old.get("methods", [])] != [m.name for m in methods]
     ):
@@ -504,8 +517,16 @@ def earlier_rows(out: Path, o: RewardBenchOptions, methods: list[Method], budget
     return [r for r in rows if got[(r["task"], r["seed"])] >= need]
 
 
+def with_defaults(options: dict) -> dict:
+    """A run's recorded option dict with the options it lacks (added to the command after it was made, e.g. the
+    ``dmc_sac_*`` ones) set to their defaults: the values that run in effect used."""
+    return {**asdict(RewardBenchOptions()), **options}
+
+
 def differing_options(a: dict, b: dict) -> list[str]:
-    """The options, other than :data:`RESULT_OPTIONS`, whose values differ between two runs' option dicts."""
+    """The options, other than :data:`RESULT_OPTIONS`, whose values differ between two runs' option dicts (an
+    option one of them lacks counts as its default, see :func:`with_defaults`)."""
+    a, b = with_defaults(a), with_defaults(b)
     return sorted(k for k in set(a) | set(b) if k not in RESULT_OPTIONS and a.get(k) != b.get(k))
 
 
@@ -539,14 +560,23 @@ def merge_runs(out: Path, sources: list[Path]) -> None:
     tasks = list(dict.fromkeys(r["task"] for r in rows))
     merged = {
         **metas[0],
-        "options": {**metas[0]["options"], "out": str(out), "tasks": ",".join(tasks), "merge": ""},
+        "options": {**with_defaults(metas[0]["options"]), "out": str(out), "tasks": ",".join(tasks), "merge": ""},
         "wall_s": round(sum(m["wall_s"] for m in metas), 1),
         "merged_from": [str(s) for s in sources],
     }
-    for key in ("data", "dmc_sac"):  # per task: each source's own tasks
-        parts = {t: v for m in metas for t, v in m.get(key, {}).items()}
-        if parts:
-            merged[key] = parts
+    sac: dict[str, Any] = {}  # per task: one SAC run serves every seed, so a split by seed repeats it
+    for m in metas:
+        sac.update(m.get("dmc_sac", {}))
+    if sac:
+        merged["dmc_sac"] = sac
+    data: dict[str, Any] = {}  # per task and seed: a split by seed has each task's levels in several sources
+    for m in metas:
+        for t, v in m.get("data", {}).items():
+            d = data.setdefault(t, {"levels": v["levels"], "return": {}, "success": {}})
+            d["return"].update(v["return"])
+            d["success"].update(v["success"])
+    if data:
+        merged["data"] = data
     out.mkdir(parents=True, exist_ok=True)
     write_summary(out / "summary.csv", rows)
     (out / "bench.json").write_text(json.dumps(merged, indent=2) + "\n")

@@ -36,9 +36,12 @@ evaluation counts.
 
 from __future__ import annotations
 
+import fcntl
 import hashlib
 import json
+import os
 import sys
+import threading
 import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -220,8 +223,6 @@ def generate(spec: DataSpec) -> BenchData:
 
     spec.check()
     env = MetaWorldEnv(spec.task, seed=spec.seed, obs_mode=spec.obs_mode)
-    if spec.episode_length > env.max_episode_steps:
-        raise ValueError(f"episode_length {spec.episode_length} exceeds the env's {env.max_episode_steps} steps")
     policy = getattr(metaworld.policies, POLICIES[spec.task])()
     rng = np.random.default_rng([spec.seed, 19])
     hidden = spec.obs_mode == "goal-hidden"
@@ -260,7 +261,7 @@ def load_or_generate(
     data = generate(spec) if isinstance(spec, DataSpec) else generate_dmc(spec, cache, log)
     if path is not None:
         path.parent.mkdir(parents=True, exist_ok=True)
-        tmp = path.with_suffix(".tmp.npz")
+        tmp = path.with_name(f"{path.stem}.{os.getpid()}.{threading.get_ident()}.tmp.npz")  # one per writer
         np.savez_compressed(tmp, **asdict(data))
         tmp.replace(path)  # a killed run never leaves a half-written cache file under the real name
     return data, False
@@ -293,6 +294,15 @@ def level_success(data: BenchData, names: tuple[str, ...]) -> dict[str, float]:
 # ---------------------------------------------------------------------------------------------------------------
 
 
+def dmc_episode_steps() -> int:
+    """Steps per episode of the DMC quadruped env (its time limit over its control time step), without building one."""
+    from dm_control.suite import quadruped
+
+    from trainer.envs import DMCQuadrupedLiftEnv
+
+    return round(DMCQuadrupedLiftEnv.time_limit_s / quadruped._CONTROL_TIMESTEP)
+
+
 @dataclass(frozen=True)
 class SACDataSpec:
     """The SAC run on a DMC task's true reward whose actors make the reward bench's graded trajectories: actor and
@@ -312,18 +322,39 @@ class SACDataSpec:
     init: str = "orthogonal"
 
     def check(self) -> None:
+        """Refuse settings the run cannot use, naming the reward bench's option. The first update comes once the
+        seed steps are over and the first episode has ended (rows get their reward at episode ends), so at most
+        the first checkpoint may come before it: two untrained checkpoints would be one policy under two names."""
         if self.task not in DMC_TASKS:
             raise ValueError(f"a SAC data run needs a DMC task ({', '.join(DMC_TASKS)}), got {self.task!r}")
         c = list(self.checkpoints)
         if not c or any(v <= 0 for v in c) or c != sorted(set(c)):
-            raise ValueError(f"SAC checkpoints must be positive and strictly increasing, got {self.checkpoints}")
+            raise ValueError(f"--dmc-sac-checkpoints must be positive and strictly increasing, got {self.checkpoints}")
         if not 0 < self.seed_steps < c[-1]:
-            raise ValueError(f"SAC seed steps must be in (0, {c[-1]}), got {self.seed_steps}")
+            raise ValueError(
+                f"--dmc-sac-seed-steps must be in (0, {c[-1]}) (the last of --dmc-sac-checkpoints), got "
+                f"{self.seed_steps}"
+            )
         for name in ("hidden", "depth", "batch_size"):
             if getattr(self, name) <= 0:
-                raise ValueError(f"SAC {name} must be positive, got {getattr(self, name)}")
+                option = "--dmc-sac-batch" if name == "batch_size" else f"--dmc-sac-{name}"
+                raise ValueError(f"{option} must be positive, got {getattr(self, name)}")
         if not self.lr > 0:
-            raise ValueError(f"SAC lr must be positive, got {self.lr}")
+            raise ValueError(f"--dmc-sac-lr must be positive, got {self.lr}")
+        first = self.first_update
+        untrained = [v for v in c if v <= first]
+        if len(untrained) > 1 or untrained == c:
+            raise ValueError(
+                f"--dmc-sac-checkpoints {','.join(map(str, c))}: the SAC run's first update is at env step "
+                f"{first + 1} (after the {self.seed_steps} --dmc-sac-seed-steps and the first "
+                f"{dmc_episode_steps()}-step episode), so checkpoints {', '.join(map(str, untrained))} would all be "
+                f"its initial actor; at most the first checkpoint may be {first} or less, and the last must be more"
+            )
+
+    @property
+    def first_update(self) -> int:
+        """Env steps done before the run's first SAC update (which comes with step ``first_update + 1``)."""
+        return max(self.seed_steps, dmc_episode_steps())
 
     @property
     def steps(self) -> int:
@@ -377,9 +408,15 @@ class DMCDataSpec:
         if self.task not in DMC_TASKS or self.sac.task != self.task:
             raise ValueError(f"DMC reward bench task must be one of {', '.join(DMC_TASKS)}, got {self.task!r}")
         self.sac.check()
+        options = {"k": "--ad-window"}
         for name in ("episode_length", "per_level", "test_per_level", "k"):
             if getattr(self, name) <= 0:
-                raise ValueError(f"{name} must be positive, got {getattr(self, name)}")
+                option = options.get(name, f"--{name.replace('_', '-')}")
+                raise ValueError(f"{option} must be positive, got {getattr(self, name)}")
+        if self.episode_length > dmc_episode_steps():
+            raise ValueError(
+                f"--episode-length {self.episode_length} exceeds the {self.task} env's {dmc_episode_steps()} steps"
+            )
 
     def key(self) -> str:
         blob = json.dumps({**asdict(self), "levels": [asdict(lv) for lv in self.levels], "v": 1}, sort_keys=True)
@@ -413,6 +450,7 @@ def train_sac(spec: SACDataSpec, log: TextIO | None = None, every: int = 1000) -
     obs, _ = env.reset()
     t0 = time.perf_counter()
     last = (0, t0)
+    first_update: int | None = None
     print(
         f"SAC on {spec.task}'s true reward for the reward bench's data ({spec.depth} x {spec.hidden}, batch "
         f"{spec.batch_size}, lr {spec.lr}, {spec.steps} steps, checkpoints at {', '.join(map(str, spec.checkpoints))})",
@@ -429,6 +467,8 @@ def train_sac(spec: SACDataSpec, log: TextIO | None = None, every: int = 1000) -
         episode_return += reward
         obs = next_obs
         if step >= spec.seed_steps and buffer.n_labelled > 0:
+            if first_update is None:  # the time left is measured from here: the updates set the pace
+                first_update, last = step, (step, time.perf_counter())
             agent.update(buffer.sample(cfg.batch_size, sample_gen))
         if terminated or truncated:
             buffer.label_pending(None)
@@ -442,11 +482,13 @@ def train_sac(spec: SACDataSpec, log: TextIO | None = None, every: int = 1000) -
             at[str(done)] = recent
         if done % every == 0 or done == spec.steps:
             now = time.perf_counter()
-            rate = (done - last[0]) / max(now - last[1], 1e-9)  # since the last line: the updates set the pace
+            rate = (done - last[0]) / max(now - last[1], 1e-9)  # since the last line (or the first update)
+            timed = first_update is not None and last[0] >= first_update  # no random-only steps in the rate
             last = (done, now)
+            left = f"about {(spec.steps - done) / rate / 60:.1f} min left" if timed else "no updates yet"
             print(
                 f"  SAC {spec.task}: step {done}/{spec.steps}, {rate:.1f} env steps/s, mean return of the last 5 "
-                f"episodes {recent:.1f}; about {(spec.steps - done) / rate / 60:.1f} min left",
+                f"episodes {recent:.1f}; {left}",
                 file=log,
                 flush=True,
             )
@@ -457,19 +499,33 @@ def train_sac(spec: SACDataSpec, log: TextIO | None = None, every: int = 1000) -
 
 
 def load_or_train_sac(spec: SACDataSpec, cache: Path | None, log: TextIO | None = None) -> tuple[dict, bool]:
-    """:func:`train_sac`'s result from ``cache`` (``<key>.pt``), trained and written there (atomically) when
-    absent; returns (result, whether it came from the cache)."""
+    """:func:`train_sac`'s result from ``cache`` (``<key>.pt``), trained and written there (atomically, from a
+    temporary file of this process's own) when absent; returns (result, whether it came from the cache). Processes
+    sharing ``cache`` train a run once: the others wait on its lock file (``<key>.lock``), then read the result."""
     import torch
 
-    path = None if cache is None else cache / f"{spec.key()}.pt"
-    if path is not None and path.is_file():
+    if cache is None:
+        return train_sac(spec, log), False
+    path = cache / f"{spec.key()}.pt"
+    if path.is_file():
         return torch.load(path, weights_only=True), True
-    got = train_sac(spec, log)
-    if path is not None:
-        path.parent.mkdir(parents=True, exist_ok=True)
-        tmp = path.with_suffix(".tmp.pt")
+    cache.mkdir(parents=True, exist_ok=True)
+    with (cache / f"{spec.key()}.lock").open("a") as lock:
+        try:
+            fcntl.flock(lock, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            print(
+                f"SAC on {spec.task}: another process trains this run; waiting for it",
+                file=log or sys.stderr,
+                flush=True,
+            )
+            fcntl.flock(lock, fcntl.LOCK_EX)
+        if path.is_file():  # the other process finished it
+            return torch.load(path, weights_only=True), True
+        got = train_sac(spec, log)
+        tmp = path.with_name(f"{path.stem}.{os.getpid()}.{threading.get_ident()}.tmp.pt")  # one per writer
         torch.save({**got, "spec": asdict(spec)}, tmp)
-        tmp.replace(path)
+        tmp.replace(path)  # atomic: a reader sees no file or a whole one
     return got, False
 
 
@@ -484,8 +540,6 @@ def generate_dmc(spec: DMCDataSpec, cache: Path | None, log: TextIO | None = Non
     spec.check()
     sac, _ = load_or_train_sac(spec.sac, cache, log)
     env = make_env(f"dmc/{spec.task}", seed=1_000_003 + spec.seed)
-    if spec.episode_length > env.max_episode_steps:
-        raise ValueError(f"episode_length {spec.episode_length} exceeds the env's {env.max_episode_steps} steps")
     cfg = SACConfig(hidden=spec.sac.hidden, depth=spec.sac.depth)
     actors = {}
     for step, sd in sac["actors"].items():

@@ -13,6 +13,7 @@ from typing import Any
 
 import numpy as np
 
+from trainer.envs import DMC_TASKS
 from trainer.lab.reward_metrics import Interval, labels_to_reach, t_interval
 
 SUMMARY_COLUMNS = [
@@ -78,22 +79,16 @@ def write_report(out: Path, rows: list[dict], o: Any, methods: list[str], budget
     (typed loosely: this module must not import reward_bench, which imports it)."""
     tasks = list(dict.fromkeys(r["task"] for r in rows))
     seeds = sorted({r["seed"] for r in rows})
-    dmc = [t for t in tasks if t.startswith("quadruped")]
+    dmc = [t for t in tasks if t in DMC_TASKS]
     metaworld = [t for t in tasks if t not in dmc]
     data_lines: list[str] = []
     if metaworld:
         data_lines.append(
-            f"Data per (Meta-World task, seed): {o.per_level} training and {o.test_per_level} held-out trajectories "
-            f"of {o.episode_length} steps per behaviour level (scripted expert, expert + N(0, 0.5^2), + N(0, 2^2), "
-            f"50% and 85% random actions, random), and {o.ad_window} rollouts of the action-distance policy "
-            f"(`{o.ad_level}`: the noisy expert stands for the agent's current policy); the three sets never share "
-            "an object placement. "
-            if dmc
-            else f"Data per (task, seed): {o.per_level} training and {o.test_per_level} held-out trajectories of "
-            f"{o.episode_length} steps per behaviour level (scripted expert, expert + N(0, 0.5^2), + N(0, 2^2), 50% "
-            f"and 85% random actions, random), and {o.ad_window} rollouts of the action-distance policy "
-            f"(`{o.ad_level}`: the noisy expert stands for the agent's current policy); the three sets never share "
-            "an object placement. "
+            f"Data per ({'Meta-World task' if dmc else 'task'}, seed): {o.per_level} training and "
+            f"{o.test_per_level} held-out trajectories of {o.episode_length} steps per behaviour level (scripted "
+            f"expert, expert + N(0, 0.5^2), + N(0, 2^2), 50% and 85% random actions, random), and {o.ad_window} "
+            f"rollouts of the action-distance policy (`{o.ad_level}`: the noisy expert stands for the agent's current "
+            "policy); the three sets never share an object placement. "
         )
     for t in dmc:
         sac = meta.get("dmc_sac", {}).get(t, {})
