@@ -14,39 +14,16 @@ from trainer.aux_terms import PersistentPairPool, TermState
 from trainer.config import TrainConfig
 from trainer.pebble import train
 
+from .test_pebble import tiny
+
 
 def surf_cfg(out: Path, **kw) -> TrainConfig:
     # sessions at 1000, 1500 and 2000 (5 queries each); checkpoints at the episode ends 500, 1000, ..., 2500: the one
     # at 1500 is taken after the first session (whose pool it holds) and before the second
-    base = dict(
-        algo="surf",
-        env="metaworld/window-open",
-        steps=2500,
-        seed_steps=500,
-        pretrain_steps=500,
-        feedback_every=500,
-        queries_per_session=5,
-        feedback_budget=15,
-        eval_every=500,
-        eval_episodes=1,
-        hidden=32,
-        depth=2,
-        batch_size=32,
-        segment_length=10,
-        reward_epochs=2,
-        surf_reward_update=3,
-        reward_batch=8,
-        unlabelled_ratio=4,
-        surf_tau=0.5,  # a low threshold, so pseudo-labels are kept and the pool shapes the loss at this scale
-        reset_updates=5,
-        checkpoint_every=500,
-        progress=False,
-        out=str(out),
-        seed=5,
-        threads=1,
-    )
-    base.update(kw)
-    return TrainConfig(**base)
+    # surf_tau 0.5: a low threshold, so pseudo-labels are kept and the pool shapes the loss at this scale
+    surf = dict(steps=2500, feedback_every=500, feedback_budget=15, surf_reward_update=3, reward_batch=8,
+                unlabelled_ratio=4, surf_tau=0.5, seed=5)  # fmt: skip
+    return tiny(kw.pop("algo", "surf"), out, **(surf | kw))
 
 
 @pytest.fixture(scope="module")
