@@ -797,7 +797,7 @@ def main() -> None:
     p.add_argument("--explain", action="store_true", help="print the hot statements' query plans after the load")
     p.add_argument("--prefill", type=int, default=0, help="labels of another study put in the tables first")
     p.add_argument("--workers", type=int, default=1, help="server processes (prefstudy serve --workers)")
-    p.add_argument("--databases", default="sqlite,postgres", help="comma-separated: sqlite, postgres")
+    p.add_argument("--databases", default="sqlite,postgres", help="comma-separated: sqlite, postgres (or postgresql)")
     p.add_argument("--profile", type=Path, help="record the server with py-spy into this directory")
     p.add_argument("--profile-gil", action="store_true", help="profile only threads holding the GIL (CPU time)")
     p.add_argument(
@@ -806,7 +806,12 @@ def main() -> None:
         help="admin URL of a PostgreSQL server (a fresh database is made for the run)",
     )
     args = p.parse_args()
-    dbs = [d.strip() for d in args.databases.split(",") if d.strip()]
+    dbs = [{"postgresql": "postgres"}.get(d.strip(), d.strip()) for d in args.databases.split(",") if d.strip()]
+    unknown = sorted(set(dbs) - {"sqlite", "postgres"})
+    if unknown or not dbs:
+        p.error(f"--databases takes sqlite and postgres (or postgresql), not {', '.join(unknown) or 'nothing'}")
+    if "postgres" in dbs and not args.postgres:
+        p.error("--databases postgres needs --postgres URL or PREFSTUDY_TEST_POSTGRES")
     if not 0 < args.chunk < args.ahead:
         p.error("--chunk must be at least 1 and smaller than --ahead")
     print(

@@ -3,6 +3,7 @@ handlers wired together."""
 
 from __future__ import annotations
 
+import sys
 from contextlib import asynccontextmanager
 
 from anyio import to_thread
@@ -35,12 +36,19 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     @asynccontextmanager
     async def lifespan(app: FastAPI):
         settings.clip_dir.mkdir(parents=True, exist_ok=True)
-        # request threads sized for the database (its connection pool), not anyio's default of 40
-        to_thread.current_default_thread_limiter().total_tokens = REQUEST_THREADS
-        with bridged(engine) as bridge:  # PostgreSQL: wake-ups to and from the other server processes
-            app.state.wake_bridge = bridge
-            yield
-        engine.dispose()
+        # every server process (`--workers N` runs this lifespan in each): the event loop and the request threads
+        # take the GIL from each other sooner than Python's default 5 ms (docs/benchmarks.md, "Fourth pass")
+        switch_interval = sys.getswitchinterval()
+        sys.setswitchinterval(settings.gil_switch_interval_ms / 1000)
+        try:
+            # request threads sized for the database (its connection pool), not anyio's default of 40
+            to_thread.current_default_thread_limiter().total_tokens = REQUEST_THREADS
+            with bridged(engine) as bridge:  # PostgreSQL: wake-ups to and from the other server processes
+                app.state.wake_bridge = bridge
+                yield
+            engine.dispose()
+        finally:
+            sys.setswitchinterval(switch_interval)  # an app served inside another program (tests) leaves it as it was
 
     app = FastAPI(
         title="prefstudy",

@@ -8,7 +8,7 @@ from pathlib import Path
 from typing import Literal
 from urllib.parse import urlsplit
 
-from pydantic import model_validator
+from pydantic import Field, model_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
 DEV_SECRET = "dev-secret-change-me"
@@ -59,6 +59,10 @@ class Settings(BaseSettings):
     """Study entries and consents a client (IP address) may make per minute, sustained; more are a 429."""
     entry_burst: int = 30
     """Study entries and consents a client may make at once before the rate applies."""
+    gil_switch_interval_ms: float = Field(default=0.5, gt=0, le=100)
+    """Python's thread switch interval in each server process (sys.setswitchinterval, set at start; Python's own
+    default is 5 ms): how long the event loop waits for the GIL while a request thread computes, and the other way
+    round. Shorter answers requests sooner under load (docs/benchmarks.md, "Fourth pass")."""
 
     @model_validator(mode="after")
     def _refuse_default_secrets(self) -> Settings:
