@@ -25,6 +25,7 @@ from server.participants.schemas import DecisionRequest
 from server.participants.service import require_consent
 from server.queries import service
 from server.queries.schemas import (
+    SEGMENT_ID,
     BehaviourIn,
     NextView,
     PairIn,
@@ -41,8 +42,6 @@ router = APIRouter(route_class=OneHopRoute)
 CLIP_CACHE_CONTROL = "private, max-age=31536000, immutable"
 """Clips are named by their content: cached by the participant's browser (not shared caches) and never revalidated."""
 SHA_RE = re.compile(r"^[0-9a-f]{64}$")
-SEGMENT_ID = r"^[^\x00]+$"
-"""A segment id as a pair names it (``e12:t30``): any text but a NUL character, which PostgreSQL cannot store."""
 LONG_POLL_RECHECK_S = 5.0
 """A long-poll is woken by this process's label and decision requests (:mod:`server.core.notify`); it looks at the
 database again this often anyway, for changes another server process made."""

@@ -4,7 +4,14 @@ from typing import Literal
 
 from pydantic import BaseModel, Field
 
+from server.core.middleware import MAX_SEGMENT_BYTES
 from server.core.params import INT_MAX, Input
+
+SEGMENT_ID = r"^[^\x00]+$"
+"""A segment id as a pair names it (``e12:t30``): any text but a NUL character, which PostgreSQL cannot store."""
+MAX_SEGMENTS_B64 = 4 * -(-MAX_SEGMENT_BYTES // 3)
+"""The longest base64 text of a pair's archive that can decode to :data:`MAX_SEGMENT_BYTES` or fewer bytes (a longer
+one is refused before it is decoded; up to this, the decoded length is checked for the exact 413)."""
 
 SHA_PATTERN = r"^[0-9a-f]{64}$"
 
@@ -41,8 +48,8 @@ class SessionIn(Input):
 
 class PairIn(Input):
     position: int = Field(ge=0, le=INT_MAX)
-    segment0: str = Field(max_length=64)
-    segment1: str = Field(max_length=64)
+    segment0: str = Field(min_length=1, max_length=64, pattern=SEGMENT_ID)
+    segment1: str = Field(min_length=1, max_length=64, pattern=SEGMENT_ID)
     clip0: str = Field(pattern=SHA_PATTERN)
     clip1: str = Field(pattern=SHA_PATTERN)
     true_return0: float | None = None
@@ -56,6 +63,7 @@ MAX_BATCH_PAIRS = 100
 class PairUploadIn(PairIn):
     segments: str | None = Field(
         None,
+        max_length=MAX_SEGMENTS_B64,
         description="base64 of the pair's segment arrays (the archive PUT .../pairs/{position}/segments takes), "
         "stored before the pair; None: the pair alone",
     )

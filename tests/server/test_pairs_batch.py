@@ -6,6 +6,7 @@ endpoints on an older server). Both databases (the ``client`` fixture)."""
 from __future__ import annotations
 
 import base64
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -19,6 +20,8 @@ from tests.server.conftest import ADMIN, fake_mp4, study_body
 from tests.server.test_release import PIDS, arrays, claim, enter, npz
 
 SIZE = 4
+MAX_SEGMENTS_B64 = 5_333_336
+"""The longest base64 text that can decode to MAX_SEGMENT_BYTES = 4,000,000 bytes: 4 * ceil(4,000,000 / 3)."""
 
 
 def setup_run(client: TestClient, size: int = SIZE) -> tuple[str, dict[str, str], list[str]]:
@@ -97,9 +100,13 @@ def test_a_batch_stores_its_pairs_and_segments_once_and_a_repeat_stores_nothing(
          f"pair at position 1: segment arrays larger than {MAX_SEGMENT_BYTES} bytes (compressed)"),
         (lambda b, shas: b["pairs"][0].update(position=-1), 422, None),  # the schema's own 422
         (lambda b, shas: b["pairs"][0].update(extra=1), 422, None),
+        (lambda b, shas: b["pairs"][1].update(segment0=""), 422, (1, "segment0")),  # as PUT .../segments does
+        (lambda b, shas: b["pairs"][2].update(segment1="e2\x00t5"), 422, (2, "segment1")),  # no NUL (PostgreSQL)
+        (lambda b, shas: b["pairs"][1].update(segments="A" * (MAX_SEGMENTS_B64 + 4)), 422, (1, "segments")),
     ],
     ids=["missing clip", "outside the session", "position twice", "not base64", "wrong segment length",
-         "segments too large", "negative position", "unknown field"],
+         "segments too large", "negative position", "unknown field", "empty segment id", "NUL in a segment id",
+         "segments text too long"],
 )  # fmt: skip
 def test_a_bad_pair_refuses_the_whole_batch_and_writes_nothing(client, app, change, status, detail):
     base, h, shas = setup_run(client)
@@ -107,7 +114,9 @@ def test_a_bad_pair_refuses_the_whole_batch_and_writes_nothing(client, app, chan
     change(batch, shas)
     r = client.post(f"{base}/sessions/0/pairs/batch", json=batch, headers=h)
     assert r.status_code == status, r.text
-    if detail is not None:
+    if isinstance(detail, tuple):  # the schema's 422, naming the pair and its field
+        assert [e["loc"] for e in r.json()["detail"]] == [["body", "pairs", *detail]], r.text
+    elif detail is not None:
         assert r.json()["detail"].startswith(detail), r.text
     assert stored(app) == ([], [])
 
@@ -216,6 +225,61 @@ def test_the_workers_client_falls_back_to_one_pair_requests_on_an_older_server(a
         assert [p[0] for p in got_pairs] == [0, 1] and [s[3] for s in got_segs] == archives
 
 
+def test_the_workers_client_falls_back_on_an_older_server_that_refuses_a_large_body(app, caplog, monkeypatch):
+    """An older server's body limit knows no batch path: any body over 1,000,000 bytes there is its 413 "request body
+    larger than 1000000 bytes", checked before routing; a smaller one its plain 404. The client's chunks stay under
+    1 MB (each gets the 404: fallback); and a chunk over 1 MB (here: a raised byte budget) takes that exact 413 as
+    "no batch endpoint" too. Either way every pair and archive is stored once, one by one."""
+    import trainer.study.client as tc
+
+    older_413 = {"detail": "request body larger than 1000000 bytes"}
+
+    async def older(scope, receive, send):
+        if scope["type"] == "http" and scope["path"].endswith("/pairs/batch"):
+            length = int(dict(scope["headers"]).get(b"content-length", b"0"))
+            answer = JSONResponse(older_413, 413) if length > 1_000_000 else JSONResponse({"detail": "Not Found"}, 404)
+            await answer(scope, receive, send)
+            return
+        await app(scope, receive, send)
+
+    size = 30
+    archives = [npz(arrays(k, obs=400)) for k in range(size)]  # ~40 KB of base64 each: 1.2 MB in all
+    assert sum(len(base64.b64encode(a)) for a in archives) > 1_000_000
+    with TestClient(older) as client:
+        base, h, shas = setup_run(client, size=size)
+        sent: list[tuple[str, int]] = []
+        client.event_hooks["request"].append(lambda req: sent.append((req.url.path, len(req.content))))
+        pairs = [({k: v for k, v in item(k, shas).items() if k != "segments"}, archives[k]) for k in range(size)]
+        with caplog.at_level("WARNING", logger="trainer.study.client"):
+            run_client(client, base, h).add_pairs(0, pairs[:15])  # the client's own budget: under 1 MB, a 404
+            monkeypatch.setattr(tc, "BATCH_BYTES", 8_000_000)
+            run_client(client, base, h).add_pairs(0, pairs)  # a new client, one chunk of 1.2 MB: the 413
+        batches = [n for path, n in sent if path.endswith("/pairs/batch")]
+        assert len(batches) == 2 and batches[0] <= 1_000_000 < batches[1], batches
+        assert [r.getMessage() for r in caplog.records].count(
+            "the server takes no batches of pairs (an older server): pairs go up one by one"
+        ) == 2
+        got_pairs, got_segs = stored(app)
+        assert [p[0] for p in got_pairs] == list(range(size)) and [s[3] for s in got_segs] == archives
+
+
+def test_the_workers_client_keeps_each_request_under_its_byte_budget(client, app):
+    """With the default budget, a session of 1.2 MB of archives goes up in batches whose bodies are each at most
+    :data:`BATCH_BYTES` (the size counted is the body sent), all stored."""
+    from trainer.study.client import BATCH_BYTES
+
+    size = 30
+    base, h, shas = setup_run(client, size=size)
+    archives = [npz(arrays(k, obs=400)) for k in range(size)]
+    sent: list[int] = []
+    client.event_hooks["request"].append(lambda req: sent.append(len(req.content)))
+    pairs = [({k: v for k, v in item(k, shas).items() if k != "segments"}, archives[k]) for k in range(size)]
+    run_client(client, base, h).add_pairs(0, pairs)
+    assert len(sent) >= 2 and max(sent) <= BATCH_BYTES and sum(sent) > 1_000_000, sent
+    got_pairs, got_segs = stored(app)
+    assert [p[0] for p in got_pairs] == list(range(size)) and [s[3] for s in got_segs] == archives
+
+
 def query_session(m: int, behaviour: int = 2):
     """A worker's session of ``m`` pairs of 10-step segments (what RemoteTeacher.submit uploads)."""
     from trainer.buffer import Segments
@@ -244,7 +308,7 @@ class _Recorder:
         return {"pairs": 0}
 
     def put_clip(self, path, sha):
-        self.calls.append(("clip",))
+        self.calls.append(("clip", Path(path).name))
 
     def add_behaviour(self, index, clips, success):
         self.calls.append(("behaviour",))
@@ -258,35 +322,42 @@ class _Recorder:
     put_segments = add_pair
 
 
+class _Rendered:
+    """A render pool whose renders are all done when the worker looks (a fast renderer, or a resumed worker)."""
+
+    settings = None
+
+    def __init__(self, out: Path) -> None:
+        self.out = out
+
+    def render_session(self, reqs, out_dir):
+        from concurrent.futures import Future
+        from types import SimpleNamespace
+
+        futures = []
+        for k, _ in enumerate(reqs):
+            f: Future = Future()
+            f.set_result(SimpleNamespace(clip0=self.out / f"{k}a", clip1=self.out / f"{k}b", sha256_0="a" * 64,
+                                         sha256_1="b" * 64))  # fmt: skip
+            futures.append(f)
+        return futures
+
+
 def test_the_worker_uploads_what_is_rendered_in_batches_with_its_segments(tmp_path):
-    """RemoteTeacher.submit: with every render done when it looks, the pairs before the behaviour clips go up in one
-    batch after the first pair, each with its segment arrays; the behaviour clips just before the last pair; the
-    oracle-only path the same, with the first pair alone first."""
-    from concurrent.futures import Future
-    from types import SimpleNamespace
-
+    """RemoteTeacher.submit: with every render done when it looks, the first pair goes up alone and at once, then the
+    pairs before the behaviour clips in one batch, each with its segment arrays; the behaviour clips just before the
+    last pair; the oracle-only path the same."""
     from trainer.study.worker import RemoteTeacher
-
-    class Done:
-        settings = SimpleNamespace()
-
-        def render_session(self, reqs, out_dir):
-            out = []
-            for k, _ in enumerate(reqs):
-                f: Future = Future()
-                f.set_result(SimpleNamespace(clip0=tmp_path / f"{k}a", clip1=tmp_path / f"{k}b", sha256_0="a" * 64,
-                                             sha256_1="b" * 64))  # fmt: skip
-                out.append(f)
-            return out
 
     m = 5
     rec = _Recorder()
-    teacher = RemoteTeacher(rec, Done(), tmp_path, 10.0, "metaworld/window-open")  # type: ignore[arg-type]
+    teacher = RemoteTeacher(rec, _Rendered(tmp_path), tmp_path, 10.0, "metaworld/window-open")  # type: ignore[arg-type]
     teacher.render_settings = lambda: None  # type: ignore[method-assign]
     session = query_session(m)
     teacher.submit(session)
     batches = [c for c in rec.calls if c[0] != "clip"]
-    assert batches == [("pairs", [0, 1, 2, 3], [True] * 4), ("behaviour",), ("pairs", [4], [True])]
+    assert batches == [("pairs", [0], [True]), ("pairs", [1, 2, 3], [True] * 3), ("behaviour",),
+                       ("pairs", [4], [True])]  # fmt: skip
     assert session.first_pair_up.is_set()
 
     rec = _Recorder()
@@ -295,6 +366,18 @@ def test_the_worker_uploads_what_is_rendered_in_batches_with_its_segments(tmp_pa
     oracle.submit(query_session(m))
     assert rec.calls == [("pairs", [0], [True]), ("pairs", [1, 2, 3], [True] * 3), ("behaviour",),
                          ("pairs", [4], [True])]  # fmt: skip
+
+
+def test_the_first_pair_goes_up_with_its_clips_before_any_other_pairs_clips(tmp_path):
+    """The participant waits for the session's first pair: with pair 1 (and the rest) already rendered when pair 0 is
+    handled, pair 0's two clips and then pair 0 itself go up before any clip of pair 1 (render request 1: 1a, 1b)."""
+    from trainer.study.worker import RemoteTeacher
+
+    rec = _Recorder()
+    teacher = RemoteTeacher(rec, _Rendered(tmp_path), tmp_path, 10.0, "metaworld/window-open")  # type: ignore[arg-type]
+    teacher.render_settings = lambda: None  # type: ignore[method-assign]
+    teacher.submit(query_session(4))
+    assert rec.calls[:4] == [("clip", "0a"), ("clip", "0b"), ("pairs", [0], [True]), ("clip", "1a")]
 
 
 def test_a_batch_draws_each_pairs_placement_as_the_one_pair_upload_does(client, app):
@@ -320,3 +403,31 @@ def test_a_batch_draws_each_pairs_placement_as_the_one_pair_upload_does(client, 
         got = list(s.scalars(select(QueryPair.swapped).order_by(QueryPair.position)))
         want = [placement.is_swapped(session=s, run=run, session_index=0, position=k) for k in range(8)]
     assert got == want and len(set(want)) == 2  # both placements occur among the 8 (seeded: fixed)
+
+
+def test_a_render_error_is_reported_even_when_the_upload_after_it_fails(tmp_path, caplog):
+    """A render fails while rendered pairs wait: they are sent first; if that upload fails too (server down), the
+    render error is what the worker raises, and the failed upload is logged (not the other way round)."""
+    from trainer.study.client import ApiError
+    from trainer.study.worker import RemoteTeacher
+
+    class Failing(_Rendered):
+        def render_session(self, reqs, out_dir):
+            futures = super().render_session(reqs, out_dir)
+            futures[2] = type(futures[2])()
+            futures[2].set_exception(RuntimeError("render 2 failed"))
+            return futures
+
+    class Down(_Recorder):
+        def add_pairs(self, index, pairs):
+            super().add_pairs(index, pairs)
+            if len([c for c in self.calls if c[0] == "pairs"]) > 1:
+                raise ApiError(409, "the run has ended")
+
+    rec = Down()
+    teacher = RemoteTeacher(rec, Failing(tmp_path), tmp_path, 10.0, "metaworld/window-open")  # type: ignore[arg-type]
+    teacher.render_settings = lambda: None  # type: ignore[method-assign]
+    with caplog.at_level("ERROR", logger="prefstudy.worker"), pytest.raises(RuntimeError, match="render 2 failed"):
+        teacher.submit(query_session(4))
+    assert [c for c in rec.calls if c[0] == "pairs"] == [("pairs", [0], [True]), ("pairs", [1], [True])]
+    assert [r.getMessage() for r in caplog.records] == ["session 0: the rendered pairs could not be uploaded"]

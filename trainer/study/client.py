@@ -7,6 +7,7 @@ rides out a server restart; 4xx answers raise :class:`ApiError` at once.
 from __future__ import annotations
 
 import base64
+import json
 import logging
 import time
 from pathlib import Path
@@ -17,8 +18,16 @@ import httpx
 log = logging.getLogger(__name__)
 BATCH_PAIRS = 50
 """Most pairs :meth:`RunClient.add_pairs` sends in one request (the server takes up to 100)."""
-BATCH_BYTES = 8_000_000
-"""Most bytes of base64-encoded segment arrays it sends in one request (the server takes bodies up to 16 MB)."""
+BATCH_BYTES = 950_000
+"""Most bytes of JSON body it sends in one request (the server takes bodies up to 16 MB). Kept under 1 MB for two
+reasons: one request is one write transaction on the server, which holds SQLite's only writer lock while it stores
+the chunk's archives (a participant's label waits behind it), and ~1 MB is ~25 Meta-World pairs, enough to pay for
+the request's fixed cost; and a server from before the batch upload refuses any body over 1,000,000 bytes on a path
+it does not know with a 413 before it routes it, where a small chunk gets the 404 that tells the client to fall
+back. A single pair larger than this goes alone."""
+OLDER_SERVER_413 = "request body larger than 1000000 bytes"
+"""What a server from before the batch upload answers (413) to a body over 1 MB on the batch path, which it does
+not know (a current server names the batch in its 413)."""
 
 
 class ApiError(RuntimeError):
@@ -122,16 +131,17 @@ class RunClient:
         as the batch limits allow (:data:`BATCH_PAIRS`, :data:`BATCH_BYTES`): one token check and one write
         transaction on the server per request instead of two requests per pair. Each request is all or nothing and
         idempotent, so a retry after a lost answer stores nothing twice. A server from before the batch upload (a
-        plain 404 "Not Found") gets the pairs one by one (:meth:`put_segments` then :meth:`add_pair`)."""
+        plain 404 "Not Found", or its 413 for a body over 1 MB on a path it does not know) gets the pairs one by one
+        (:meth:`put_segments` then :meth:`add_pair`)."""
         batch: list[dict[str, Any]] = []
-        size = 0
+        size = len(b'{"pairs": []}')
         for pair, body in pairs:
-            encoded = None if body is None else base64.b64encode(body).decode("ascii")
-            n = len(encoded or "")
+            item = {**pair, "segments": None if body is None else base64.b64encode(body).decode("ascii")}
+            n = len(json.dumps(item).encode()) + 2  # and the ", " before it
             if batch and (len(batch) >= BATCH_PAIRS or size + n > BATCH_BYTES):
                 self._send_pairs(index, batch)
-                batch, size = [], 0
-            batch.append({**pair, "segments": encoded})
+                batch, size = [], len(b'{"pairs": []}')
+            batch.append(item)
             size += n
         if batch:
             self._send_pairs(index, batch)
@@ -139,18 +149,26 @@ class RunClient:
     def _send_pairs(self, index: int, batch: list[dict[str, Any]]) -> None:
         if not self._no_batches:
             try:
-                self._call("POST", f"/sessions/{index}/pairs/batch", json={"pairs": batch})
+                body = json.dumps({"pairs": batch}).encode()  # the size add_pairs counted
+                self._call(
+                    "POST", f"/sessions/{index}/pairs/batch", content=body, headers={"content-type": "application/json"}
+                )
                 return
             except ApiError as e:
-                if e.status not in (404, 405) or e.detail not in ("Not Found", "Method Not Allowed"):
+                older = (e.status, e.detail) in (
+                    (404, "Not Found"),
+                    (405, "Method Not Allowed"),
+                    (413, OLDER_SERVER_413),
+                )
+                if not older:
                     raise
                 self._no_batches = True
                 log.warning("the server takes no batches of pairs (an older server): pairs go up one by one")
         for item in batch:
             pair = {k: v for k, v in item.items() if k != "segments"}
             if item["segments"] is not None:
-                body = base64.b64decode(item["segments"])
-                self.put_segments(index, pair["position"], pair["segment0"], pair["segment1"], body)
+                segments = base64.b64decode(item["segments"])
+                self.put_segments(index, pair["position"], pair["segment0"], pair["segment1"], segments)
             self.add_pair(index, pair)
 
     def put_segments(self, index: int, position: int, segment0: str, segment1: str, body: bytes) -> bool:

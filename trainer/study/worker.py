@@ -173,11 +173,15 @@ class RemoteTeacher:
         todo = [i for i, pos in enumerate(slots) if pos is None or pos >= on_server]
         reqs, slots = [reqs[i] for i in todo], [slots[i] for i in todo]
         futures = self.pool.render_session(reqs, self.clip_dir)
+        first = True  # the first pair of this call goes up alone and at once: the participant waits for it
         for k, (pos, future) in enumerate(zip(slots, futures, strict=True)):
             try:
                 rendered = future.result()
-            except BaseException:
-                flush()  # what was rendered before goes up
+            except Exception:
+                try:
+                    flush()  # what was rendered before goes up
+                except Exception:  # the render error is the one to report; the pairs go up when it resumes
+                    log.exception("session %d: the rendered pairs could not be uploaded", session.index)
                 raise
             self.run.put_clip(rendered.clip0, rendered.sha256_0)
             self.run.put_clip(rendered.clip1, rendered.sha256_1)
@@ -187,8 +191,9 @@ class RemoteTeacher:
                 self.run.add_behaviour(session.index, [rendered.sha256_0, rendered.sha256_1], success)
                 continue
             add(pos, rendered.sha256_0, rendered.sha256_1)
-            if k + 1 == len(futures) or not futures[k + 1].done():
-                flush()  # nothing more is ready: what is goes up now, no pair waits for a render
+            if first or k + 1 == len(futures) or not futures[k + 1].done():
+                flush()  # the first pair, or nothing more is ready: what is goes up now, no pair waits for a render
+            first = False
         flush()
 
     def render_settings(self) -> dict[str, Any] | None:
