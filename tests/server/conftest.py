@@ -5,15 +5,18 @@ from __future__ import annotations
 
 import hashlib
 import os
+import time
 import uuid
 from collections.abc import Iterator
 from pathlib import Path
 
+import psycopg
 import pytest
 from alembic import command
 from alembic.config import Config
 from fastapi.testclient import TestClient
-from sqlalchemy import create_engine, text
+from sqlalchemy import Engine, create_engine, text
+from sqlalchemy.exc import DBAPIError
 
 from server.core.settings import Settings
 from server.main import create_app
@@ -35,6 +38,23 @@ def _pg_url(db: str) -> str:
     return f"{base}/{db}"
 
 
+def drop_database(admin: Engine, name: str) -> None:
+    """DROP DATABASE ... WITH (FORCE). FORCE ends the test's own leftover connections, but not an autovacuum worker
+    that happens to be analysing the database's tables (it runs as the superuser, which this role may not
+    terminate: "must be a member of the role whose process is being terminated"); that worker is done in moments,
+    so the drop is tried again for up to 60 s."""
+    deadline = time.monotonic() + 60
+    while True:
+        try:
+            with admin.connect() as c:
+                c.execute(text(f'DROP DATABASE IF EXISTS "{name}" WITH (FORCE)'))
+            return
+        except DBAPIError as e:
+            if not isinstance(e.orig, psycopg.errors.InsufficientPrivilege) or time.monotonic() > deadline:
+                raise
+            time.sleep(0.5)
+
+
 @pytest.fixture(scope="session")
 def pg_template() -> Iterator[str]:
     if not PG_ADMIN_URL:
@@ -47,8 +67,7 @@ def pg_template() -> Iterator[str]:
         c.execute(text(f'CREATE DATABASE "{name}"'))
     migrate(_pg_url(name))
     yield name
-    with admin.connect() as c:
-        c.execute(text(f'DROP DATABASE IF EXISTS "{name}" WITH (FORCE)'))
+    drop_database(admin, name)
     admin.dispose()
 
 
@@ -61,8 +80,7 @@ def scratch_database(prefix: str, template: str | None = None) -> Iterator[str]:
     with admin.connect() as c:
         c.execute(text(f'CREATE DATABASE "{name}"{copy}'))
     yield _pg_url(name)
-    with admin.connect() as c:
-        c.execute(text(f'DROP DATABASE IF EXISTS "{name}" WITH (FORCE)'))
+    drop_database(admin, name)
     admin.dispose()
 
 
