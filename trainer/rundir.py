@@ -59,9 +59,14 @@ def check_run_dir(cfg: TrainConfig, fitted: FittedTeacher | None) -> None:
 
     - ``--resume`` of a run trained with a fitted teacher whose file has changed since (config.json's
       ``teacher_fitted`` sha256): the run would go on with other parameters;
+    - ``--resume`` with another value of an option the checkpoint's arrays and networks were built from
+      (:data:`FIXED_ON_RESUME`, against config.json): the restore could not fit them, or would fit them to a run
+      they do not belong to;
     - ``--tensorboard DIR`` where DIR holds another run's event files (:data:`TB_MARKER`)."""
     run_dir = Path(cfg.out or ".")
     config = run_dir / "config.json"
+    if cfg.resume and (run_dir / "checkpoint.pt").exists() and config.exists():
+        check_resume_options(cfg, json.loads(config.read_text()) or {}, run_dir)
     if cfg.resume and fitted is not None and (run_dir / "checkpoint.pt").exists() and config.exists():
         old = (json.loads(config.read_text()) or {}).get("teacher_fitted")
         if isinstance(old, dict) and old.get("sha256") != fitted.sha256:
@@ -78,6 +83,26 @@ def check_run_dir(cfg: TrainConfig, fitted: FittedTeacher | None) -> None:
                 f"--tensorboard {cfg.tensorboard} holds the event files of the run {owner}; give this run "
                 f"(--out {mine}) a TensorBoard directory of its own, e.g. {Path(cfg.tensorboard) / run_dir.name}"
             )
+
+
+FIXED_ON_RESUME = ("algo", "env", "metaworld_obs", "segment_length", "ensemble", "hidden", "depth", "query_window")
+"""Options a resumed run must keep: the checkpoint's networks (SAC's and the reward model's widths, depth and
+ensemble), its stored segments and episode window (their lengths, the env's dimensions) and the auxiliary terms'
+state (the algorithm) were built from them. Others (``--steps``, ``--feedback-budget``, ``--device``, ...) may
+change; config.json is rewritten with the resumed run's options."""
+
+
+def check_resume_options(cfg: TrainConfig, old: dict[str, Any], run_dir: Path) -> None:
+    """ValueError naming every :data:`FIXED_ON_RESUME` option whose value differs from the run's config.json
+    (``old``); an option config.json does not hold (written before it existed) is not compared."""
+    new = asdict(cfg)
+    changed = [k for k in FIXED_ON_RESUME if k in old and old[k] != new[k]]
+    if changed:
+        what = ", ".join(f"--{k.replace('_', '-')} {old[k]} (now {new[k]})" for k in changed)
+        raise ValueError(
+            f"--resume: {run_dir} was trained with {what}; its checkpoint was built for those values: resume it "
+            "with them, or start a new run (another --out)"
+        )
 
 
 def run_config(cfg: TrainConfig, fitted: FittedTeacher | None) -> dict[str, Any]:
@@ -479,6 +504,18 @@ def load_checkpoint(run_dir: Path, learner: Learner, term_state: Any = None) -> 
     """Restore ``learner`` (and ``term_state``, a ``TermState``, when given: ``None`` from a checkpoint written
     before it was saved) from the run directory's checkpoint; returns the run state and the pending session."""
     ckpt = torch.load(run_dir / "checkpoint.pt", weights_only=False)
+    held, capacity = len(ckpt["data"]["y"]), learner.data.capacity
+    if held > capacity:
+        raise ValueError(
+            f"--resume: {run_dir} holds {held} labels, more than --feedback-budget allows ({capacity}): resume "
+            f"with a budget of at least {held}"
+        )
+    at = int(ckpt["state"]["step"])
+    if at > learner.buffer.capacity:
+        raise ValueError(
+            f"--resume: {run_dir} is at env step {at}, past --steps {learner.buffer.capacity}: resume with --steps "
+            f"of at least {at}"
+        )
     if term_state is not None:
         term_state.load_state_dict(ckpt.get("term_state"))
     state = RunState(**{f.name: ckpt["state"][f.name] for f in fields(RunState) if f.name in ckpt["state"]})

@@ -141,3 +141,26 @@ def test_cli_reports_bad_input(tmp_path):
     )
     assert r.returncode == 2 and "--algo must be one of" in r.stderr
     assert not (tmp_path / "config.json").exists()
+
+
+def test_resume_with_options_the_checkpoint_cannot_take_is_refused_naming_them(tmp_path):
+    """A resume that changes what the checkpoint's arrays were built from (segment length, widths), or leaves it too
+    small a budget or too few steps, is refused before anything is restored, naming the options and the values to
+    use; the run directory is left as it was, and the run still resumes with its own options."""
+    out = tmp_path / "run"
+    cfg = tiny("pebble", out, steps=2000)
+    train(cfg)  # checkpointed at its end, step 2000, with the budget's 13 labels (5 + 5 + 3 from the first sessions)
+    before = {f: (out / f).read_bytes() for f in ("config.json", "metrics.csv", "feedback.csv", "checkpoint.pt")}
+    cases = [
+        (dict(segment_length=12), r"--resume: .* was trained with --segment-length 10 \(now 12\); "),
+        (dict(hidden=64, depth=3), r"with --hidden 32 \(now 64\), --depth 2 \(now 3\); "),
+        (dict(algo="adloss"), r"with --algo pebble \(now adloss\); "),
+        (dict(feedback_budget=4), r"holds 13 labels, more than --feedback-budget allows \(4\): .*at least 13$"),
+        (dict(steps=1500), r"is at env step 2000, past --steps 1500: resume with --steps of at least 2000$"),
+    ]
+    for change, message in cases:
+        with pytest.raises(ValueError, match=message):
+            train(replace(cfg, resume=True, **change))
+        assert {f: (out / f).read_bytes() for f in before} == before
+    train(replace(cfg, resume=True, steps=2200, feedback_budget=20))  # what may change on a resume
+    assert json.loads((out / "config.json").read_text())["steps"] == 2200
