@@ -70,7 +70,8 @@ def labeller_main(argv: list[str]) -> int:
     cfg = config_from_args(LabellerConfig, argv, "prefstudy oracle-labeller")
     results = run_labeller(cfg)
     for r in results:
-        print(f"{r.pid}: {r.labels} labels over {r.sessions} sessions ({r.finish})")
+        controls = f", {r.controls} control pairs" if r.controls else ""  # gold and repeated pairs: not labels
+        print(f"{r.pid}: {r.labels} labels over {r.sessions} sessions{controls} ({r.finish})")
     return 0 if all(r.finish == "finished" for r in results) else 1
 
 

@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import csv
 import io
+import re
 import subprocess
 import sys
 from pathlib import Path
@@ -123,9 +124,13 @@ def test_the_paper_study_runs_end_to_end_and_exports_table6_per_arm(db_url, tmp_
         )  # fmt: skip
         logs = "\n".join((tmp_path / f).read_text() for f in ("worker0.log", "worker1.log") if (tmp_path / f).exists())
         assert out.returncode == 0, out.stdout + out.stderr + logs
-        # each participant trained both arms: 4 labels per arm
-        assert "oracle-1: 8 labels over 4 sessions (finished)" in out.stdout, out.stdout + logs
-        assert "oracle-2: 8 labels over 4 sessions (finished)" in out.stdout, out.stdout + logs
+        # each participant trained both arms: 4 labels per arm; the control pairs they answered are counted apart
+        printed = {
+            m[1]: int(m[2] or 0)
+            for m in re.finditer(r"^(oracle-[12]): 8 labels over 4 sessions(?:, (\d+) control pairs)? \(finished\)$",
+                                 out.stdout, re.M)
+        }  # fmt: skip
+        assert set(printed) == {"oracle-1", "oracle-2"}, out.stdout + logs
 
         engine = create_engine(db_url)
         with Session(engine) as s:
@@ -168,7 +173,7 @@ def test_the_paper_study_runs_end_to_end_and_exports_table6_per_arm(db_url, tmp_
             swapped = s.scalars(select(QueryPair.swapped)).all()
             assert any(swapped) and not all(swapped)  # placement was randomised
             n_controls = len(s.scalars(select(ControlPair.id).where(ControlPair.answered_at.is_not(None))).all())
-            assert n_controls > 0
+            assert n_controls > 0 and sum(printed.values()) == n_controls
             assert {h for (h,) in s.execute(select(Label.definition_hash))} == {study_hash}
         engine.dispose()
 
