@@ -260,9 +260,12 @@ def test_smoke_protocol_generates_trains_evaluates_and_reports(tmp_path, capsys)
     report2 = run_bench(smoke(tmp_path, "again"), log=io.StringIO())
     assert table_lines(report2.read_text()) == table_lines(text)
     assert summary_without_wall(tmp_path / "again" / "summary.csv") == rows
-    # --report-only redraws from summary.csv
+    # --report-only redraws from summary.csv: the same tables, and paired.csv to the last digit
+    paired_bytes = (out / "paired.csv").read_bytes()
     (out / "report.md").unlink()
+    (out / "paired.csv").unlink()
     assert table_lines(report_only(smoke(tmp_path)).read_text()) == table_lines(text)
+    assert (out / "paired.csv").read_bytes() == paired_bytes
 
 
 def strip_dmc_options(bench_json) -> None:

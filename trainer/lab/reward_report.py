@@ -39,7 +39,14 @@ def write_summary(path: Path, rows: list[dict]) -> None:
         w = csv.DictWriter(f, fieldnames=SUMMARY_COLUMNS)
         w.writeheader()
         for r in rows:
-            w.writerow({k: (f"{v:.6g}" if isinstance(v, float) else v) for k, v in r.items()})
+            w.writerow({k: (exact(v) if isinstance(v, float) else v) for k, v in r.items()})
+
+
+def exact(v: float) -> str:
+    """A float as its shortest repr that reads back to the same value (whole numbers without ".0", as ints and floats
+    of a row read back from the file are alike): --report-only redraws the run's own intervals to the last digit."""
+    s = repr(v)
+    return s[:-2] if s.endswith(".0") else s
 
 
 def read_summary(path: Path) -> list[dict]:
