@@ -9,10 +9,11 @@ one request as trainer/study/client.py sends them; --uploads single: one request
 upload did) and holds a long-poll open for the session's labels (GET .../labels?wait=20, renewed when it returns).
 
 Prints, per database: p50/p99 latency of each request kind (next, label, upload request, long-poll), requests/s, the
-server's CPU seconds per request (utime + stime of the server processes over the measured phase, from /proc), errors,
-and lost or duplicated labels (acknowledged labels checked against the database; all must be 0). Ends with one line
-``label p99 ms: sqlite=X postgresql=Y``. Target with 50 participants: label p99 <= 25 ms and next p99 <= 25 ms. The
-peer is the other database.
+server's CPU seconds per request (utime + stime of the server processes over the measured phase, from /proc), the
+load generator's own (this process, every simulated client: it shares the machine's cores with the server), how busy
+the whole machine was, errors, and lost or duplicated labels (acknowledged labels checked against the database; all
+must be 0). Ends with one line ``label p99 ms: sqlite=X postgresql=Y``. Target with 50 participants: label p99 <= 25
+ms and next p99 <= 25 ms. The peer is the other database.
 
 --prefill N first fills the tables with N labels of another study (N/100 participants with a run, a session and 100
 labelled pairs each; one INSERT ... SELECT per table), so that the same load can be measured on grown tables.
@@ -346,6 +347,20 @@ def cpu_seconds(pid: int) -> float:
     return total
 
 
+def own_cpu_seconds() -> float:
+    """User + system CPU seconds of this process (the load generator: every simulated client), all threads."""
+    t = os.times()
+    return t.user + t.system
+
+
+def machine_cpu_seconds() -> tuple[float, float]:
+    """The whole machine's busy and idle CPU seconds since boot, summed over its cores (/proc/stat)."""
+    fields = [int(x) for x in Path("/proc/stat").read_text().split("\n", 1)[0].split()[1:]]
+    tick = os.sysconf("SC_CLK_TCK")
+    idle = fields[3] + fields[4]  # idle, iowait
+    return (sum(fields[:8]) - idle) / tick, idle / tick
+
+
 @contextlib.contextmanager
 def serve(url: str, server_args: tuple[str, ...] = ()) -> Iterator[tuple[str, subprocess.Popen]]:
     """`prefstudy serve` on ``url`` as a separate process, on a free loopback port; yields (base URL, process)."""
@@ -601,7 +616,7 @@ PROFILE_KINDS = (
     # (what, a pattern of the stack): request threads by the request they serve, then the event loop's layers
     ("thread: GET next", r"next_for_cookie"),
     ("thread: POST label", r"server/labels/service\.py"),
-    ("thread: pair uploads (one-pair and batch)", r"add_pairs? \(server/queries/(router|service)"),
+    ("thread: pair uploads (one-pair and batch)", r"add_pairs? \(server/queries/(router|service|uploads)"),
     ("thread: segment uploads", r"store_segments"),
     ("thread: long-polls' looks at the database", r"check \(server/queries/router"),
     ("thread: the run token's check", r"authenticate_run"),
@@ -666,9 +681,11 @@ def load_one_database(name: str, url: str, args: argparse.Namespace) -> dict:
                 stdout=subprocess.DEVNULL,
                 stderr=subprocess.DEVNULL,
             )
-        cpu0 = cpu_seconds(server.pid)
+        cpu0, own0, machine0 = cpu_seconds(server.pid), own_cpu_seconds(), machine_cpu_seconds()
         res = asyncio.run(measure(base, claims, args, size))
         cpu = cpu_seconds(server.pid) - cpu0
+        own = own_cpu_seconds() - own0
+        machine = [b - a for a, b in zip(machine0, machine_cpu_seconds(), strict=True)]
         if prof is not None:
             prof.send_signal(2)  # SIGINT: py-spy writes its profile and exits
             prof.wait(timeout=60)
@@ -700,12 +717,21 @@ def load_one_database(name: str, url: str, args: argparse.Namespace) -> dict:
         f"{1000 * cpu / max(1, requests):.2f} ms per request | worker errors {len(extra)} | starved {res['starved']}",
         flush=True,
     )
+    busy, total = machine[0], sum(machine)
+    print(
+        f"{name:10s} load generator (this process: {n} participants' and workers' "
+        f"clients) CPU {own:.1f} s = {1000 * own / max(1, requests):.2f} ms per request; the whole machine "
+        f"{100 * busy / max(total, 1e-9):.0f}% busy ({os.cpu_count()} cores: server, PostgreSQL, load generator, "
+        "anything else)",
+        flush=True,
+    )
     if res["errors"] or extra:
         print(f"{name}: errors by kind: {dict(Counter(res['errors'] + extra))}", flush=True)
     if args.profile:
         summarize_profile(args.profile / f"{name.lower()}.txt")
     s["errors"] += len(extra)
     s["cpu_ms_per_request"] = 1000 * cpu / max(1, requests)
+    s["client_cpu_ms_per_request"] = 1000 * own / max(1, requests)
     return s
 
 
@@ -758,6 +784,8 @@ def postgres_database(admin_url: str) -> Iterator[str]:
     """A fresh database on the PostgreSQL server of ``admin_url``, dropped afterwards; yields its URL."""
     from sqlalchemy import create_engine, text
 
+    from server.core.db import drop_database
+
     name = f"prefstudy_load_{uuid.uuid4().hex[:8]}"
     admin = create_engine(admin_url, isolation_level="AUTOCOMMIT")
     with admin.connect() as c:
@@ -765,8 +793,7 @@ def postgres_database(admin_url: str) -> Iterator[str]:
     try:
         yield admin_url.rsplit("/", 1)[0] + f"/{name}"
     finally:
-        with admin.connect() as c:
-            c.execute(text(f'DROP DATABASE IF EXISTS "{name}" WITH (FORCE)'))
+        drop_database(admin, name)  # tried again while an autovacuum worker it cannot end is still in it
         admin.dispose()
 
 
@@ -829,7 +856,8 @@ def main() -> None:
         met = v["p99"] <= 25 and v["next_p99"] <= 25
         print(
             f"{k}: label p99 {v['p99']:.1f} ms, next p99 {v['next_p99']:.1f} ms, {v['cpu_ms_per_request']:.2f} ms "
-            f"CPU per request (target <= 25 ms: {'met' if met else 'missed'})"
+            f"CPU per request (load generator {v['client_cpu_ms_per_request']:.2f} ms) "
+            f"(target <= 25 ms: {'met' if met else 'missed'})"
         )
     if "postgresql" in out and "sqlite" in out:
         print(f"throughput ratio PostgreSQL / SQLite: {out['postgresql']['rate'] / out['sqlite']['rate']:.2f}")

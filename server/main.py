@@ -3,6 +3,7 @@ handlers wired together."""
 
 from __future__ import annotations
 
+import gc
 import sys
 from contextlib import asynccontextmanager
 
@@ -16,7 +17,7 @@ from server.core.db import REQUEST_THREADS, make_engine
 from server.core.errors import add_error_handlers
 from server.core.middleware import BodyLimit, SameOriginWrites, ServerTiming
 from server.core.notify import bridged
-from server.core.routing import OneHopRoute
+from server.core.routing import HotRoutes, OneHopRoute
 from server.core.settings import Settings, get_settings
 from server.core.templates import STATIC_DIR
 from server.labels.ratelimit import LabelRateLimit
@@ -40,6 +41,11 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         # take the GIL from each other sooner than Python's default 5 ms (docs/benchmarks.md, "Fourth pass")
         switch_interval = sys.getswitchinterval()
         sys.setswitchinterval(settings.gil_switch_interval_ms / 1000)
+        # what the process holds once started (modules, the ORM's mappers, the schemas: about 150,000 objects) is
+        # left out of the garbage collector's full passes, each of which would otherwise stop every request for
+        # about 70 ms (docs/benchmarks.md, "Fifth pass"); the garbage there is now is collected first
+        gc.collect()
+        gc.freeze()
         try:
             # request threads sized for the database (its connection pool), not anyio's default of 40
             to_thread.current_default_thread_limiter().total_tokens = REQUEST_THREADS
@@ -49,6 +55,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
             engine.dispose()
         finally:
             sys.setswitchinterval(switch_interval)  # an app served inside another program (tests) leaves it as it was
+            gc.unfreeze()
 
     app = FastAPI(
         title="prefstudy",
@@ -65,6 +72,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     for r in (studies_router, participants_router, queries_router, labels_router, runs_router, admin_router):
         app.include_router(r)
     app.include_router(pages_router)
+    app.router.routes.insert(0, HotRoutes(queries_router, labels_router))  # GET next, POST label: past the routing
     app.mount("/static", StaticFiles(directory=STATIC_DIR), name="static")
     # the last added is the outermost: a cross-site write is refused before its size is looked at
     app.add_middleware(BodyLimit, settings=settings)

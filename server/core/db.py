@@ -8,11 +8,12 @@ import contextlib
 import contextvars
 import functools
 import threading
+import time
 import weakref
 from collections.abc import Callable, Iterator
 from typing import ParamSpec, TypeVar
 
-from sqlalchemy import Engine, create_engine, event
+from sqlalchemy import Engine, create_engine, event, text
 from sqlalchemy.exc import DBAPIError
 from sqlalchemy.orm import DeclarativeBase, Session
 
@@ -244,3 +245,25 @@ def writes(fn: Callable[P, R]) -> Callable[P, R]:
         return out
 
     return wrapper
+
+
+INSUFFICIENT_PRIVILEGE = "42501"
+"""PostgreSQL's SQLSTATE for "must be a member of the role whose process is being terminated" (among others)."""
+
+
+def drop_database(admin: Engine, name: str, *, timeout_s: float = 60.0) -> None:
+    """PostgreSQL: ``DROP DATABASE IF EXISTS name WITH (FORCE)`` on ``admin`` (an AUTOCOMMIT engine of the server),
+    for scratch databases (the tests', the benchmarks'). FORCE ends the leftover connections of the role, but not an
+    autovacuum worker that happens to be analysing the database's tables (it runs as the superuser, which a plain
+    role may not terminate: "must be a member of the role whose process is being terminated"); that worker is done
+    in moments, so the drop is tried again, every 0.5 s, for up to ``timeout_s``."""
+    deadline = time.monotonic() + timeout_s
+    while True:
+        try:
+            with admin.connect() as c:
+                c.execute(text(f'DROP DATABASE IF EXISTS "{name}" WITH (FORCE)'))
+            return
+        except DBAPIError as e:
+            if getattr(e.orig, "sqlstate", None) != INSUFFICIENT_PRIVILEGE or time.monotonic() > deadline:
+                raise
+            time.sleep(0.5)

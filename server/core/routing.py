@@ -10,18 +10,29 @@ the event loop, and the session closes right after.
 Workers' requests (``/api/trainer/...``: uploads, heartbeats, long-polls' looks) run on threads of their own, at most
 :data:`TRAINER_THREADS` at once: a burst of uploads (50 workers topping up their sessions at once) queues there, and
 never takes the threads that answer participants; on SQLite their writes queue behind participants' on the writer
-lock."""
+lock.
+
+The participants' two hot routes (GET next, POST label) are answered by plain ASGI handlers (:func:`answered_by`):
+no FastAPI dependency solving, request object or response validation, the whole request's work (database, view,
+JSON) in one trip to the thread pool. Their FastAPI endpoints stay as they were: they document the routes (OpenAPI,
+``/docs``) and answer whatever the hot handler hands back (a body it does not take), so every refusal there is
+FastAPI's own."""
 
 from __future__ import annotations
 
 import functools
 import inspect
-from collections.abc import Callable
+from collections.abc import Awaitable, Callable
 from typing import Any, TypeVar
 
 from anyio import CapacityLimiter, to_thread
 from anyio.lowlevel import RunVar
+from fastapi import APIRouter
 from fastapi.routing import APIRoute
+from starlette._utils import get_route_path
+from starlette.requests import cookie_parser
+from starlette.routing import BaseRoute, Match
+from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
 from server.core.db import TRAINER_THREADS, background_writes
 
@@ -79,3 +90,109 @@ def one_thread_hop(endpoint: Callable[..., Any], trainer: bool = False) -> Calla
 class OneHopRoute(APIRoute):
     def __init__(self, path: str, endpoint: Callable[..., Any], **kwargs: Any) -> None:
         super().__init__(path, one_thread_hop(endpoint, trainer=path.startswith(TRAINER_PREFIX)), **kwargs)
+
+
+# ---- the hot routes
+
+HotHandler = Callable[[Scope, Receive, Send, ASGIApp], Awaitable[None]]
+"""A route's plain ASGI handler: ``(scope, receive, send, fastapi)``, where ``fastapi`` is the route's FastAPI
+handling, to hand a request over to (with :func:`replay` when the handler read the body)."""
+HOT_HANDLER = "prefstudy_hot_handler"
+_DECLINED = "prefstudy.hot_declined"
+
+
+def answered_by(hot: HotHandler) -> Callable[[Callable[..., R]], Callable[..., R]]:
+    """Mark a FastAPI endpoint as answered by the plain ASGI handler ``hot`` (:class:`HotRoutes`); the endpoint
+    documents the route and answers what ``hot`` hands over. The app's middlewares and exception handlers apply to
+    both: an ``HTTPException`` raised by ``hot`` is answered as FastAPI answers one."""
+
+    def mark(endpoint: Callable[..., R]) -> Callable[..., R]:
+        setattr(endpoint, HOT_HANDLER, hot)
+        return endpoint
+
+    return mark
+
+
+class HotRoutes(BaseRoute):
+    """The app's first route: the requests of the routes marked :func:`answered_by` in ``routers``, by method and
+    exact path, go straight to their handlers, past FastAPI's routing (which matches an included router's routes
+    twice per request) and its request handling. Any other request is not matched here (one dictionary look-up).
+    (FastAPI's own OpenTelemetry spans, where an operator configures them, see these two without their route's name
+    and body.)"""
+
+    def __init__(self, *routers: APIRouter) -> None:
+        self.handlers: dict[tuple[str, str], HotHandler] = {}
+        for router in routers:
+            for route in router.routes:
+                hot = getattr(route.endpoint, HOT_HANDLER, None) if isinstance(route, APIRoute) else None
+                if isinstance(route, APIRoute) and hot is not None:
+                    self.handlers.update({(method, route.path): hot for method in route.methods or ()})
+
+    def matches(self, scope: Scope) -> tuple[Match, Scope]:
+        hot = scope["type"] == "http" and (scope["method"], get_route_path(scope)) in self.handlers
+        return (Match.FULL if hot and not scope.get(_DECLINED) else Match.NONE), {}
+
+    async def handle(self, scope: Scope, receive: Receive, send: Send) -> None:
+        await self.handlers[scope["method"], get_route_path(scope)](scope, receive, send, self.fastapi)
+
+    @staticmethod
+    async def fastapi(scope: Scope, receive: Receive, send: Send) -> None:
+        """The request as FastAPI routes and handles it (dependencies, validation, the endpoint)."""
+        scope[_DECLINED] = True
+        await scope["app"].router(scope, receive, send)
+
+
+# ---- what hot handlers share
+
+
+def request_cookie(scope: Scope, name: str) -> str | None:
+    """A cookie of the request, as Starlette's ``Request.cookies`` reads it (the first Cookie header)."""
+    for key, value in scope["headers"]:
+        if key == b"cookie":
+            return cookie_parser(value.decode("latin-1")).get(name)
+    return None
+
+
+def request_header(scope: Scope, name: bytes) -> str | None:
+    """The first value of a request header (``name`` in lower case), as Starlette's ``Headers.get``."""
+    for key, value in scope["headers"]:
+        if key == name:
+            return value.decode("latin-1")
+    return None
+
+
+async def read_body(receive: Receive) -> tuple[bytes, list[Message], bool]:
+    """The request's body, the messages it came in, and whether it is complete (False: the client disconnected)."""
+    messages: list[Message] = []
+    chunks: list[bytes] = []
+    while True:
+        message = await receive()
+        messages.append(message)
+        if message["type"] != "http.request":
+            return b"".join(chunks), messages, False
+        chunks.append(message.get("body", b""))
+        if not message.get("more_body", False):
+            return b"".join(chunks), messages, True
+
+
+def replay(messages: list[Message], receive: Receive) -> Receive:
+    """A ``receive`` that gives ``messages`` again, then what ``receive`` gives: the request as it came, for the
+    route's FastAPI handling after a hot handler read its body."""
+    pending = list(messages)
+
+    async def again() -> Message:
+        return pending.pop(0) if pending else await receive()
+
+    return again
+
+
+async def send_json(send: Send, status_code: int, body: bytes) -> None:
+    """A JSON answer with the headers FastAPI gives one (``Response(content, media_type="application/json")``)."""
+    await send(
+        {
+            "type": "http.response.start",
+            "status": status_code,
+            "headers": [(b"content-length", str(len(body)).encode()), (b"content-type", b"application/json")],
+        }
+    )
+    await send({"type": "http.response.body", "body": body})

@@ -1,14 +1,56 @@
 from __future__ import annotations
 
+import json
+
+from anyio import to_thread
 from fastapi import APIRouter, Depends, Response, status
+from pydantic import ValidationError
+from sqlalchemy.orm import Session, sessionmaker
+from starlette.types import ASGIApp, Receive, Scope, Send
 
 from server.core.deps import ParticipantCookieDep, SessionDep
-from server.core.routing import OneHopRoute
+from server.core.routing import OneHopRoute, answered_by, read_body, replay, request_cookie, request_header, send_json
+from server.core.security import COOKIE_NAME, participant_session_from_cookie
 from server.labels import service
-from server.labels.ratelimit import rate_limit
+from server.labels.ratelimit import rate_limit, take_label_token
 from server.labels.schemas import LabelAck, LabelIn
 
 router = APIRouter(route_class=OneHopRoute, tags=["labels"])
+_ack_json = LabelAck.__pydantic_serializer__.to_json
+
+
+def _label_in(content_type: str | None, body: bytes) -> LabelIn | None:
+    """The body as FastAPI would take it (JSON, by its content type), when it is a valid label; else None."""
+    if content_type is None or content_type.partition(";")[0].strip().lower() != "application/json":
+        return None
+    try:
+        return LabelIn.model_validate(json.loads(body))
+    except (ValueError, ValidationError):  # not JSON (JSONDecodeError, UnicodeDecodeError are ValueErrors), not a label
+        return None
+
+
+def _submit_json(factory: sessionmaker[Session], participant_id: int, nonce: str, data: LabelIn) -> tuple[int, bytes]:
+    with factory() as session:
+        ack = service.submit(session=session, participant_id=participant_id, nonce=nonce, data=data)
+    return (status.HTTP_200_OK if ack.duplicate else status.HTTP_201_CREATED), _ack_json(ack)
+
+
+async def submit_label_hot(scope: Scope, receive: Receive, send: Send, fastapi: ASGIApp) -> None:
+    """POST /api/me/labels as :func:`submit_label` answers it, in the order FastAPI checks it (the cookie: 401, the
+    rate limit: 429, then the label), with the whole request's work in one trip to the thread pool. A body that is
+    not a valid label (not JSON, a field missing or out of range, ...) goes to FastAPI's own handling, which refuses
+    it with its own answer."""
+    body, messages, complete = await read_body(receive)  # the app's body limit (413) applies, as it does to FastAPI
+    data = _label_in(request_header(scope, b"content-type"), body) if complete else None
+    if data is None:
+        await fastapi(scope, replay(messages, receive), send)
+        return
+    app = scope["app"]
+    settings = app.state.settings
+    participant_id, nonce = participant_session_from_cookie(request_cookie(scope, COOKIE_NAME), settings)
+    take_label_token(app.state.label_limit, participant_id, settings)
+    code, out = await to_thread.run_sync(_submit_json, app.state.sessionmaker, participant_id, nonce, data)
+    await send_json(send, code, out)
 
 
 @router.post(
@@ -26,9 +68,11 @@ router = APIRouter(route_class=OneHopRoute, tags=["labels"])
     },
     dependencies=[Depends(rate_limit)],
 )
+@answered_by(submit_label_hot)
 def submit_label(data: LabelIn, cookie: ParticipantCookieDep, session: SessionDep, response: Response) -> LabelAck:
-    """Store a label (committed before the answer). The handler's one trip to the thread pool does the whole request:
-    the participant's row is read and checked there (:func:`server.labels.service.submit`)."""
+    """Store a label (committed before the answer). Answered by :func:`submit_label_hot` (a plain ASGI handler: the
+    request's work in one trip to the thread pool); this endpoint documents the route and refuses the bodies that
+    are not a label."""
     ack = service.submit(session=session, participant_id=cookie.participant_id, nonce=cookie.nonce, data=data)
     if ack.duplicate:
         response.status_code = status.HTTP_200_OK

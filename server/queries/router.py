@@ -4,9 +4,12 @@ import re
 import time
 from typing import Annotated
 
+from anyio import to_thread
 from fastapi import APIRouter, HTTPException, Query, Request, Response, status
 from fastapi.concurrency import run_in_threadpool
 from fastapi.responses import FileResponse
+from sqlalchemy.orm import Session, sessionmaker
+from starlette.types import ASGIApp, Receive, Scope, Send
 
 from server.core.deps import (
     CurrentParticipant,
@@ -19,11 +22,12 @@ from server.core.deps import (
 from server.core.notify import notifier, run_key, session_key, woken
 from server.core.params import PathId
 from server.core.responses import ERUN
-from server.core.routing import OneHopRoute, in_trainer_thread
+from server.core.routing import OneHopRoute, answered_by, in_trainer_thread, request_cookie, send_json
 from server.core.security import COOKIE_NAME, ParticipantCookie, clip_signature_ok, participant_session_from_cookie
+from server.core.settings import Settings
 from server.participants.schemas import DecisionRequest
 from server.participants.service import require_consent
-from server.queries import service
+from server.queries import service, uploads
 from server.queries.schemas import (
     SEGMENT_ID,
     BehaviourIn,
@@ -88,7 +92,7 @@ def create_session(data: SessionIn, run: RunDep, session: SessionDep, response: 
 )
 def add_pair(index: PathId, data: PairIn, run: RunDep, session: SessionDep) -> None:
     """Add one pair (its two clips already uploaded); the participant can label it at once."""
-    service.add_pair(session=session, run=run, index=index, data=data)
+    uploads.add_pair(session=session, run=run, index=index, data=data)
 
 
 @router.post(
@@ -107,7 +111,7 @@ def add_pairs(index: PathId, data: PairsIn, run: RunDep, session: SessionDep) ->
     .../pairs/{position}/segments takes) or without, in one request: one token check and one write transaction
     instead of two requests per pair. All or nothing (the error names the pair refused); idempotent on positions,
     as the one-pair endpoints are; the archives are checked before the write begins."""
-    return service.add_pairs(session=session, run=run, index=index, pairs=data.pairs)
+    return uploads.add_pairs(session=session, run=run, index=index, pairs=data.pairs)
 
 
 @router.put(
@@ -137,7 +141,7 @@ async def put_segments(
     are privileged: no participant-facing response carries them."""
     body = await request.body()
     created = await in_trainer_thread(
-        service.store_segments,
+        uploads.store_segments,
         session=session,
         run=run,
         index=index,
@@ -208,15 +212,34 @@ async def session_labels(
 # ---- participant side
 
 
+_next_json = NextView.__pydantic_serializer__.to_json
+
+
+def _next_view_json(factory: sessionmaker[Session], cookie: ParticipantCookie, settings: Settings) -> bytes:
+    with factory() as session:
+        return _next_json(service.next_for_cookie(session=session, cookie=cookie, settings=settings))
+
+
+async def next_view_hot(scope: Scope, receive: Receive, send: Send, fastapi: ASGIApp) -> None:
+    """GET /api/me/next as :func:`next_view` answers it (the cookie: 401; consent: 403), with the whole request's
+    work in one trip to the thread pool."""
+    app = scope["app"]
+    settings = app.state.settings
+    cookie = ParticipantCookie(*participant_session_from_cookie(request_cookie(scope, COOKIE_NAME), settings))
+    await send_json(send, 200, await to_thread.run_sync(_next_view_json, app.state.sessionmaker, cookie, settings))
+
+
 @router.get(
     "/api/me/next",
     response_model=NextView,
     tags=["participants"],
     responses={401: {"description": "no participant session"}, 403: {"description": "no consent"}},
 )
+@answered_by(next_view_hot)
 def next_view(cookie: ParticipantCookieDep, session: SessionDep, settings: SettingsDep) -> NextView:
     """The next pair to label, the end-of-session choice, the waiting state with the run's progress, or the end.
-    Clips come with signed URLs (``left_url``, ``right_url``, ``behaviour_urls``) served without a database lookup."""
+    Clips come with signed URLs (``left_url``, ``right_url``, ``behaviour_urls``) served without a database lookup.
+    (Answered by :func:`next_view_hot`, a plain ASGI handler; this endpoint documents the route.)"""
     return service.next_for_cookie(session=session, cookie=cookie, settings=settings)
 
 

@@ -13,7 +13,7 @@ loaded, and every value must be finite: an archive the release could not read ba
 The archive must be exactly six members (no duplicate names), each stored or deflated (no LZMA or bzip2), with no
 bytes beyond what its zip directory accounts for.
 
-All of this runs before the upload's write transaction (:func:`server.queries.service.store_segments`): no lock is
+All of this runs before the upload's write transaction (:func:`server.queries.uploads.store_segments`): no lock is
 held while an archive is read."""
 
 from __future__ import annotations

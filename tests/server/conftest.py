@@ -5,19 +5,17 @@ from __future__ import annotations
 
 import hashlib
 import os
-import time
 import uuid
-from collections.abc import Iterator
+from collections.abc import Iterable, Iterator
 from pathlib import Path
 
-import psycopg
 import pytest
 from alembic import command
 from alembic.config import Config
 from fastapi.testclient import TestClient
-from sqlalchemy import Engine, create_engine, text
-from sqlalchemy.exc import DBAPIError
+from sqlalchemy import create_engine, text
 
+from server.core.db import drop_database
 from server.core.settings import Settings
 from server.main import create_app
 
@@ -36,23 +34,6 @@ def migrate(url: str) -> None:
 def _pg_url(db: str) -> str:
     base, _, _ = PG_ADMIN_URL.rpartition("/")
     return f"{base}/{db}"
-
-
-def drop_database(admin: Engine, name: str) -> None:
-    """DROP DATABASE ... WITH (FORCE). FORCE ends the test's own leftover connections, but not an autovacuum worker
-    that happens to be analysing the database's tables (it runs as the superuser, which this role may not
-    terminate: "must be a member of the role whose process is being terminated"); that worker is done in moments,
-    so the drop is tried again for up to 60 s."""
-    deadline = time.monotonic() + 60
-    while True:
-        try:
-            with admin.connect() as c:
-                c.execute(text(f'DROP DATABASE IF EXISTS "{name}" WITH (FORCE)'))
-            return
-        except DBAPIError as e:
-            if not isinstance(e.orig, psycopg.errors.InsufficientPrivilege) or time.monotonic() > deadline:
-                raise
-            time.sleep(0.5)
 
 
 @pytest.fixture(scope="session")
@@ -154,3 +135,15 @@ def study_body(**kw) -> dict:
 def fake_mp4(seed: int) -> tuple[str, bytes]:
     body = b"\x00\x00\x00\x18ftypisom" + hashlib.sha256(str(seed).encode()).digest() * 4
     return hashlib.sha256(body).hexdigest(), body
+
+
+def upload_clips(client: TestClient, base: str, headers: dict[str, str], seeds: Iterable[int]) -> list[str]:
+    """Upload a fake clip per seed (:func:`fake_mp4`) to the run at ``base`` (``/api/trainer/runs/<id>``) with its
+    token's ``headers``; returns their sha256s in order."""
+    shas = []
+    for seed in seeds:
+        sha, body = fake_mp4(seed)
+        r = client.put(f"{base}/clips/{sha}", content=body, headers=headers)
+        assert r.status_code == 204, r.text
+        shas.append(sha)
+    return shas

@@ -394,3 +394,16 @@ def test_a_wake_up_bridge_ignores_its_own_and_malformed_notifications(db_url):
     bridge.deliver('{"s": "another", "k": ["session", 1, 0]}')
     assert woken == [("session", 1, 0)]
     engine.dispose()
+
+
+def test_a_started_app_keeps_what_it_holds_out_of_the_collectors_full_passes(settings):
+    """At start (the lifespan, which each server process runs) the objects the process holds are frozen
+    (``gc.freeze``): a full collection no longer scans them, a pause of about 70 ms each on a process of this size.
+    An app served inside another program (this test) leaves the collector as it found it when it stops."""
+    import gc
+
+    gc.unfreeze()
+    with TestClient(create_app(settings)) as c:
+        assert c.get("/healthz").status_code == 200
+        assert gc.get_freeze_count() > 10_000  # modules, mappers, schemas: well over ten thousand objects
+    assert gc.get_freeze_count() == 0

@@ -21,6 +21,7 @@ from itsdangerous import URLSafeSerializer, URLSafeTimedSerializer
 from sqlalchemy import select
 
 from server.core.all_models import Base, BehaviourClip, FeedbackSession, Label, Participant, QueryPair, Run, RunMetric
+from server.core.routing import HotRoutes
 from server.core.security import COOKIE_NAME
 from tests.server.conftest import ADMIN, WORKER, fake_mp4, study_body
 from tests.server.test_api import claim, enter, upload_session
@@ -49,6 +50,8 @@ def participant_routes(app) -> set[tuple[str, str]]:
     framework's own (docs, schema, health)."""
     out = set()
     for r in flat_routes(app.routes):
+        if isinstance(r, HotRoutes):  # answers routes listed here as well (GET next, POST label): no route of its own
+            continue
         path = getattr(r, "path", "")
         if path in FRAMEWORK or path.startswith(NOT_PARTICIPANT):
             continue

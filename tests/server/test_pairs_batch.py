@@ -16,7 +16,7 @@ from sqlalchemy import select
 
 from server.core.all_models import PairSegments, QueryPair
 from server.core.middleware import MAX_SEGMENT_BYTES
-from tests.server.conftest import ADMIN, fake_mp4, study_body
+from tests.server.conftest import ADMIN, study_body, upload_clips
 from tests.server.test_release import PIDS, arrays, claim, enter, npz
 
 SIZE = 4
@@ -32,12 +32,7 @@ def setup_run(client: TestClient, size: int = SIZE) -> tuple[str, dict[str, str]
     base, h = claim(client)
     r = client.post(f"{base}/sessions", json={"index": 0, "step": 1, "size": size}, headers=h)
     assert r.status_code == 201, r.text
-    shas = []
-    for k in range(2):
-        sha, body = fake_mp4(100 + k)
-        assert client.put(f"{base}/clips/{sha}", content=body, headers=h).status_code == 204
-        shas.append(sha)
-    return base, h, shas
+    return base, h, upload_clips(client, base, h, (100, 101))
 
 
 def item(pos: int, shas: list[str], segments: bytes | None = None, seed: int | None = None) -> dict:
@@ -391,11 +386,7 @@ def test_a_batch_draws_each_pairs_placement_as_the_one_pair_upload_does(client, 
     enter(client, PIDS[0])
     base, h = claim(client)
     assert client.post(f"{base}/sessions", json={"index": 0, "step": 1, "size": 8}, headers=h).status_code == 201
-    shas = []
-    for k in range(2):
-        sha, body = fake_mp4(200 + k)
-        assert client.put(f"{base}/clips/{sha}", content=body, headers=h).status_code == 204
-        shas.append(sha)
+    shas = upload_clips(client, base, h, (200, 201))
     r = client.post(f"{base}/sessions/0/pairs/batch", json={"pairs": [item(k, shas) for k in range(8)]}, headers=h)
     assert r.status_code == 200, r.text
     with app.state.sessionmaker() as s:

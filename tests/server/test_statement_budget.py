@@ -16,7 +16,7 @@ from sqlalchemy import bindparam, event, text
 
 from server.core.cache import studies
 from server.core.models_base import UTCDateTime, utcnow
-from tests.server.conftest import ADMIN, study_body
+from tests.server.conftest import ADMIN, study_body, upload_clips
 from tests.server.test_api import claim, enter, upload_session
 
 BUDGET = {
@@ -199,7 +199,6 @@ def test_a_batch_upload_costs_the_same_statements_for_one_pair_as_for_ten(client
     monkeypatch.setattr(studies, "ttl_s", 3600.0)  # the study is read once per process, not per request
     import base64
 
-    from tests.server.conftest import fake_mp4
     from tests.server.test_release import arrays, npz
 
     db = "sqlite" if db_url.startswith("sqlite") else "postgresql"
@@ -209,11 +208,7 @@ def test_a_batch_upload_costs_the_same_statements_for_one_pair_as_for_ten(client
     h = {"Authorization": f"Bearer {run['token']}"}
     base = f"/api/trainer/runs/{run['run_id']}"
     assert client.post(f"{base}/sessions", json={"index": 0, "step": 1, "size": 11}, headers=h).status_code == 201
-    shas = []
-    for k in range(2):
-        sha, body = fake_mp4(300 + k)
-        assert client.put(f"{base}/clips/{sha}", content=body, headers=h).status_code == 204
-        shas.append(sha)
+    shas = upload_clips(client, base, h, (300, 301))
     segments = base64.b64encode(npz(arrays(1))).decode()
     batch = [{"position": k, "segment0": f"e{k}:t0", "segment1": f"e{k}:t5", "clip0": shas[0], "clip1": shas[1],
               "segments": segments} for k in range(pairs + 1)]  # fmt: skip

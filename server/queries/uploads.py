@@ -1,0 +1,327 @@
+"""The workers' pair and segment uploads: one pair (``add_pair``), a pair's segment arrays (``store_segments``), or
+a chunk of pairs with their segments in one request and one write transaction (``add_pairs``). The rules of a place
+(a session's position) are the same for all three: a place holds one pair, and the segments that pair names."""
+
+from __future__ import annotations
+
+import base64
+import binascii
+from dataclasses import dataclass, field
+from typing import Any
+
+from fastapi import HTTPException, status
+from sqlalchemy import insert, or_, select, update
+from sqlalchemy.engine import CursorResult
+from sqlalchemy.exc import IntegrityError
+from sqlalchemy.orm import Session
+
+from server.core.cache import studies
+from server.core.middleware import MAX_SEGMENT_BYTES
+from server.queries import segments
+from server.queries.models import Clip, FeedbackSession, PairSegments, QueryPair
+from server.queries.schemas import PairIn, PairsOut, PairUploadIn
+from server.queries.service import get_session_row
+from server.runs.models import Run
+from server.runs.service import run_config, run_writes
+from server.studies import placement
+from server.studies.models import Study
+
+
+@run_writes
+def add_pair(*, session: Session, run: Run, index: int, data: PairIn) -> bool:
+    """Add one pair to an open session (idempotent on position); its clips must have been uploaded. A pair at a
+    position that holds a different pair (other segments or clips: a worker that resumed differently, or took the
+    run over) is refused with a 409, so that no label is given to one pair and read back as another's; so is a new
+    pair whose place holds uploaded segments of other ids (a pair that can be labelled has its own segments). A
+    place without uploaded segments takes the pair (a worker from before the segment upload)."""
+    fs = get_session_row(session=session, run=run, index=index)
+    _check_place(fs, data.position)
+    for sha in (data.clip0, data.clip1):
+        if session.get(Clip, sha) is None:
+            raise HTTPException(status.HTTP_422_UNPROCESSABLE_CONTENT, f"clip {sha} was not uploaded")
+    if not _place_pair(session=session, run=run, fs=fs, index=index, data=data):
+        return False
+    try:
+        session.commit()
+        return True
+    except IntegrityError:  # the same position uploaded concurrently
+        session.rollback()
+        stored = session.scalar(
+            select(QueryPair).where(QueryPair.session_id == fs.id, QueryPair.position == data.position)
+        )
+        assert stored is not None
+        _same_pair(stored, data, run=run, index=index)
+        return False
+
+
+def _check_place(fs: FeedbackSession, position: int) -> None:
+    if position >= fs.size:
+        raise HTTPException(status.HTTP_422_UNPROCESSABLE_CONTENT, f"position {position} outside session of {fs.size}")
+
+
+def _same_pair(stored: QueryPair, data: PairIn, *, run: Run, index: int) -> None:
+    """409 unless the stored pair is the one uploaded again."""
+    if (stored.segment0, stored.segment1, stored.clip0, stored.clip1) != (
+        data.segment0,
+        data.segment1,
+        data.clip0,
+        data.clip1,
+    ):
+        raise HTTPException(
+            status.HTTP_409_CONFLICT,
+            f"session {index} of run {run.id} holds another pair at position {data.position} "
+            f"(segments {stored.segment0}, {stored.segment1})",
+        )
+
+
+PAIR_FIELDS = set(PairIn.model_fields)
+"""A pair's columns as uploaded (a batch's items carry their segments besides)."""
+
+
+def _place_pair(
+    *,
+    session: Session,
+    run: Run,
+    fs: FeedbackSession,
+    index: int,
+    data: PairIn,
+    reads: _PlaceReads | None = None,
+    study: Study | None = None,
+) -> bool:
+    """:func:`add_pair`'s rules inside the caller's write transaction (the place and the clips checked): the pair
+    added (True, not yet committed), or the same pair already there (False), or a 409. ``reads``: what the place
+    holds, when the caller read it (a batch reads all its places at once); ``study``: the run's."""
+    reads = reads or _read_places(session, fs, [data.position])
+    stored = reads.pairs.get(data.position)
+    if stored is not None:
+        _same_pair(stored, data, run=run, index=index)
+        return False
+    uploaded = reads.segments.get(data.position)
+    if uploaded is not None and (uploaded[1], uploaded[2]) != (data.segment0, data.segment1):
+        raise HTTPException(
+            status.HTTP_409_CONFLICT,
+            f"the segments uploaded at position {data.position} of session {index} of run {run.id} are "
+            f"{uploaded[1]}, {uploaded[2]}, not {data.segment0}, {data.segment1}: upload the pair's segments first",
+        )
+    if study is None:
+        swapped = placement.is_swapped(session=session, run=run, session_index=index, position=data.position)
+    else:
+        swapped = placement.swapped(study, run=run, session_index=index, position=data.position)
+    values = {"session_id": fs.id, "run_id": run.id, "swapped": swapped, **data.model_dump(include=PAIR_FIELDS)}
+    if reads.bulk:
+        reads.new_pairs.append(values)  # inserted by the caller, all in one statement
+    else:
+        session.add(QueryPair(**values))
+    run.phase = "waiting for labels"
+    return True
+
+
+@dataclass
+class _PlaceReads:
+    """What places of a session hold: their pairs and their uploaded segments' (id, segment0, segment1)."""
+
+    pairs: dict[int, QueryPair]
+    segments: dict[int, tuple[int | None, str, str]]
+    bulk: bool = False
+    """New rows are collected (:attr:`new_pairs`, :attr:`new_segments`) for one INSERT each, not added one by one."""
+    new_pairs: list[dict[str, Any]] = field(default_factory=list)
+    new_segments: list[dict[str, Any]] = field(default_factory=list)
+
+
+def _read_places(session: Session, fs: FeedbackSession, positions: list[int]) -> _PlaceReads:
+    """The pairs and uploaded segments at ``positions`` of session ``fs``: two statements however many places."""
+    pairs = session.scalars(
+        select(QueryPair).where(QueryPair.session_id == fs.id, QueryPair.position.in_(positions))
+    ).all()
+    segs = session.execute(  # the ids only: the stored archives (up to the upload limit each) are not read
+        select(PairSegments.position, PairSegments.id, PairSegments.segment0, PairSegments.segment1).where(
+            PairSegments.session_id == fs.id, PairSegments.position.in_(positions)
+        )
+    ).all()
+    return _PlaceReads({p.position: p for p in pairs}, {r[0]: (r[1], r[2], r[3]) for r in segs})
+
+
+def check_segments(*, session: Session, run: Run, body: bytes, where: str = "") -> segments.SegmentShapes:
+    """The shapes of a pair's segment archive (:func:`server.queries.segments.check`), or a 422 naming what is wrong
+    (``where``: which pair of a batch). Called before any write transaction begins: SQLite's single writer is
+    never held while an archive is read."""
+    study = studies.get(session, run.study_id)
+    length = int(run_config(study, run)["segment_length"])
+    try:
+        return segments.check(body, length=length)
+    except segments.BadSegments as e:
+        raise HTTPException(status.HTTP_422_UNPROCESSABLE_CONTENT, f"{where}segments: {e}") from None
+
+
+def add_pairs(*, session: Session, run: Run, index: int, pairs: list[PairUploadIn]) -> PairsOut:
+    """A chunk of pairs, each with its segment arrays (base64 of the archive :func:`store_segments` takes) or
+    without, in one write transaction with one token check: for each pair in order, what :func:`store_segments`
+    and then :func:`add_pair` do for it. All or nothing: a pair refused (a 422, 409 or 413 naming its position)
+    stores none of the chunk. Idempotent as those are: a repeated chunk (a retry after a lost answer) stores
+    nothing again. The archives are decoded and checked whole before the write transaction begins."""
+    positions = [p.position for p in pairs]
+    if len(set(positions)) != len(positions):
+        raise HTTPException(status.HTTP_422_UNPROCESSABLE_CONTENT, "the batch names a position more than once")
+    checked: list[tuple[segments.SegmentShapes, bytes] | None] = []
+    for p in pairs:
+        if p.segments is None:
+            checked.append(None)
+            continue
+        where = f"pair at position {p.position}: "
+        try:
+            body = base64.b64decode(p.segments, validate=True)
+        except (binascii.Error, ValueError):
+            raise HTTPException(
+                status.HTTP_422_UNPROCESSABLE_CONTENT, f"{where}segments are not base64 (of the .npz archive)"
+            ) from None
+        if len(body) > MAX_SEGMENT_BYTES:
+            raise HTTPException(
+                status.HTTP_413_CONTENT_TOO_LARGE,
+                f"{where}segment arrays larger than {MAX_SEGMENT_BYTES} bytes (compressed)",
+            )
+        checked.append((check_segments(session=session, run=run, body=body, where=where), body))
+    return _store_pairs(session=session, run=run, index=index, pairs=pairs, checked=checked)
+
+
+@run_writes
+def _store_pairs(
+    *,
+    session: Session,
+    run: Run,
+    index: int,
+    pairs: list[PairUploadIn],
+    checked: list[tuple[segments.SegmentShapes, bytes] | None],
+) -> PairsOut:
+    fs = get_session_row(session=session, run=run, index=index)
+    for p in pairs:
+        _check_place(fs, p.position)
+    shas = {sha for p in pairs for sha in (p.clip0, p.clip1)}
+    have = set(session.scalars(select(Clip.sha256).where(Clip.sha256.in_(shas))))
+    for p in pairs:
+        for sha in (p.clip0, p.clip1):
+            if sha not in have:
+                raise HTTPException(
+                    status.HTTP_422_UNPROCESSABLE_CONTENT, f"pair at position {p.position}: clip {sha} was not uploaded"
+                )
+    created = []
+    reads = _read_places(session, fs, [p.position for p in pairs])
+    reads.bulk = True
+    study = studies.get(session, run.study_id)
+    try:
+        for p, seg in zip(pairs, checked, strict=True):
+            if seg is not None:
+                _put_segments(session=session, run=run, fs=fs, index=index, position=p.position,
+                              ids=(p.segment0, p.segment1), shapes=seg[0], body=seg[1], reads=reads)  # fmt: skip
+            if _place_pair(session=session, run=run, fs=fs, index=index, data=p, reads=reads, study=study):
+                created.append(p.position)
+        if reads.new_segments:
+            session.execute(insert(PairSegments), reads.new_segments)
+        if reads.new_pairs:
+            session.execute(insert(QueryPair), reads.new_pairs)
+        session.commit()
+    except IntegrityError:  # the same places uploaded concurrently (the run's row lock makes this all but moot)
+        session.rollback()
+        raise HTTPException(
+            status.HTTP_409_CONFLICT,
+            f"pairs of session {index} of run {run.id} were uploaded concurrently; upload them again",
+        ) from None
+    return PairsOut(created=created)
+
+
+def store_segments(
+    *, session: Session, run: Run, index: int, position: int, segment0: str, segment1: str, body: bytes
+) -> bool:
+    """Store the segment arrays of the pair at ``position`` of session ``index`` (before the pair itself, so that a
+    pair a participant can label has them). The archive is checked whole (:func:`server.queries.segments.check`:
+    headers and sizes first, then every member read and loaded; 422 naming what is wrong) before the write
+    transaction begins, so SQLite's single writer is never held while an archive is read; it is stored as it came.
+    Idempotent: the same segments again at a place whose pair exists store nothing and say so (False). A place
+    whose pair names other segments is a 409. While no pair exists at the place, the latest upload replaces what
+    is there (ids and arrays: it comes from the run's current token holder, and no pair, so no label, ever named
+    the old ones). (The body's size limit is the middleware's: :mod:`server.core.middleware`.)"""
+    shapes = check_segments(session=session, run=run, body=body)
+    return _store_checked_segments(
+        session=session, run=run, index=index, position=position, ids=(segment0, segment1), shapes=shapes, body=body
+    )
+
+
+@run_writes
+def _store_checked_segments(
+    *,
+    session: Session,
+    run: Run,
+    index: int,
+    position: int,
+    ids: tuple[str, str],
+    shapes: segments.SegmentShapes,
+    body: bytes,
+) -> bool:
+    fs = get_session_row(session=session, run=run, index=index)
+    _check_place(fs, position)
+    changed = _put_segments(
+        session=session, run=run, fs=fs, index=index, position=position, ids=ids, shapes=shapes, body=body
+    )
+    try:
+        session.commit()
+    except IntegrityError:  # the same place uploaded concurrently: the run's lock and hold() ended with the
+        session.rollback()  # rollback, so nothing is written here; the worker's retry enters again cleanly
+        raise HTTPException(
+            status.HTTP_409_CONFLICT,
+            f"segments of session {index} position {position} of run {run.id} were uploaded concurrently; "
+            "upload them again",
+        ) from None
+    return changed
+
+
+def _put_segments(
+    *,
+    session: Session,
+    run: Run,
+    fs: FeedbackSession,
+    index: int,
+    position: int,
+    ids: tuple[str, str],
+    shapes: segments.SegmentShapes,
+    body: bytes,
+    reads: _PlaceReads | None = None,
+) -> bool:
+    """:func:`store_segments`'s rules inside the caller's write transaction (the place checked): whether anything
+    was written (not yet committed), or a 409. ``reads``: what the place holds, when the caller read it."""
+    reads = reads or _read_places(session, fs, [position])
+    pair = reads.pairs.get(position)
+    if pair is not None and (pair.segment0, pair.segment1) != ids:
+        raise HTTPException(
+            status.HTTP_409_CONFLICT,
+            f"session {index} of run {run.id} holds a pair of segments {pair.segment0}, {pair.segment1} at position "
+            f"{position}, not {ids[0]}, {ids[1]}",
+        )
+    stored = reads.segments.get(position)
+    values = {
+        "segment0": ids[0],
+        "segment1": ids[1],
+        "length": shapes.length,
+        "obs_dim": shapes.obs_dim,
+        "act_dim": shapes.act_dim,
+        "size": len(body),
+        "data": body,
+    }
+    if stored is None:
+        row = {"run_id": run.id, "session_id": fs.id, "position": position, **values}
+        if reads.bulk:
+            reads.new_segments.append(row)
+        else:
+            session.add(PairSegments(**row))
+        reads.segments[position] = (None, ids[0], ids[1])  # inserted at the commit
+        return True
+    if pair is not None:  # the pair names these segments: what it was labelled against is kept
+        return False
+    changed: CursorResult[Any] = session.execute(  # type: ignore[assignment]
+        update(PairSegments)
+        .where(
+            PairSegments.id == stored[0],
+            or_(PairSegments.segment0 != ids[0], PairSegments.segment1 != ids[1], PairSegments.data != body),
+        )
+        .values(**values)
+    )
+    reads.segments[position] = (stored[0], ids[0], ids[1])
+    return bool(changed.rowcount)  # the same archive again: nothing changed (204)

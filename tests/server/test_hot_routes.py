@@ -1,0 +1,158 @@
+"""The participants' two hot routes (GET /api/me/next, POST /api/me/labels) are answered by plain ASGI handlers
+(server/core/routing.py: HotRoutes), past FastAPI's routing and request handling: they answer every request exactly
+as FastAPI's own handling of the same endpoints does (status, headers, body; refusals included), FastAPI's dependency
+solving is not run for them, and /docs still lists them."""
+
+from __future__ import annotations
+
+import fastapi.routing
+import pytest
+from fastapi.testclient import TestClient
+
+from server.core.security import COOKIE_NAME
+from tests.server.conftest import ADMIN, study_body
+from tests.server.test_api import claim, enter, upload_session
+
+DECLINED = "prefstudy.hot_declined"
+JSON = {"content-type": "application/json"}
+
+
+def fastapi_client(app, cookies: dict[str, str]) -> TestClient:
+    """A client of the same app whose requests skip the hot handlers: FastAPI routes and handles them."""
+
+    async def declined(scope, receive, send):
+        if scope["type"] == "http":
+            scope[DECLINED] = True
+        await app(scope, receive, send)
+
+    c = TestClient(declined)  # no lifespan of its own: the fixture's client runs the app's
+    c.cookies.update(cookies)
+    return c
+
+
+def answer(r) -> tuple[int, list[tuple[str, str]], bytes]:
+    """A response as compared: status, headers (Server-Timing's value left out: a duration), body."""
+    headers = [(k, "<ms>" if k == "server-timing" else v) for k, v in r.headers.multi_items()]
+    return r.status_code, headers, r.content
+
+
+def same(hot: TestClient, slow: TestClient, method: str, path: str, **kw) -> tuple[int, bytes]:
+    a, b = answer(hot.request(method, path, **kw)), answer(slow.request(method, path, **kw))
+    assert a == b, (method, path, kw)
+    return a[0], a[2]
+
+
+@pytest.fixture
+def study(client: TestClient):
+    assert client.post("/api/admin/studies", json=study_body(queries_per_session=3, feedback_budget=3),
+                       headers=ADMIN).status_code == 201  # fmt: skip
+    enter(client, "alice")
+    run = claim(client)
+    upload_session(client, run, size=3)
+    return run
+
+
+def test_get_next_answers_as_fastapi_does(client: TestClient, app, study):
+    slow = fastapi_client(app, dict(client.cookies))
+    code, body = same(client, slow, "GET", "/api/me/next")
+    assert code == 200 and b'"state":"query"' in body and b'"left_url":"/api/clips/' in body
+    anonymous, forged = TestClient(app), TestClient(app)
+    forged.cookies.set(COOKIE_NAME, "not-a-signed-cookie")
+    for c in (anonymous, forged):
+        assert same(c, fastapi_client(app, dict(c.cookies)), "GET", "/api/me/next")[0] == 401
+    bob = TestClient(app)
+    enter(bob, "bob", consent=False)  # no consent yet: 403
+    assert same(bob, fastapi_client(app, dict(bob.cookies)), "GET", "/api/me/next")[0] == 403
+    assert same(client, slow, "HEAD", "/api/me/next")[0] == 405  # not a hot route's method: FastAPI's 405
+    assert same(client, slow, "GET", "/api/me/next/", follow_redirects=False)[0] == 307  # FastAPI redirects it
+
+
+def test_post_label_answers_as_fastapi_does(client: TestClient, app, study, monkeypatch):
+    # the refusals below that get as far as the rate limit take tokens (both ways): a bucket they do not empty
+    monkeypatch.setattr(app.state, "settings", app.state.settings.model_copy(update={"label_burst": 1000}))
+    slow = fastapi_client(app, dict(client.cookies))
+    q = [client.get("/api/me/next").json()["query"]["query_id"]]
+    q.append(client.get("/api/me/next").json()["next_query"]["query_id"])
+    ok = {"query_id": q[0], "choice": "left", "response_ms": 500}
+    refused = {  # bodies FastAPI refuses (the hot handler hands them over) and labels the service refuses
+        "not JSON": {"content": b"{nope", "headers": {"content-type": "application/json"}},
+        "a field missing": {"json": {"query_id": q[0], "choice": "left"}},
+        "an unknown field": {"json": {**ok, "extra": 1}},
+        "a NUL character": {"json": {**ok, "definition_hash": "\x00"}},
+        "a query id out of range": {"json": {**ok, "query_id": 2**31}},
+        "not a label": {"json": [1, 2]},
+        "no body": {},
+        "no content type": {"content": b'{"query_id": 1, "choice": "left", "response_ms": 1}'},
+        "a text content type": {"content": b"{}", "headers": {"content-type": "text/plain"}},
+        "a choice the study does not allow": {"json": {**ok, "choice": "equal"}},
+        "no such query": {"json": {**ok, "query_id": 999_999}},
+        "cross-site": {"json": ok, "headers": {"sec-fetch-site": "cross-site"}},
+        "too large": {"content": b" " * 1_000_001, "headers": {"content-type": "application/json"}},
+    }
+    want = {"not JSON": 422, "a field missing": 422, "an unknown field": 422, "a NUL character": 422,
+            "a query id out of range": 422, "not a label": 422, "no body": 422, "no content type": 422,
+            "a text content type": 422, "a choice the study does not allow": 422, "no such query": 404,
+            "cross-site": 403, "too large": 413}  # fmt: skip
+    for what, kw in refused.items():
+        assert same(client, slow, "POST", "/api/me/labels", **kw)[0] == want[what], what
+    # without a Content-Length (chunked), refused as it grows past the limit; a generator is one request's
+    chunked = [
+        answer(c.post("/api/me/labels", content=iter([b" " * 600_000] * 2), headers=JSON)) for c in (client, slow)
+    ]
+    assert chunked[0] == chunked[1] and chunked[0][0] == 413
+    assert client.get("/api/me/next").json()["labels_given"] == 0  # nothing stored by any of them
+
+    first = client.post("/api/me/labels", json=ok)  # stored: 201
+    assert first.status_code == 201 and first.json()["query_id"] == q[0] and first.json()["duplicate"] is False
+    stored = slow.post("/api/me/labels", json={**ok, "query_id": q[1]})  # the same answer from FastAPI's handling
+    assert stored.status_code == 201 and stored.headers.keys() == first.headers.keys()
+    assert stored.headers["content-type"] == first.headers["content-type"] == "application/json"
+    assert {**stored.json(), "label_id": 0, "query_id": 0, "created_at": 0} == {
+        **first.json(), "label_id": 0, "query_id": 0, "created_at": 0}  # fmt: skip
+    code, body = same(client, slow, "POST", "/api/me/labels", json=ok)  # the duplicate: 200, the stored label
+    assert code == 200 and b'"duplicate":true' in body
+    assert same(client, slow, "POST", "/api/me/labels", json={**ok, "choice": "right"})[0] == 409
+    anonymous = TestClient(app)
+    assert same(anonymous, fastapi_client(app, {}), "POST", "/api/me/labels", json=ok)[0] == 401
+    assert client.get("/api/me/next").json()["labels_given"] == 2
+
+
+def test_the_rate_limit_answers_as_fastapi_does(client: TestClient, app, study, monkeypatch):
+    # one label at once, then one per 100 s: the participant's second label is a 429 (Retry-After: 100)
+    monkeypatch.setattr(app.state, "settings", app.state.settings.model_copy(update={"label_burst": 1,
+                        "label_rate_per_s": 0.01}))  # fmt: skip
+    slow = fastapi_client(app, dict(client.cookies))
+    view = client.get("/api/me/next").json()
+    q0, q1 = view["query"]["query_id"], view["next_query"]["query_id"]
+    assert client.post("/api/me/labels", json={"query_id": q0, "choice": "left", "response_ms": 1}).status_code == 201
+    code, body = same(client, slow, "POST", "/api/me/labels", json={"query_id": q1, "choice": "left", "response_ms": 1})
+    assert code == 429 and b"slow down" in body
+    assert client.post("/api/me/labels", json={"query_id": q1, "choice": "left", "response_ms": 1}).headers[
+        "retry-after"] == "100"  # fmt: skip
+    assert client.get("/api/me/next").json()["labels_given"] == 1
+
+
+def test_the_hot_routes_run_no_dependency_solving(client: TestClient, study, monkeypatch):
+    calls: list[str] = []
+    real = fastapi.routing.solve_dependencies
+
+    async def counted(*a, **kw):
+        calls.append(kw["request"].url.path)
+        return await real(*a, **kw)
+
+    monkeypatch.setattr(fastapi.routing, "solve_dependencies", counted)
+    q = client.get("/api/me/next").json()["query"]["query_id"]
+    r = client.post("/api/me/labels", json={"query_id": q, "choice": "left", "response_ms": 1})
+    assert r.status_code == 201 and calls == []
+    assert client.get("/api/me").status_code == 200 and calls == ["/api/me"]  # any other route: FastAPI's handling
+
+
+def test_the_docs_still_list_the_hot_routes(client: TestClient):
+    paths = client.get("/openapi.json").json()["paths"]
+    nxt, label = paths["/api/me/next"]["get"], paths["/api/me/labels"]["post"]
+    assert nxt["responses"]["200"]["content"]["application/json"]["schema"]["$ref"].endswith("/NextView")
+    assert {"401", "403"} <= set(nxt["responses"])
+    assert label["requestBody"]["content"]["application/json"]["schema"]["$ref"].endswith("/LabelIn")
+    assert label["responses"]["201"]["content"]["application/json"]["schema"]["$ref"].endswith("/LabelAck")
+    assert {"200", "401", "403", "404", "409", "422", "429"} <= set(label["responses"])
+    assert client.get("/docs").status_code == 200
