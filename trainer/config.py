@@ -107,7 +107,8 @@ class TrainConfig:
     directory, recorded in DIR/prefstudy-run.json: a DIR of another run is refused; the CSVs stay the source of
     truth)."""
     precision: str = "float32"
-    """SAC update matmul precision: float32, or bfloat16 (faster on CPUs with AMX; learning parity not yet shown)."""
+    """SAC update matmul precision: float32, or bfloat16 (faster on CPUs with bfloat16 matrix instructions, AMX or
+    AVX512-BF16; learning parity not yet shown: docs/benchmarks.md, "bfloat16 parity")."""
     sac_init: str = "orthogonal"
     """Initial weights of SAC's actor and critic: orthogonal (zero biases, as B-Pref initialises them) or torch
     (torch's default per-layer uniform init, what runs made before this option used)."""

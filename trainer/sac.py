@@ -4,7 +4,10 @@ Speed on a CPU comes from: both critics in one ``baddbmm`` per layer; no weight 
 actor step (its parameters enter detached); one backward pass for the actor and the temperature (their losses share
 no parameter); the policy's log-probability from the drawn noise (no (u - mu) / std round trip); no autocast
 context at all in float32; the target update as one ``torch._foreach_lerp_``; batches gathered by index from
-preallocated tensors (buffer.py). docs/benchmarks.md has the profile these choices come from.
+preallocated tensors (buffer.py); on a CPU, the hidden layers of the actor (and of the critics in float32) run
+forward and backward as oneDNN matmuls with the ReLU fused (:func:`trainer.nets.relu_mlp`; torch's float32 matmuls go
+through MKL, whose kernels on an AMD CPU ran at half oneDNN's speed). docs/benchmarks.md has the profiles these
+choices come from.
 """
 
 from __future__ import annotations
@@ -19,7 +22,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from trainer.buffer import Batch
-from trainer.nets import EnsembleMLP, mlp, orthogonal_init_
+from trainer.nets import EnsembleMLP, mlp, onednn_available, orthogonal_init_, relu_mlp
 
 
 @dataclass
@@ -49,7 +52,8 @@ class SACConfig:
     log_std_max: float = 2.0
     """Upper bound of the policy's log standard deviation."""
     precision: str = "float32"
-    """Matmul precision of the update: float32, or bfloat16 (autocast; weights, losses and optimiser stay float32)."""
+    """Matmul precision of the update: float32, or bfloat16 (matmul inputs and weights cast to bfloat16 as autocast
+    casts them; master weights, losses and optimiser stay float32)."""
     init: str = "orthogonal"
     """Initial weights of actor and critic: orthogonal (gain 1, zero biases, as B-Pref initialises them) or torch
     (torch's default uniform init of each layer, what every run before the option used)."""
@@ -74,18 +78,21 @@ class Actor(nn.Module):
     def __init__(self, obs_dim: int, act_dim: int, cfg: SACConfig) -> None:
         super().__init__()
         self.net = mlp(obs_dim, 2 * act_dim, cfg.hidden, cfg.depth)
+        self.linears = [m for m in self.net if isinstance(m, nn.Linear)]  # a plain list: not in the state dict
         self.log_std_min, self.log_std_max = cfg.log_std_min, cfg.log_std_max
 
-    def dist_params(self, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        mu, log_std = self.net(obs).float().chunk(2, dim=-1)
+    def dist_params(self, obs: torch.Tensor, onednn: torch.dtype | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+        """Mean and log std; ``onednn``: run the net through :func:`relu_mlp` with matmuls in that dtype."""
+        out = self.net(obs) if onednn is None else relu_mlp(obs, self.linears, onednn)
+        mu, log_std = out.float().chunk(2, dim=-1)
         # tanh into (-1, 1), then affinely onto (log_std_min, log_std_max)
         half = 0.5 * (self.log_std_max - self.log_std_min)
         log_std = torch.tanh(log_std).mul(half).add_(self.log_std_min + half)
         return mu, log_std
 
-    def sample(self, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    def sample(self, obs: torch.Tensor, onednn: torch.dtype | None = None) -> tuple[torch.Tensor, torch.Tensor]:
         """Reparameterised action in (-1, 1) and its log-probability [B, 1]."""
-        mu, log_std = self.dist_params(obs)
+        mu, log_std = self.dist_params(obs, onednn)
         eps = torch.randn_like(mu)
         u = torch.addcmul(mu, log_std.exp(), eps)  # u = mu + std * eps
         # log N(u; mu, std) = -eps^2 / 2 - log std - log(2 pi) / 2 (as (u - mu) / std is eps), minus
@@ -118,6 +125,9 @@ class SAC:
         self.alpha_opt = torch.optim.Adam([self.log_alpha], lr=self.cfg.alpha_lr, betas=(0.9, 0.999), fused=True)
         self.reset_critic()
         self.updates = 0
+        # the update's matmul dtype where its MLPs run through oneDNN (a CPU with it), else None (nn modules, autocast)
+        dtype = torch.bfloat16 if self.cfg.precision == "bfloat16" else torch.float32
+        self._onednn = dtype if self.device.type == "cpu" and onednn_available() else None
 
     def reset_critic(self) -> None:
         """Fresh critics, target and critic optimiser (PEBBLE does this after pre-training; the actor is kept)."""
@@ -144,11 +154,26 @@ class SAC:
         a = self.actor.mean_action(o) if deterministic else self.actor.sample(o)[0]
         return a[0].cpu().numpy()
 
-    def _autocast(self) -> contextlib.AbstractContextManager[Any]:
-        """bfloat16 autocast for the update's forward passes; nothing at all in float32."""
+    def _critic_autocast(self) -> contextlib.AbstractContextManager[Any]:
+        """bfloat16 autocast for the critics' baddbmm forward (on the oneDNN path too); nothing in float32."""
         if self.cfg.precision == "bfloat16":
             return torch.autocast(self.device.type, dtype=torch.bfloat16)
         return contextlib.nullcontext()
+
+    def _autocast(self) -> contextlib.AbstractContextManager[Any]:
+        """bfloat16 autocast for the update's forward passes off the oneDNN path; nothing at all in float32."""
+        if self.cfg.precision == "bfloat16" and self._onednn is None:
+            return torch.autocast(self.device.type, dtype=torch.bfloat16)
+        return contextlib.nullcontext()
+
+    def _q(self, critic: EnsembleMLP, x: torch.Tensor, detach_params: bool = False) -> torch.Tensor:
+        """Both critics' Q values [2, B, 1]: in float32 on a CPU through oneDNN (:func:`relu_mlp`, one call per
+        critic); otherwise the fused baddbmm forward, under autocast in bfloat16 (torch's bfloat16 ``baddbmm`` is a
+        oneDNN matmul already, one call for both critics, and measured no slower than relu_mlp there)."""
+        if self._onednn == torch.float32:
+            return relu_mlp(x, [*critic.hidden, critic.head], torch.float32, detach_params)
+        with self._critic_autocast():
+            return critic(x, detach_params=detach_params)[0]
 
     def update(self, batch: Batch) -> UpdateStats:
         """One critic step, one actor step, one temperature step; target EMA every ``target_update_every``."""
@@ -159,12 +184,12 @@ class SAC:
 
         # ---- critic: y = r + gamma * not_done * (min_k Q'_k(s', a') - alpha log pi(a'|s'))
         with torch.no_grad(), self._autocast():
-            next_a, next_logp = self.actor.sample(batch.next_obs)
-            q_next, _ = self.critic_target(torch.cat([batch.next_obs, next_a.to(batch.obs.dtype)], -1))
+            next_a, next_logp = self.actor.sample(batch.next_obs, self._onednn)
+            q_next = self._q(self.critic_target, torch.cat([batch.next_obs, next_a.to(batch.obs.dtype)], -1))
             v_next = q_next.float().amin(0) - alpha * next_logp
             y = torch.addcmul(batch.reward, batch.not_done, v_next, value=cfg.discount)
         with self._autocast():
-            q, _ = self.critic(torch.cat([batch.obs, batch.act], -1))  # [2, B, 1]
+            q = self._q(self.critic, torch.cat([batch.obs, batch.act], -1))  # [2, B, 1]
         # the sum over both critics of their mean squared error
         critic_loss = F.mse_loss(q.float(), y.expand(q.shape), reduction="sum") / y.shape[0]
         self.critic_opt.zero_grad(set_to_none=True)
@@ -175,8 +200,8 @@ class SAC:
         # ---- temperature: E[alpha (-log pi - target_entropy)] on the detached log-probabilities.
         # The two losses share no parameter, so one backward pass gives each its own gradient.
         with self._autocast():
-            a, logp = self.actor.sample(batch.obs)
-            q_pi, _ = self.critic(torch.cat([batch.obs, a.to(batch.obs.dtype)], -1), detach_params=True)
+            a, logp = self.actor.sample(batch.obs, self._onednn)
+            q_pi = self._q(self.critic, torch.cat([batch.obs, a.to(batch.obs.dtype)], -1), detach_params=True)
         actor_loss = (alpha * logp - q_pi.float().min(0).values).mean()
         logp_d = logp.detach()
         alpha_loss = self.log_alpha.exp() * (-logp_d - self.target_entropy).mean()

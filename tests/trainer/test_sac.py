@@ -1,6 +1,6 @@
-"""SAC: the initialisations (orthogonal as B-Pref, torch's default) checked on hand-made layers, and the fast fused
-update checked against a plain SAC update written from the equations, member by member, on the same weights and
-noise."""
+"""SAC: the initialisations (orthogonal as B-Pref, torch's default) checked on hand-made layers, the oneDNN MLP
+forward and backward by hand and against the layers' own autograd, and the fast fused update checked against a plain
+SAC update written from the equations, member by member, on the same weights and noise."""
 
 import copy
 import math
@@ -13,7 +13,7 @@ from torch.distributions import Normal
 
 from trainer.buffer import Batch
 from trainer.config import TrainConfig, resolve
-from trainer.nets import EnsembleLinear, orthogonal_init_
+from trainer.nets import EnsembleLinear, EnsembleMLP, mlp, onednn_available, orthogonal_init_, relu_mlp
 from trainer.sac import SAC, SACConfig
 
 
@@ -71,6 +71,97 @@ def test_sac_initialisations():
         SAC(6, 2, SACConfig(init="xavier"))
     with pytest.raises(ValueError, match="--sac-init must be one of orthogonal, torch, got 'xavier'"):
         resolve(TrainConfig(sac_init="xavier"))
+
+
+# ---- the oneDNN MLP (trainer.nets.relu_mlp) that the update runs on a CPU
+
+needs_onednn = pytest.mark.skipif(not onednn_available(), reason="this torch has no oneDNN")
+
+
+@needs_onednn
+def test_onednn_mlp_by_hand():
+    # x = [1, -1]; z = W0 x + b0 = [1 - 2 + 0.5, 3 - 1 - 1] = [-0.5, 1]; h = relu(z) = [0, 1];
+    # y = W1 h + b1 = -3 + 0.25 = -2.75. Backward of y: dW1 = h, db1 = 1, dh = W1 = [2, -3],
+    # dz = dh * (z > 0) = [0, -3], dW0 = dz x^T = [[0, 0], [-3, 3]], db0 = dz, dx = W0^T dz = [-9, -3].
+    net = mlp(2, 1, hidden=2, depth=1)
+    with torch.no_grad():
+        net[0].weight.copy_(torch.tensor([[1.0, 2.0], [3.0, 1.0]]))
+        net[0].bias.copy_(torch.tensor([0.5, -1.0]))
+        net[2].weight.copy_(torch.tensor([[2.0, -3.0]]))
+        net[2].bias.copy_(torch.tensor([0.25]))
+    x = torch.tensor([[1.0, -1.0]], requires_grad=True)
+    y = relu_mlp(x, [net[0], net[2]])
+    assert y.tolist() == [[-2.75]]
+    y.sum().backward()
+    assert net[2].weight.grad.tolist() == [[0.0, 1.0]] and net[2].bias.grad.tolist() == [1.0]
+    assert net[0].weight.grad.tolist() == [[0.0, 0.0], [-3.0, 3.0]] and net[0].bias.grad.tolist() == [0.0, -3.0]
+    assert x.grad.tolist() == [[-9.0, -3.0]]
+    # the same two-layer net as member 1 of an ensemble (member 0 its negative head): [E, N, out], each its own grads
+    ens = EnsembleMLP(2, 2, 1, hidden=2, depth=1)
+    with torch.no_grad():
+        for layer, lin in ((ens.hidden[0], net[0]), (ens.head, net[2])):
+            layer.weight.copy_(lin.weight.t().expand_as(layer.weight))
+            layer.bias.copy_(lin.bias.expand_as(layer.bias))
+        ens.head.weight[0].neg_()
+        ens.head.bias[0].neg_()
+    x.grad = None
+    q = relu_mlp(x, [*ens.hidden, ens.head])
+    assert q.tolist() == [[[2.75]], [[-2.75]]]
+    q[1].sum().backward()  # member 1 only: member 0's gradients are zero
+    assert ens.hidden[0].weight.grad.tolist() == [[[0.0, 0.0], [0.0, 0.0]], [[0.0, -3.0], [0.0, 3.0]]]
+    assert ens.hidden[0].bias.grad.tolist() == [[[0.0, 0.0]], [[0.0, -3.0]]]
+    assert ens.head.weight.grad.tolist() == [[[0.0], [0.0]], [[0.0], [1.0]]]
+    assert x.grad.tolist() == [[-9.0, -3.0]]
+
+
+@needs_onednn
+@pytest.mark.parametrize("dtype", [torch.float32, torch.bfloat16])
+@pytest.mark.parametrize("case", ["ensemble, shared input", "ensemble, an input per member", "linear"])
+def test_onednn_mlp_matches_the_layers_autograd(dtype, case):
+    """Output and every gradient against autograd through the modules' own forward (autocast in bfloat16)."""
+    torch.manual_seed(0)
+    n, d = 40, 9
+    if case.startswith("ensemble"):
+        net = EnsembleMLP(2, d, 1, hidden=24, depth=3)
+        layers = [*net.hidden, net.head]
+        x = torch.randn(n, d) if "shared" in case else torch.randn(2, n, d)
+    else:
+        net = mlp(d, 6, hidden=24, depth=3)
+        layers = [m for m in net if isinstance(m, nn.Linear)]
+        x = torch.randn(n, d)
+    x.requires_grad_(True)
+
+    def loss(out: torch.Tensor) -> torch.Tensor:
+        return out.float().square().sum()
+
+    with torch.autocast("cpu", dtype=torch.bfloat16, enabled=dtype == torch.bfloat16):
+        ref = net(x)[0] if case.startswith("ensemble") else net(x)
+    loss(ref).backward()
+    ref_grads = [x.grad.clone(), *(p.grad.clone() for p in net.parameters())]
+    net.zero_grad(set_to_none=True)
+    x.grad = None
+    out = relu_mlp(x, layers, dtype)
+    assert out.dtype == ref.dtype == dtype and out.shape == ref.shape
+    loss(out).backward()
+    tol = {"atol": 1e-5, "rtol": 1e-5} if dtype == torch.float32 else {"atol": 2e-2, "rtol": 2e-2}
+    torch.testing.assert_close(out, ref, **tol)
+    for got, want in zip([x.grad, *(p.grad for p in net.parameters())], ref_grads, strict=True):
+        torch.testing.assert_close(got, want, **tol)
+
+
+@needs_onednn
+def test_onednn_mlp_detached_parameters_get_no_gradient():
+    torch.manual_seed(0)
+    net = EnsembleMLP(2, 5, 1, hidden=8, depth=2)
+    x = torch.randn(6, 5, requires_grad=True)
+    relu_mlp(x, [*net.hidden, net.head], detach_params=True).sum().backward()
+    assert x.grad is not None and all(p.grad is None for p in net.parameters())
+
+
+def test_update_runs_through_onednn_on_a_cpu_that_has_it():
+    for precision, dtype in (("float32", torch.float32), ("bfloat16", torch.bfloat16)):
+        agent = SAC(5, 2, SACConfig(hidden=8, depth=2, precision=precision))
+        assert agent._onednn is (dtype if onednn_available() else None)
 
 
 # ---- the update against SAC written from the equations
