@@ -43,9 +43,14 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         sys.setswitchinterval(settings.gil_switch_interval_ms / 1000)
         # what the process holds once started (modules, the ORM's mappers, the schemas: about 150,000 objects) is
         # left out of the garbage collector's full passes, each of which would otherwise stop every request for
-        # about 70 ms (docs/benchmarks.md, "Fifth pass"); the garbage there is now is collected first
-        gc.collect()
-        gc.freeze()
+        # about 70 ms (docs/benchmarks.md, "Fifth pass"); the garbage there is now is collected first. A program
+        # that froze objects of its own before (a pre-fork server) keeps them frozen: only a freeze made here is
+        # undone at shutdown (gc cannot unfreeze part of the frozen set)
+        freeze = settings.gc_freeze_at_start
+        unfreeze = freeze and gc.get_freeze_count() == 0
+        if freeze:
+            gc.collect()
+            gc.freeze()
         try:
             # request threads sized for the database (its connection pool), not anyio's default of 40
             to_thread.current_default_thread_limiter().total_tokens = REQUEST_THREADS
@@ -55,7 +60,8 @@ def create_app(settings: Settings | None = None) -> FastAPI:
             engine.dispose()
         finally:
             sys.setswitchinterval(switch_interval)  # an app served inside another program (tests) leaves it as it was
-            gc.unfreeze()
+            if unfreeze:
+                gc.unfreeze()
 
     app = FastAPI(
         title="prefstudy",

@@ -30,8 +30,9 @@ from anyio.lowlevel import RunVar
 from fastapi import APIRouter
 from fastapi.routing import APIRoute
 from starlette._utils import get_route_path
+from starlette.datastructures import URLPath
 from starlette.requests import cookie_parser
-from starlette.routing import BaseRoute, Match
+from starlette.routing import BaseRoute, Match, NoMatchFound
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
 from server.core.db import TRAINER_THREADS, background_writes
@@ -135,6 +136,10 @@ class HotRoutes(BaseRoute):
     async def handle(self, scope: Scope, receive: Receive, send: Send) -> None:
         await self.handlers[scope["method"], get_route_path(scope)](scope, receive, send, self.fastapi)
 
+    def url_path_for(self, name: str, /, **path_params: Any) -> URLPath:
+        """No name of its own (the hot routes' endpoints keep theirs): ``app.url_path_for`` goes on to the next."""
+        raise NoMatchFound(name, path_params)
+
     @staticmethod
     async def fastapi(scope: Scope, receive: Receive, send: Send) -> None:
         """The request as FastAPI routes and handles it (dependencies, validation, the endpoint)."""
@@ -146,11 +151,13 @@ class HotRoutes(BaseRoute):
 
 
 def request_cookie(scope: Scope, name: str) -> str | None:
-    """A cookie of the request, as Starlette's ``Request.cookies`` reads it (the first Cookie header)."""
+    """A cookie of the request, as Starlette's ``Request.cookies`` reads it: every Cookie header in order (an HTTP/2
+    client may split its cookies over several), a later value of a name replacing an earlier one."""
+    found = None
     for key, value in scope["headers"]:
         if key == b"cookie":
-            return cookie_parser(value.decode("latin-1")).get(name)
-    return None
+            found = cookie_parser(value.decode("latin-1")).get(name, found)
+    return found
 
 
 def request_header(scope: Scope, name: bytes) -> str | None:

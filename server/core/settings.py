@@ -63,6 +63,10 @@ class Settings(BaseSettings):
     """Python's thread switch interval in each server process (sys.setswitchinterval, set at start; Python's own
     default is 5 ms): how long the event loop waits for the GIL while a request thread computes, and the other way
     round. Shorter answers requests sooner under load (docs/benchmarks.md, "Fourth pass")."""
+    gc_freeze_at_start: bool = True
+    """Collect once at start and then keep what the started process holds out of the garbage collector's full
+    passes (``gc.freeze``; each pass would stop every request for about 70 ms: docs/benchmarks.md, "Fifth pass").
+    Off only where many apps start in one process (the tests), as each start pays a full collection."""
 
     @model_validator(mode="after")
     def _refuse_default_secrets(self) -> Settings:

@@ -25,7 +25,9 @@ def _label_in(content_type: str | None, body: bytes) -> LabelIn | None:
         return None
     try:
         return LabelIn.model_validate(json.loads(body))
-    except (ValueError, ValidationError):  # not JSON (JSONDecodeError, UnicodeDecodeError are ValueErrors), not a label
+    except (ValueError, RecursionError, ValidationError):
+        # not JSON (JSONDecodeError, UnicodeDecodeError are ValueErrors), nested deeper than the parser goes, or not
+        # a label: FastAPI's own handling answers it (400 or 422), as before the hot route
         return None
 
 

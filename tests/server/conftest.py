@@ -97,6 +97,7 @@ def settings(db_url, tmp_path) -> Settings:
         lease_seconds=30.0,
         long_poll_seconds=2.0,
         entry_burst=100_000,  # many entries from one test client; tests/server/test_entry.py tries the limit
+        gc_freeze_at_start=False,  # hundreds of app starts in one process: each would pay a full collection
     )
 
 

@@ -399,11 +399,26 @@ def test_a_wake_up_bridge_ignores_its_own_and_malformed_notifications(db_url):
 def test_a_started_app_keeps_what_it_holds_out_of_the_collectors_full_passes(settings):
     """At start (the lifespan, which each server process runs) the objects the process holds are frozen
     (``gc.freeze``): a full collection no longer scans them, a pause of about 70 ms each on a process of this size.
-    An app served inside another program (this test) leaves the collector as it found it when it stops."""
+    An app served inside another program (this test) undoes its own freeze when it stops, and leaves a freeze the
+    program made before it (a pre-fork server's) in place; ``gc_freeze_at_start = false`` (the tests' settings)
+    does nothing to the collector."""
     import gc
 
+    settings = settings.model_copy(update={"gc_freeze_at_start": True})
     gc.unfreeze()
     with TestClient(create_app(settings)) as c:
         assert c.get("/healthz").status_code == 200
         assert gc.get_freeze_count() > 10_000  # modules, mappers, schemas: well over ten thousand objects
     assert gc.get_freeze_count() == 0
+    gc.freeze()  # the program's own freeze, before the app starts
+    try:
+        held = gc.get_freeze_count()
+        with TestClient(create_app(settings)) as c:
+            assert c.get("/healthz").status_code == 200
+        assert gc.get_freeze_count() >= held
+        gc.unfreeze()
+        with TestClient(create_app(settings.model_copy(update={"gc_freeze_at_start": False}))) as c:
+            assert c.get("/healthz").status_code == 200
+            assert gc.get_freeze_count() == 0
+    finally:
+        gc.unfreeze()

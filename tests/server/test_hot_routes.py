@@ -88,11 +88,12 @@ def test_post_label_answers_as_fastapi_does(client: TestClient, app, study, monk
         "no such query": {"json": {**ok, "query_id": 999_999}},
         "cross-site": {"json": ok, "headers": {"sec-fetch-site": "cross-site"}},
         "too large": {"content": b" " * 1_000_001, "headers": {"content-type": "application/json"}},
+        "nested deeper than the parser goes": {"content": b"[" * 200_000, "headers": JSON},  # a RecursionError
     }
     want = {"not JSON": 422, "a field missing": 422, "an unknown field": 422, "a NUL character": 422,
             "a query id out of range": 422, "not a label": 422, "no body": 422, "no content type": 422,
             "a text content type": 422, "a choice the study does not allow": 422, "no such query": 404,
-            "cross-site": 403, "too large": 413}  # fmt: skip
+            "cross-site": 403, "too large": 413, "nested deeper than the parser goes": 400}  # fmt: skip
     for what, kw in refused.items():
         assert same(client, slow, "POST", "/api/me/labels", **kw)[0] == want[what], what
     # without a Content-Length (chunked), refused as it grows past the limit; a generator is one request's
@@ -142,8 +143,15 @@ def test_the_hot_routes_run_no_dependency_solving(client: TestClient, study, mon
 
     monkeypatch.setattr(fastapi.routing, "solve_dependencies", counted)
     q = client.get("/api/me/next").json()["query"]["query_id"]
-    r = client.post("/api/me/labels", json={"query_id": q, "choice": "left", "response_ms": 1})
-    assert r.status_code == 201 and calls == []
+    ok = {"query_id": q, "choice": "left", "response_ms": 1}
+    assert client.post("/api/me/labels", json=ok).status_code == 201 and calls == []
+    # the answers the comparisons above take from the hot handler are its own, refusals included
+    assert client.post("/api/me/labels", json=ok).status_code == 200  # the duplicate
+    assert client.post("/api/me/labels", json={**ok, "choice": "right"}).status_code == 409
+    assert client.post("/api/me/labels", json={**ok, "query_id": 999_999}).status_code == 404
+    assert TestClient(client.app).post("/api/me/labels", json=ok).status_code == 401
+    assert TestClient(client.app).get("/api/me/next").status_code == 401
+    assert calls == []
     assert client.get("/api/me").status_code == 200 and calls == ["/api/me"]  # any other route: FastAPI's handling
 
 
@@ -156,3 +164,45 @@ def test_the_docs_still_list_the_hot_routes(client: TestClient):
     assert label["responses"]["201"]["content"]["application/json"]["schema"]["$ref"].endswith("/LabelAck")
     assert {"200", "401", "403", "404", "409", "422", "429"} <= set(label["responses"])
     assert client.get("/docs").status_code == 200
+
+
+async def asgi_get(app, path: str, headers: list[tuple[bytes, bytes]], declined: bool) -> tuple[int, bytes]:
+    """GET ``path`` through the app's ASGI interface with exactly these header lines (a client such as httpx merges
+    Cookie headers into one; an HTTP/2 client or a proxy may send several)."""
+    scope = {"type": "http", "asgi": {"version": "3.0"}, "http_version": "1.1", "method": "GET", "scheme": "http",
+             "path": path, "raw_path": path.encode(), "root_path": "", "query_string": b"", "headers": headers,
+             "client": ("127.0.0.1", 50000), "server": ("testserver", 80)}  # fmt: skip
+    if declined:
+        scope[DECLINED] = True
+    sent: list[dict] = []
+
+    async def receive():
+        return {"type": "http.request", "body": b"", "more_body": False}
+
+    async def send(message):
+        sent.append(message)
+
+    await app(scope, receive, send)
+    return sent[0]["status"], b"".join(m.get("body", b"") for m in sent[1:])
+
+
+def test_a_cookie_in_any_cookie_header_is_read_as_fastapi_reads_it(client: TestClient, app, study):
+    """Every Cookie header line counts, a later value of the session cookie replacing an earlier one, on the hot
+    route as on FastAPI's handling (Starlette's ``Request.cookies``)."""
+    good = client.cookies[COOKIE_NAME].encode()
+    for lines in (
+        [(b"cookie", b"other=1"), (b"cookie", COOKIE_NAME.encode() + b"=" + good)],  # the session in the second
+        [(b"cookie", COOKIE_NAME.encode() + b"=stale"), (b"cookie", COOKIE_NAME.encode() + b"=" + good)],
+    ):
+        hot, slow = (client.portal.call(asgi_get, app, "/api/me/next", lines, d) for d in (False, True))
+        assert hot == slow and hot[0] == 200 and b'"state":"query"' in hot[1]
+    stale_last = [(b"cookie", COOKIE_NAME.encode() + b"=" + good), (b"cookie", COOKIE_NAME.encode() + b"=stale")]
+    hot, slow = (client.portal.call(asgi_get, app, "/api/me/next", stale_last, d) for d in (False, True))
+    assert hot == slow and hot[0] == 401
+
+
+def test_names_of_routes_still_resolve_past_the_hot_routes(app):
+    """HotRoutes, the app's first route, has no name of its own: ``url_path_for`` finds the app's routes."""
+    assert app.url_path_for("next_view") == "/api/me/next"
+    assert app.url_path_for("submit_label") == "/api/me/labels"
+    assert app.url_path_for("static", path="app.css") == "/static/app.css"
