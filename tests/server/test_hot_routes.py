@@ -206,3 +206,27 @@ def test_names_of_routes_still_resolve_past_the_hot_routes(app):
     assert app.url_path_for("next_view") == "/api/me/next"
     assert app.url_path_for("submit_label") == "/api/me/labels"
     assert app.url_path_for("static", path="app.css") == "/static/app.css"
+
+
+def test_the_hot_endpoints_take_only_what_their_hot_handlers_do(app):
+    """A tripwire: the hot handlers do by hand what these endpoints' dependencies do (the cookie, the session, the
+    settings, the label's rate limit). A dependency added to either endpoint or to its router would be skipped on
+    the hot path without a word: it fails here, naming it (a prefix added where the app includes the router fails
+    the docs test above: the routes' documented paths would move)."""
+    from fastapi.routing import APIRoute
+
+    from server.labels.router import router as labels
+    from server.queries.router import router as queries
+
+    def needs(path: str, method: str) -> set[str]:
+        routes = [*labels.routes, *queries.routes]
+        route = next(r for r in routes if isinstance(r, APIRoute) and r.path == path and method in r.methods)
+        todo, names = list(route.dependant.dependencies), set()
+        while todo:
+            d = todo.pop()
+            names.add(d.call.__name__)
+            todo.extend(d.dependencies)
+        return names
+
+    assert needs("/api/me/next", "GET") == {"participant_cookie", "get_session", "get_app_settings"}
+    assert needs("/api/me/labels", "POST") == {"rate_limit", "participant_cookie", "get_session", "get_app_settings"}
