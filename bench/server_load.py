@@ -353,12 +353,13 @@ def own_cpu_seconds() -> float:
     return t.user + t.system
 
 
-def machine_cpu_seconds() -> tuple[float, float]:
-    """The whole machine's busy and idle CPU seconds since boot, summed over its cores (/proc/stat)."""
+def machine_cpu_seconds() -> tuple[float, float, float]:
+    """The whole machine's busy, idle and stolen CPU seconds since boot, summed over its cores (/proc/stat); stolen:
+    time a virtual machine's cores were ready to run but the host ran something else."""
     fields = [int(x) for x in Path("/proc/stat").read_text().split("\n", 1)[0].split()[1:]]
     tick = os.sysconf("SC_CLK_TCK")
-    idle = fields[3] + fields[4]  # idle, iowait
-    return (sum(fields[:8]) - idle) / tick, idle / tick
+    idle, steal = fields[3] + fields[4], fields[7]  # idle + iowait; steal
+    return (sum(fields[:8]) - idle - steal) / tick, idle / tick, steal / tick
 
 
 @contextlib.contextmanager
@@ -717,12 +718,12 @@ def load_one_database(name: str, url: str, args: argparse.Namespace) -> dict:
         f"{1000 * cpu / max(1, requests):.2f} ms per request | worker errors {len(extra)} | starved {res['starved']}",
         flush=True,
     )
-    busy, total = machine[0], sum(machine)
+    busy, steal, total = machine[0], machine[2], sum(machine)
     print(
         f"{name:10s} load generator (this process: {n} participants' and workers' "
         f"clients) CPU {own:.1f} s = {1000 * own / max(1, requests):.2f} ms per request; the whole machine "
         f"{100 * busy / max(total, 1e-9):.0f}% busy ({os.cpu_count()} cores: server, PostgreSQL, load generator, "
-        "anything else)",
+        f"anything else), {100 * steal / max(total, 1e-9):.0f}% stolen by the host of this virtual machine",
         flush=True,
     )
     if res["errors"] or extra:
