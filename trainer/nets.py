@@ -112,12 +112,17 @@ def mlp(in_dim: int, out_dim: int, hidden: int = 256, depth: int = 3) -> nn.Sequ
 
 
 @functools.cache
-def onednn_available() -> bool:
-    """Whether this torch has oneDNN (mkldnn) and its ``_linear_pointwise`` op (every x86 and arm64 CPU build)."""
+def onednn_available(dtype: torch.dtype = torch.float32) -> bool:
+    """Whether this torch has oneDNN (mkldnn) and its ``_linear_pointwise`` op (every x86 and arm64 CPU build), and
+    this CPU runs it in ``dtype``: oneDNN's bfloat16 products need AVX-512 (or AVX-NE-CONVERT, or arm64's bf16),
+    where autocast's bfloat16 matmuls fall back to torch's own kernels on any CPU."""
     if not torch.backends.mkldnn.is_available():
         return False
     try:
-        torch.ops.mkldnn._linear_pointwise(torch.ones(1, 1), torch.ones(1, 1), None, "none", [], "")
+        if dtype == torch.bfloat16 and not torch.ops.mkldnn._is_mkldnn_bf16_supported():
+            return False
+        one = torch.ones(1, 1, dtype=dtype)
+        torch.ops.mkldnn._linear_pointwise(one, one, None, "none", [], "")
     except (RuntimeError, AttributeError):
         return False
     return True
@@ -162,6 +167,7 @@ class _ReluMLP(torch.autograd.Function):
         return torch.stack(outs) if ens else outs[0]
 
     @staticmethod
+    @torch.autograd.function.once_differentiable  # a second derivative through it is an error, never a silent 0
     def backward(ctx: Any, grad: torch.Tensor) -> tuple[torch.Tensor | None, ...]:
         ens, n_layers, members, shared_x, x_dtype, p_dtypes = ctx.meta
         saved = ctx.saved_tensors

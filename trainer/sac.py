@@ -127,7 +127,7 @@ class SAC:
         self.updates = 0
         # the update's matmul dtype where its MLPs run through oneDNN (a CPU with it), else None (nn modules, autocast)
         dtype = torch.bfloat16 if self.cfg.precision == "bfloat16" else torch.float32
-        self._onednn = dtype if self.device.type == "cpu" and onednn_available() else None
+        self._onednn = dtype if self.device.type == "cpu" and onednn_available(dtype) else None
 
     def reset_critic(self) -> None:
         """Fresh critics, target and critic optimiser (PEBBLE does this after pre-training; the actor is kept)."""

@@ -4,6 +4,9 @@ SAC update written from the equations, member by member, on the same weights and
 
 import copy
 import math
+import os
+import subprocess
+import sys
 
 import pytest
 import torch
@@ -158,10 +161,64 @@ def test_onednn_mlp_detached_parameters_get_no_gradient():
     assert x.grad is not None and all(p.grad is None for p in net.parameters())
 
 
-def test_update_runs_through_onednn_on_a_cpu_that_has_it():
-    for precision, dtype in (("float32", torch.float32), ("bfloat16", torch.bfloat16)):
+def tiny_batch(n: int = 16, obs_dim: int = 5, act_dim: int = 2) -> Batch:
+    g = torch.Generator().manual_seed(0)
+    return Batch(
+        torch.randn(n, obs_dim, generator=g), torch.rand(n, act_dim, generator=g) * 2 - 1,
+        torch.randn(n, 1, generator=g), torch.randn(n, obs_dim, generator=g), torch.ones(n, 1),
+    )  # fmt: skip
+
+
+def test_update_runs_through_onednn_on_a_cpu_that_has_it(monkeypatch):
+    """The update's MLPs go through :func:`relu_mlp` where oneDNN runs the precision: in float32 the actor twice (next
+    actions, actions) and the critics three times (target, critic, critic with detached weights); in bfloat16 the
+    actor only (the critics keep autocast's baddbmm)."""
+    import trainer.nets
+
+    calls: list[str] = []
+    real = trainer.nets._ReluMLP.apply
+
+    def counted(x, dtype, layout, *params):
+        calls.append(layout)
+        return real(x, dtype, layout, *params)
+
+    monkeypatch.setattr(trainer.nets._ReluMLP, "apply", counted)
+    for precision, dtype, want in (
+        ("float32", torch.float32, ["linear", "ensemble", "ensemble", "linear", "ensemble"]),
+        ("bfloat16", torch.bfloat16, ["linear", "linear"]),
+    ):
         agent = SAC(5, 2, SACConfig(hidden=8, depth=2, precision=precision))
-        assert agent._onednn is (dtype if onednn_available() else None)
+        calls.clear()
+        agent.update(tiny_batch())
+        assert agent._onednn is (dtype if onednn_available(dtype) else None)
+        assert calls == (want if onednn_available(dtype) else [])
+
+
+def test_bfloat16_falls_back_to_autocast_where_onednn_has_no_bfloat16_products():
+    """On a CPU without AVX-512 (oneDNN capped to AVX2 here, as on such a CPU) oneDNN cannot run bfloat16 products;
+    the update then runs as before the oneDNN path, through autocast, instead of failing."""
+    code = (
+        "import torch; from trainer.sac import SAC, SACConfig; from tests.trainer.test_sac import tiny_batch\n"
+        "a = SAC(5, 2, SACConfig(hidden=8, depth=2, precision='bfloat16')); a.update(tiny_batch())\n"
+        "print(a._onednn)"
+    )
+    env = {**os.environ, "ONEDNN_MAX_CPU_ISA": "AVX2", "PYTHONPATH": os.getcwd()}
+    out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0 and out.stdout.strip() == "None", out.stderr[-2000:]
+
+
+@needs_onednn
+def test_a_second_derivative_through_the_onednn_mlp_is_an_error():
+    net = mlp(5, 2, hidden=8, depth=2)
+    x = torch.randn(4, 5, requires_grad=True)
+    layers = [m for m in net if isinstance(m, nn.Linear)]
+    (g,) = torch.autograd.grad(relu_mlp(x, layers).sum(), x, create_graph=True)
+    with pytest.raises(RuntimeError, match="does not require grad"):  # the first derivative is a constant
+        g.sum().backward()
+    w = torch.ones(4, 2, requires_grad=True)  # an upstream gradient that itself has a graph
+    (g,) = torch.autograd.grad((relu_mlp(x, layers) * w).sum(), x, create_graph=True)
+    with pytest.raises(RuntimeError, match="differentiate twice"):
+        g.sum().backward()
 
 
 # ---- the update against SAC written from the equations
