@@ -121,7 +121,7 @@ def onednn_available(dtype: torch.dtype = torch.float32) -> bool:
     try:
         if dtype == torch.bfloat16 and not torch.ops.mkldnn._is_mkldnn_bf16_supported():
             return False
-        one = torch.ones(1, 1, dtype=dtype)
+        one = torch.ones(1, 1, dtype=dtype, device="cpu")  # whatever torch's default device is
         torch.ops.mkldnn._linear_pointwise(one, one, None, "none", [], "")
     except (RuntimeError, AttributeError):
         return False

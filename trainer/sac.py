@@ -171,6 +171,7 @@ class SAC:
         critic); otherwise the fused baddbmm forward, under autocast in bfloat16 (torch's bfloat16 ``baddbmm`` is a
         oneDNN matmul already, one call for both critics, and measured no slower than relu_mlp there)."""
         if self._onednn == torch.float32:
+            assert critic.activation is torch.relu_, "relu_mlp runs ReLU MLPs only"
             return relu_mlp(x, [*critic.hidden, critic.head], torch.float32, detach_params)
         with self._critic_autocast():
             return critic(x, detach_params=detach_params)[0]
