@@ -40,7 +40,6 @@ from server.queries.schemas import (
     SessionOut,
     TrainedIn,
 )
-from server.runs.service import authenticate_run
 
 router = APIRouter(route_class=OneHopRoute)
 CLIP_CACHE_CONTROL = "private, max-age=31536000, immutable"
@@ -196,8 +195,7 @@ async def session_labels(
 
     def check() -> SessionLabels:
         with factory() as s:
-            run = authenticate_run(session=s, run_id=run_id, token=token)
-            return service.session_labels(session=s, run=run, index=index)
+            return service.session_labels(session=s, run_id=run_id, token=token, index=index)
 
     with notifier.listening((session_key(run_id, index), run_key(run_id))) as event:
         while True:

@@ -15,7 +15,7 @@ from pathlib import Path
 from typing import Any
 
 from fastapi import HTTPException, status
-from sqlalchemy import and_, bindparam, exists, func, or_, select
+from sqlalchemy import and_, bindparam, exists, func, join, or_, select
 from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session
 
@@ -40,7 +40,7 @@ from server.queries.schemas import (
     TrainedIn,
 )
 from server.runs.models import Run
-from server.runs.service import hold, run_writes
+from server.runs.service import check_run_token, hold, require_run_token, run_writes
 from server.studies import controls
 from server.studies.models import Study
 
@@ -201,33 +201,63 @@ def session_trained(*, session: Session, run: Run, index: int, data: TrainedIn) 
     session.commit()
 
 
-def session_labels(*, session: Session, run: Run, index: int) -> SessionLabels:
-    fs = get_session_row(session=session, run=run, index=index)
-    rows = session.execute(
-        select(QueryPair.position, QueryPair.segment0, QueryPair.segment1, Label)
-        .join(Label, Label.query_id == QueryPair.id)
-        .where(QueryPair.session_id == fs.id)
-        .order_by(QueryPair.position)
-    ).all()
-    labels = [
-        LabelOut(
-            position=pos,
-            segment0=seg0,
-            segment1=seg1,
-            query_id=lab.query_id,
-            choice=lab.choice,
-            y=lab.y,
-            response_ms=lab.response_ms,
+@functools.cache
+def _labels_statement() -> Any:
+    """:func:`session_labels`' one statement, built once (bind parameters ``rid`` and ``index``): the run's token
+    hash, its participant's end, session ``index`` (id, size, decision) and that session's labels with their pairs'
+    positions and segments, one row per label (one row of NULL label columns when there is none, or no session).
+    Columns only: no ORM entity is loaded."""
+    labelled = join(QueryPair, Label, Label.query_id == QueryPair.id)
+    return (
+        select(
+            Run.token_hash,
+            Participant.finished_at,
+            FeedbackSession.id,
+            FeedbackSession.size,
+            FeedbackSession.decision,
+            QueryPair.position,
+            QueryPair.segment0,
+            QueryPair.segment1,
+            Label.query_id,
+            Label.choice,
+            Label.y,
+            Label.response_ms,
         )
-        for pos, seg0, seg1, lab in rows
+        .select_from(Run)
+        .outerjoin(Participant, Participant.id == Run.participant_id)
+        .outerjoin(FeedbackSession, and_(FeedbackSession.run_id == Run.id, FeedbackSession.index == bindparam("index")))
+        .outerjoin(labelled, QueryPair.session_id == FeedbackSession.id)
+        .where(Run.id == bindparam("rid"))
+        .order_by(QueryPair.position)
+    )
+
+
+def session_labels(*, session: Session, run_id: int, token: str | None, index: int) -> SessionLabels:
+    """The worker's look at session ``index`` of its run (each look of its long-poll): the run token checked as
+    :func:`server.runs.service.authenticate_run` checks it (401, 403), 404 for a session the run does not have, the
+    labels so far, whether the session is complete (all its pairs labelled, or the participant has ended the study)
+    and the participant's decision. One statement (PostgreSQL: in autocommit, one round trip)."""
+    token = require_run_token(token)
+    autocommit_reads(session)
+    rows = session.execute(_labels_statement(), {"rid": run_id, "index": index}).all()
+    session.commit()  # end the read here: the session's close has no ROLLBACK to send
+    first = rows[0] if rows else None
+    check_run_token(None if first is None else first[0], token)
+    assert first is not None
+    finished_at, fs_id, size, decision = first[1], first[2], first[3], first[4]
+    if fs_id is None:
+        raise HTTPException(status.HTTP_404_NOT_FOUND, f"run {run_id} has no session {index}")
+    labels = [
+        LabelOut(position=pos, segment0=seg0, segment1=seg1, query_id=qid, choice=choice, y=y, response_ms=ms)
+        for _, _, _, _, _, pos, seg0, seg1, qid, choice, y, ms in rows
+        if qid is not None
     ]
-    participant = session.get(Participant, run.participant_id)
-    finished = participant is not None and participant.finished_at is not None
+    finished = finished_at is not None
     return SessionLabels(
         index=index,
-        complete=len(labels) == fs.size or finished,
+        complete=len(labels) == size or finished,
         participant_finished=finished,
-        decision=fs.decision,
+        decision=decision,
         labels=labels,
     )
 

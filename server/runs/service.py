@@ -96,16 +96,29 @@ def list_runs(*, session: Session) -> list[Run]:
 def authenticate_run(*, session: Session, run_id: int, token: str | None) -> Run:
     """The run whose token this is: 401 without a token; 403 for a wrong one, a superseded one (another worker has
     claimed the run since) and an unknown run alike, so that the answer tells nobody which run ids exist."""
+    token = require_run_token(token)
+    run = session.get(Run, run_id)
+    check_run_token(None if run is None else run.token_hash, token)
+    assert run is not None
+    return run
+
+
+def require_run_token(token: str | None) -> str:
+    """401 without a run token (:func:`authenticate_run`'s first check, made before anything is read)."""
     if not token:
         raise HTTPException(
             status.HTTP_401_UNAUTHORIZED,
             "run token required (Authorization: Bearer ...)",
             headers={"WWW-Authenticate": "Bearer"},
         )
-    run = session.get(Run, run_id)
-    if run is None or run.token_hash is None or not hmac.compare_digest(run.token_hash, hash_token(token)):
+    return token
+
+
+def check_run_token(token_hash: str | None, token: str) -> None:
+    """403 unless ``token`` is the one whose hash the run holds (``token_hash``: None for an unknown run or one no
+    worker holds): :func:`authenticate_run`'s second check, for callers that read the run's columns themselves."""
+    if token_hash is None or not hmac.compare_digest(token_hash, hash_token(token)):
         raise HTTPException(status.HTTP_403_FORBIDDEN, WRONG_RUN_TOKEN)
-    return run
 
 
 WRONG_RUN_TOKEN = "this token does not hold the run (a wrong token, or the run was claimed by another worker)"

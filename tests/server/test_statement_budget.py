@@ -218,3 +218,63 @@ def test_a_batch_upload_costs_the_same_statements_for_one_pair_as_for_ten(client
         r = client.post(f"{base}/sessions/0/pairs/batch", json={"pairs": batch}, headers=h)
     assert r.status_code == 200 and r.json()["created"] == list(range(pairs)), r.text
     assert len(seen) <= BATCH_BUDGET[db], seen
+
+
+LABELS_LOOK_BUDGET = {"sqlite": 2, "postgresql": 1}
+"""Statements (PostgreSQL: round trips) of one look of a worker's long-poll at its session's labels, whatever the
+labels so far: the run's token hash, the participant's end, the session and its labels in one statement (SQLite: with
+its read's BEGIN; PostgreSQL: in autocommit, no BEGIN or COMMIT). Every held long-poll looks when it arrives, when it
+is woken and every few seconds (server/queries/router.py: LONG_POLL_RECHECK_S)."""
+
+
+def test_a_workers_look_at_its_labels_is_one_statement_and_answers_as_before(client, app, db_url, monkeypatch):
+    """The long-poll's look (GET .../sessions/{index}/labels): the run token's checks as every trainer route's (401
+    without one; 403 with the same answer for a wrong token and an unknown run), 404 for a session the run does not
+    have, the labels in position order with their pairs' segments, complete once the last pair is labelled, the
+    participant's decision; one statement per look."""
+    monkeypatch.setattr(studies, "ttl_s", 3600.0)
+    db = "sqlite" if db_url.startswith("sqlite") else "postgresql"
+    assert client.post("/api/admin/studies", json=study_body(), headers=ADMIN).status_code == 201
+    enter(client, "alice")
+    run = claim(client)
+    upload_session(client, run, size=3)
+    rid, h = run["run_id"], {"Authorization": f"Bearer {run['token']}"}
+    url = f"/api/trainer/runs/{rid}/sessions/0/labels"
+
+    def look(path: str = url, headers: dict | None = None) -> tuple[int, dict, int]:
+        with counting(app) as seen:
+            r = client.get(path, headers=h if headers is None else headers)
+        return r.status_code, r.json(), len(seen)
+
+    assert look() == (200, {"index": 0, "complete": False, "participant_finished": False, "decision": None,
+                            "labels": []}, LABELS_LOOK_BUDGET[db])  # fmt: skip
+    wrong = client.post(f"/api/trainer/runs/{rid}/heartbeat", json={}, headers={"Authorization": "Bearer nope"})
+    assert wrong.status_code == 403
+    assert look(headers={"Authorization": "Bearer nope"})[:2] == (403, wrong.json())
+    assert look(f"/api/trainer/runs/{rid + 999}/sessions/0/labels")[:2] == (403, wrong.json())
+    status_code, body, _ = look(headers={})
+    assert status_code == 401 and body["detail"] == "run token required (Authorization: Bearer ...)"
+    assert look(f"/api/trainer/runs/{rid}/sessions/1/labels")[:2] == (404, {"detail": f"run {rid} has no session 1"})
+
+    answered = []
+    for choice, ms in (("right", 812), ("left", 640)):  # positions 0 and 1 (study_body: no randomised placement)
+        q = client.get("/api/me/next").json()["query"]
+        r = client.post("/api/me/labels", json={"query_id": q["query_id"], "choice": choice, "response_ms": ms})
+        assert r.status_code == 201, r.text
+        answered.append(q["query_id"])
+    status_code, body, statements = look()
+    assert status_code == 200 and not body["complete"] and statements <= LABELS_LOOK_BUDGET[db]
+    assert body["labels"] == [
+        {"position": 0, "segment0": "e1:0", "segment1": "e2:0", "query_id": answered[0], "choice": "right", "y": 1.0,
+         "response_ms": 812},
+        {"position": 1, "segment0": "e1:1", "segment1": "e2:1", "query_id": answered[1], "choice": "left", "y": 0.0,
+         "response_ms": 640},
+    ]  # fmt: skip
+    q = client.get("/api/me/next").json()["query"]
+    client.post("/api/me/labels", json={"query_id": q["query_id"], "choice": "left", "response_ms": 5})
+    status_code, body, _ = look()
+    assert body["complete"] and [lab["position"] for lab in body["labels"]] == [0, 1, 2] and body["decision"] is None
+    assert client.post("/api/me/decision", json={"decision": "stop"}).status_code == 200
+    status_code, body, statements = look()
+    assert (status_code, body["complete"], body["participant_finished"], body["decision"]) == (200, True, True, "stop")
+    assert statements <= LABELS_LOOK_BUDGET[db]
