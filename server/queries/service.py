@@ -15,7 +15,7 @@ from pathlib import Path
 from typing import Any
 
 from fastapi import HTTPException, status
-from sqlalchemy import and_, bindparam, exists, func, join, or_, select
+from sqlalchemy import and_, bindparam, exists, func, or_, select
 from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session
 
@@ -205,9 +205,11 @@ def session_trained(*, session: Session, run: Run, index: int, data: TrainedIn) 
 def _labels_statement() -> Any:
     """:func:`session_labels`' one statement, built once (bind parameters ``rid`` and ``index``): the run's token
     hash, its participant's end, session ``index`` (id, size, decision) and that session's labels with their pairs'
-    positions and segments, one row per label (one row of NULL label columns when there is none, or no session).
-    Columns only: no ORM entity is loaded."""
-    labelled = join(QueryPair, Label, Label.query_id == QueryPair.id)
+    positions and segments, one row per pair (NULL label columns for a pair not labelled yet; one row of NULLs when
+    the session has no pair, or the run no such session).
+    Columns only: no ORM entity is loaded. The session's pairs and their labels are two LEFT JOINs, one row per pair
+    (unlabelled ones with NULL label columns): a nested ``LEFT JOIN (query_pairs JOIN labels)`` is materialised by
+    SQLite with a scan of every label in the database (90 ms a look at 200,000 labels)."""
     return (
         select(
             Run.token_hash,
@@ -226,7 +228,8 @@ def _labels_statement() -> Any:
         .select_from(Run)
         .outerjoin(Participant, Participant.id == Run.participant_id)
         .outerjoin(FeedbackSession, and_(FeedbackSession.run_id == Run.id, FeedbackSession.index == bindparam("index")))
-        .outerjoin(labelled, QueryPair.session_id == FeedbackSession.id)
+        .outerjoin(QueryPair, QueryPair.session_id == FeedbackSession.id)
+        .outerjoin(Label, Label.query_id == QueryPair.id)
         .where(Run.id == bindparam("rid"))
         .order_by(QueryPair.position)
     )

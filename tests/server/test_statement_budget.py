@@ -278,3 +278,45 @@ def test_a_workers_look_at_its_labels_is_one_statement_and_answers_as_before(cli
     status_code, body, statements = look()
     assert (status_code, body["complete"], body["participant_finished"], body["decision"]) == (200, True, True, "stop")
     assert statements <= LABELS_LOOK_BUDGET[db]
+
+
+GROWING = ("labels", "query_pairs", "participants", "runs", "feedback_sessions", "pair_segments", "control_pairs")
+
+
+def test_the_hot_paths_statements_search_the_growing_tables_never_scan_them(client, app, db_url, monkeypatch):
+    """SQLite's plan (EXPLAIN QUERY PLAN) of every statement of GET next, POST label and a worker's long-poll look,
+    with 10,000 labels in the tables: each growing table is searched by an index, never scanned. A statement count
+    cannot see this: the look's one statement once materialised a join with a scan of every label (90 ms a look
+    at 200,000 labels). PostgreSQL's plans are in docs/benchmarks.md (`bench/server_load.py --explain`)."""
+    if not db_url.startswith("sqlite"):
+        pytest.skip("SQLite's planner; PostgreSQL's plans depend on its statistics (bench/server_load.py --explain)")
+    monkeypatch.setattr(studies, "ttl_s", 3600.0)
+    assert client.post("/api/admin/studies", json=study_body(feedback_budget=100_000), headers=ADMIN).status_code == 201
+    enter(client, "alice")
+    run = claim(client)
+    fill(app, 10_000)
+    upload_session(client, run, index=1, size=3)
+    seen: list[tuple[str, object]] = []
+
+    def grab(_conn, _cursor, statement, params, _context, many) -> None:
+        if not many and statement.lstrip().upper().startswith(("SELECT", "INSERT", "UPDATE", "WITH", "DELETE")):
+            seen.append((statement, params))
+
+    engine = app.state.engine
+    event.listen(engine, "before_cursor_execute", grab)
+    try:
+        q = client.get("/api/me/next").json()["query"]
+        r = client.post("/api/me/labels", json={"query_id": q["query_id"], "choice": "left", "response_ms": 700})
+        assert r.status_code == 201, r.text
+        look = client.get(f"/api/trainer/runs/{run['run_id']}/sessions/1/labels",
+                          headers={"Authorization": f"Bearer {run['token']}"})  # fmt: skip
+        assert look.status_code == 200 and len(look.json()["labels"]) == 1
+    finally:
+        event.remove(engine, "before_cursor_execute", grab)
+    assert len(seen) >= 4
+    scans = []
+    with engine.connect() as c:
+        for statement, params in seen:
+            plan = [row[3] for row in c.exec_driver_sql("EXPLAIN QUERY PLAN " + statement, params)]
+            scans += [(line, statement) for line in plan if line.startswith("SCAN ") and line.split()[1] in GROWING]
+    assert not scans, scans
