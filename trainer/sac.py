@@ -6,8 +6,12 @@ no parameter); the policy's log-probability from the drawn noise (no (u - mu) / 
 context at all in float32; the target update as one ``torch._foreach_lerp_``; batches gathered by index from
 preallocated tensors (buffer.py); on a CPU, the hidden layers of the actor (and of the critics in float32) run
 forward and backward as oneDNN matmuls with the ReLU fused (:func:`trainer.nets.relu_mlp`; torch's float32 matmuls go
-through MKL, whose kernels on an AMD CPU ran at half oneDNN's speed). docs/benchmarks.md has the profiles these
-choices come from.
+through MKL, whose kernels on an AMD CPU ran at half oneDNN's speed); in bfloat16 there, the weights cast once per
+optimiser step instead of in every forward (:class:`trainer.nets.WeightCopies`) and the critics' baddbmm forward and
+backward on those copies (:func:`trainer.nets.ensemble_relu_mlp`); and on those oneDNN paths, all of the update on
+one thread but its large products (:func:`trainer.perf.products_in_parallel`: with PASSIVE OpenMP waiting, waking a
+second thread cost more than each element-wise op and optimiser step gained from it). docs/benchmarks.md has the
+profiles these choices come from.
 """
 
 from __future__ import annotations
@@ -22,7 +26,17 @@ import torch.nn.functional as F
 from torch import nn
 
 from trainer.buffer import Batch
-from trainer.nets import EnsembleMLP, mlp, onednn_available, orthogonal_init_, relu_mlp
+from trainer.nets import (
+    EnsembleMLP,
+    WeightCopies,
+    ensemble_relu_mlp,
+    layer_copies,
+    mlp,
+    onednn_available,
+    orthogonal_init_,
+    relu_mlp,
+)
+from trainer.perf import products_in_parallel
 
 
 @dataclass
@@ -81,18 +95,23 @@ class Actor(nn.Module):
         self.linears = [m for m in self.net if isinstance(m, nn.Linear)]  # a plain list: not in the state dict
         self.log_std_min, self.log_std_max = cfg.log_std_min, cfg.log_std_max
 
-    def dist_params(self, obs: torch.Tensor, onednn: torch.dtype | None = None) -> tuple[torch.Tensor, torch.Tensor]:
-        """Mean and log std; ``onednn``: run the net through :func:`relu_mlp` with matmuls in that dtype."""
-        out = self.net(obs) if onednn is None else relu_mlp(obs, self.linears, onednn)
+    def dist_params(
+        self, obs: torch.Tensor, onednn: torch.dtype | None = None, copies: WeightCopies | None = None
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """Mean and log std; ``onednn``: run the net through :func:`relu_mlp` with matmuls in that dtype (``copies``:
+        its weights already in that dtype)."""
+        out = self.net(obs) if onednn is None else relu_mlp(obs, self.linears, onednn, copies=copies)
         mu, log_std = out.float().chunk(2, dim=-1)
         # tanh into (-1, 1), then affinely onto (log_std_min, log_std_max)
         half = 0.5 * (self.log_std_max - self.log_std_min)
         log_std = torch.tanh(log_std).mul(half).add_(self.log_std_min + half)
         return mu, log_std
 
-    def sample(self, obs: torch.Tensor, onednn: torch.dtype | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+    def sample(
+        self, obs: torch.Tensor, onednn: torch.dtype | None = None, copies: WeightCopies | None = None
+    ) -> tuple[torch.Tensor, torch.Tensor]:
         """Reparameterised action in (-1, 1) and its log-probability [B, 1]."""
-        mu, log_std = self.dist_params(obs, onednn)
+        mu, log_std = self.dist_params(obs, onednn, copies)
         eps = torch.randn_like(mu)
         u = torch.addcmul(mu, log_std.exp(), eps)  # u = mu + std * eps
         # log N(u; mu, std) = -eps^2 / 2 - log std - log(2 pi) / 2 (as (u - mu) / std is eps), minus
@@ -123,11 +142,14 @@ class SAC:
         self.actor_opt = torch.optim.Adam(self.actor.parameters(), lr=self.cfg.lr, betas=(0.9, 0.999), fused=True)
         self.log_alpha = torch.tensor(math.log(self.cfg.init_temperature), device=self.device, requires_grad=True)
         self.alpha_opt = torch.optim.Adam([self.log_alpha], lr=self.cfg.alpha_lr, betas=(0.9, 0.999), fused=True)
-        self.reset_critic()
-        self.updates = 0
         # the update's matmul dtype where its MLPs run through oneDNN (a CPU with it), else None (nn modules, autocast)
         dtype = torch.bfloat16 if self.cfg.precision == "bfloat16" else torch.float32
         self._onednn = dtype if self.device.type == "cpu" and onednn_available(dtype) else None
+        # bfloat16 through oneDNN: the actor's and critics' weights cast once per optimiser step (WeightCopies)
+        self._copies = self._onednn == torch.bfloat16
+        self._actor_w = layer_copies(self.actor.linears, dtype) if self._copies else None
+        self.reset_critic()
+        self.updates = 0
 
     def reset_critic(self) -> None:
         """Fresh critics, target and critic optimiser (PEBBLE does this after pre-training; the actor is kept)."""
@@ -142,6 +164,12 @@ class SAC:
         self.critic_opt = torch.optim.Adam(self.critic.parameters(), lr=c.lr, betas=(0.9, 0.999), fused=True)
         self._params: list[torch.Tensor] = list(self.critic.parameters())
         self._target_params: list[torch.Tensor] = list(self.critic_target.parameters())
+        self._critic_w: WeightCopies | None = None
+        self._target_w: WeightCopies | None = None
+        if self._copies:
+            self._critic_w = layer_copies([*critic.hidden, critic.head], torch.bfloat16)
+            target = self.critic_target
+            self._target_w = layer_copies([*target.hidden, target.head], torch.bfloat16)  # moved by the lerp
 
     @property
     def alpha(self) -> torch.Tensor:
@@ -155,7 +183,7 @@ class SAC:
         return a[0].cpu().numpy()
 
     def _critic_autocast(self) -> contextlib.AbstractContextManager[Any]:
-        """bfloat16 autocast for the critics' baddbmm forward (on the oneDNN path too); nothing in float32."""
+        """bfloat16 autocast for the critics' baddbmm forward where they run as modules; nothing in float32."""
         if self.cfg.precision == "bfloat16":
             return torch.autocast(self.device.type, dtype=torch.bfloat16)
         return contextlib.nullcontext()
@@ -168,16 +196,28 @@ class SAC:
 
     def _q(self, critic: EnsembleMLP, x: torch.Tensor, detach_params: bool = False) -> torch.Tensor:
         """Both critics' Q values [2, B, 1]: in float32 on a CPU through oneDNN (:func:`relu_mlp`, one call per
-        critic); otherwise the fused baddbmm forward, under autocast in bfloat16 (torch's bfloat16 ``baddbmm`` is a
-        oneDNN matmul already, one call for both critics, and measured no slower than relu_mlp there)."""
+        critic); in bfloat16 there the fused baddbmm forward and its backward on weight copies cast once per step
+        (:func:`ensemble_relu_mlp`; torch's bfloat16 ``baddbmm`` is a oneDNN matmul already, one call for both
+        critics, and measured no slower than relu_mlp there); otherwise the fused baddbmm forward, under autocast in
+        bfloat16."""
         if self._onednn == torch.float32:
             assert critic.activation is torch.relu_, "relu_mlp runs ReLU MLPs only"
             return relu_mlp(x, [*critic.hidden, critic.head], torch.float32, detach_params)
+        if self._copies:
+            copies = self._target_w if critic is self.critic_target else self._critic_w
+            assert copies is not None
+            return ensemble_relu_mlp(x, critic, copies, detach_params)
         with self._critic_autocast():
             return critic(x, detach_params=detach_params)[0]
 
     def update(self, batch: Batch) -> UpdateStats:
         """One critic step, one actor step, one temperature step; target EMA every ``target_update_every``."""
+        if self._onednn is not None:  # the products through relu_mlp / ensemble_relu_mlp: see products_in_parallel
+            with products_in_parallel():
+                return self._update(batch)
+        return self._update(batch)
+
+    def _update(self, batch: Batch) -> UpdateStats:
         cfg = self.cfg
         if batch.obs.device != self.device:
             batch = Batch(*(t.to(self.device, non_blocking=True) for t in batch))
@@ -185,7 +225,7 @@ class SAC:
 
         # ---- critic: y = r + gamma * not_done * (min_k Q'_k(s', a') - alpha log pi(a'|s'))
         with torch.no_grad(), self._autocast():
-            next_a, next_logp = self.actor.sample(batch.next_obs, self._onednn)
+            next_a, next_logp = self.actor.sample(batch.next_obs, self._onednn, self._actor_w)
             q_next = self._q(self.critic_target, torch.cat([batch.next_obs, next_a.to(batch.obs.dtype)], -1))
             v_next = q_next.float().amin(0) - alpha * next_logp
             y = torch.addcmul(batch.reward, batch.not_done, v_next, value=cfg.discount)
@@ -196,12 +236,14 @@ class SAC:
         self.critic_opt.zero_grad(set_to_none=True)
         critic_loss.backward()
         self.critic_opt.step()
+        if self._critic_w is not None:
+            self._critic_w.invalidate()  # fused Adam moved the weights without moving their version counters
 
         # ---- actor: E[alpha log pi(a|s) - min_k Q_k(s, a)], critic parameters detached (no weight grads);
         # ---- temperature: E[alpha (-log pi - target_entropy)] on the detached log-probabilities.
         # The two losses share no parameter, so one backward pass gives each its own gradient.
         with self._autocast():
-            a, logp = self.actor.sample(batch.obs, self._onednn)
+            a, logp = self.actor.sample(batch.obs, self._onednn, self._actor_w)
             q_pi = self._q(self.critic, torch.cat([batch.obs, a.to(batch.obs.dtype)], -1), detach_params=True)
         actor_loss = (alpha * logp - q_pi.float().min(0).values).mean()
         logp_d = logp.detach()
@@ -210,6 +252,8 @@ class SAC:
         self.alpha_opt.zero_grad(set_to_none=True)
         (actor_loss + alpha_loss).backward()
         self.actor_opt.step()
+        if self._actor_w is not None:
+            self._actor_w.invalidate()
         self.alpha_opt.step()
 
         self.updates += 1

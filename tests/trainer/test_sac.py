@@ -172,20 +172,26 @@ def tiny_batch(n: int = 16, obs_dim: int = 5, act_dim: int = 2) -> Batch:
 def test_update_runs_through_onednn_on_a_cpu_that_has_it(monkeypatch):
     """The update's MLPs go through :func:`relu_mlp` where oneDNN runs the precision: in float32 the actor twice (next
     actions, actions) and the critics three times (target, critic, critic with detached weights); in bfloat16 the
-    actor only (the critics keep autocast's baddbmm)."""
+    actor the same, the critics through :func:`trainer.nets.ensemble_relu_mlp` (baddbmm on weight copies)."""
     import trainer.nets
 
     calls: list[str] = []
     real = trainer.nets._ReluMLP.apply
+    real_batched = trainer.nets._BatchedReluMLP.apply
 
     def counted(x, dtype, layout, *params):
         calls.append(layout)
         return real(x, dtype, layout, *params)
 
+    def counted_batched(x, copies, *params):
+        calls.append("batched")
+        return real_batched(x, copies, *params)
+
     monkeypatch.setattr(trainer.nets._ReluMLP, "apply", counted)
+    monkeypatch.setattr(trainer.nets._BatchedReluMLP, "apply", counted_batched)
     for precision, dtype, want in (
         ("float32", torch.float32, ["linear", "ensemble", "ensemble", "linear", "ensemble"]),
-        ("bfloat16", torch.bfloat16, ["linear", "linear"]),
+        ("bfloat16", torch.bfloat16, ["linear", "batched", "batched", "linear", "batched"]),
     ):
         agent = SAC(5, 2, SACConfig(hidden=8, depth=2, precision=precision))
         calls.clear()
