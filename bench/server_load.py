@@ -12,7 +12,12 @@ Prints, per database: p50/p99 latency of each request kind (next, label, upload 
 server's CPU seconds per request (utime + stime of the server processes over the measured phase, from /proc), the
 load generator's own (this process, every simulated client: it shares the machine's cores with the server), how busy
 the whole machine was, errors, and lost or duplicated labels (acknowledged labels checked against the database; all
-must be 0). Ends with one line ``label p99 ms: sqlite=X postgresql=Y``. Target with 50 participants: label p99 <= 25
+must be 0). The load generator keeps its own delays out of the measurement as far as it can: every client is made
+before the clock starts, and its garbage collector is off during the measured phase (:class:`GcPauses`); it reports
+its event loop's lag, and for each second with next/label requests over 100 ms how busy the machine was and how much
+of it the host of this virtual machine stole. On PostgreSQL it reports what the server did of its own accord in the
+run's database (autovacuum, autoanalyze, checkpoints) and the latencies around it. Ends with one line ``label p99
+ms: sqlite=X postgresql=Y``. Target with 50 participants: label p99 <= 25
 ms and next p99 <= 25 ms. The peer is the other database.
 
 --prefill N first fills the tables with N labels of another study (N/100 participants with a run, a session and 100
@@ -28,11 +33,13 @@ from __future__ import annotations
 import argparse
 import asyncio
 import contextlib
+import gc
 import hashlib
 import math
 import os
 import random
 import socket
+import ssl
 import subprocess
 import sys
 import tempfile
@@ -78,6 +85,7 @@ class Timings:
 
     def __init__(self) -> None:
         self.t0 = time.perf_counter()
+        self.wall0 = time.time()  # the same moment as Unix time (to place the database's own events in the run)
         self.lat: dict[str, list[float]] = defaultdict(list)
         self.at: dict[str, list[float]] = defaultdict(list)
         self.app: dict[str, list[float]] = defaultdict(list)
@@ -180,11 +188,13 @@ async def participants(
     think_s: float,
     timings: Timings | None = None,
     progress: list[int] | None = None,
+    clients: list[httpx.AsyncClient] | None = None,
 ) -> dict:
     """Participants p0..p{n-1} (with the cookies of ``setup``'s claims) label until ``seconds`` have passed or their
     pairs run out. ``progress[i]``, when given, is kept at the number of pairs p{i} has been through; a participant
     whose next pair is not uploaded yet ("preparing") waits and counts as starved. Each participant starts at a
-    random moment of the first ``think_s`` seconds."""
+    random moment of the first ``think_s`` seconds. ``clients``: their HTTP clients (:func:`participant_clients`),
+    made beforehand; closed here."""
     timings = timings or Timings()
     lat = timings.lat
     errors: list[str] = []
@@ -193,10 +203,8 @@ async def participants(
     ended: list[str] = []
     stop_at = time.monotonic() + seconds
 
-    # every participant's client made before the clock starts (making one loads the CA bundle: ~50 ms of this
-    # process's event loop each, which would show as the server's latency), sharing one SSL context
-    ssl_ctx = httpx.create_ssl_context()
-    clients = [httpx.AsyncClient(base_url=base, timeout=30, cookies=c["cookies"], verify=ssl_ctx) for c in claims]
+    if clients is None:
+        clients = participant_clients(base, claims)
 
     async def one(i: int) -> None:
         nonlocal dup_acks, starved
@@ -261,6 +269,15 @@ async def participants(
     }
 
 
+def participant_clients(
+    base: str, claims: list[dict], ssl_ctx: ssl.SSLContext | None = None
+) -> list[httpx.AsyncClient]:
+    """Every participant's client, made before the clock starts (making one loads the CA bundle: ~50 ms of this
+    process's event loop each, which would show as the server's latency), sharing one SSL context."""
+    verify = ssl_ctx or httpx.create_ssl_context()
+    return [httpx.AsyncClient(base_url=base, timeout=30, cookies=c["cookies"], verify=verify) for c in claims]
+
+
 async def feed(
     base: str,
     claims: list[dict],
@@ -273,10 +290,11 @@ async def feed(
     stop_at: float,
     timings: Timings,
     single: bool = False,
+    client: httpx.AsyncClient | None = None,
 ) -> list[str]:
     """A worker per run (claims[i] is participant i's): once only ``ahead - chunk`` of its uploaded pairs are left
     unlabelled, it uploads the next ``chunk``, up to the session's ``size`` (in one request; with ``single`` one
-    request per pair). Returns its errors."""
+    request per pair). Returns its errors. ``client``: the workers' HTTP client, made beforehand; closed here."""
     errors: list[str] = []
 
     async def one(i: int, claim: dict, w: httpx.AsyncClient) -> None:
@@ -292,15 +310,24 @@ async def feed(
             else:
                 await asyncio.sleep(0.5)
 
-    async with httpx.AsyncClient(base_url=base, timeout=30) as w:
+    async with client or httpx.AsyncClient(base_url=base, timeout=30) as w:
         await asyncio.gather(*(one(i, c, w) for i, c in enumerate(claims)))
     return errors
 
 
-async def long_polls(base: str, claims: list[dict], *, stop_at: float, wait_s: float, timings: Timings) -> list[str]:
+async def long_polls(
+    base: str,
+    claims: list[dict],
+    *,
+    stop_at: float,
+    wait_s: float,
+    timings: Timings,
+    client: httpx.AsyncClient | None = None,
+) -> list[str]:
     """Each run's worker waits for its session's labels as the trainer does: a long-poll held open by the server
     (at most its long-poll limit), renewed as soon as it returns, until ``stop_at``; the workers' first long-polls
-    are spread over ``wait_s`` (they were not started at one instant). Returns its errors."""
+    are spread over ``wait_s`` (they were not started at one instant). Returns its errors. ``client``: made
+    beforehand (with a timeout of at least ``wait_s`` + 30 s); closed here."""
     errors: list[str] = []
 
     async def one(claim: dict, w: httpx.AsyncClient) -> None:
@@ -318,7 +345,7 @@ async def long_polls(base: str, claims: list[dict], *, stop_at: float, wait_s: f
                 errors.append(f"longpoll {type(e).__name__}")
                 await asyncio.sleep(1.0)
 
-    async with httpx.AsyncClient(base_url=base, timeout=wait_s + 30) as w:
+    async with client or httpx.AsyncClient(base_url=base, timeout=wait_s + 30) as w:
         await asyncio.gather(*(one(c, w) for c in claims))
     return errors
 
@@ -410,6 +437,48 @@ def summarize(name: str, res: dict) -> dict:
     }
 
 
+# ---- PostgreSQL's own work during a run
+
+
+def pg_checkpoints(url: str) -> int:
+    """Checkpoints the PostgreSQL server has made since its statistics were reset (timed and requested)."""
+    from sqlalchemy import create_engine
+
+    engine = create_engine(url)
+    try:
+        with engine.connect() as c:
+            q = "SELECT checkpoints_timed + checkpoints_req FROM pg_stat_bgwriter"
+            return int(c.exec_driver_sql(q).scalar_one())
+    finally:
+        engine.dispose()
+
+
+def pg_maintenance(url: str, wall0: float, checkpoints: int) -> tuple[str, list[float]]:
+    """What PostgreSQL did of its own accord in the run's database after the measured phase began (Unix time
+    ``wall0``): each table's latest autovacuum and autoanalyze, by second of the run (when it ended) and how many
+    there were; and the server's ``checkpoints`` in the meantime (any database's). Returns that line and the
+    seconds of the run at which the autovacuums and autoanalyzes ended."""
+    from sqlalchemy import create_engine
+
+    engine = create_engine(url)
+    q = (
+        "SELECT relname, extract(epoch FROM last_autovacuum), autovacuum_count, extract(epoch FROM last_autoanalyze), "
+        "autoanalyze_count FROM pg_stat_user_tables ORDER BY relname"
+    )
+    try:
+        with engine.connect() as c:
+            rows = c.exec_driver_sql(q).all()
+    finally:
+        engine.dispose()
+    events = []
+    for rel, vac_at, vacs, an_at, ans in rows:
+        for what, at, k in (("autovacuum", vac_at, vacs), ("autoanalyze", an_at, ans)):
+            if at is not None and float(at) >= wall0:
+                events.append((float(at) - wall0, f"{what} {rel} (x{k}) ended at second {float(at) - wall0:.1f}"))
+    listed = "; ".join(e for _, e in sorted(events)) or "no autovacuum or autoanalyze of its tables"
+    return f"{listed}; {checkpoints} checkpoint(s) of the server", sorted({round(at, 1) for at, _ in events})
+
+
 # ---- pre-filling the tables
 
 
@@ -480,8 +549,12 @@ def prefill(url: str, labels: int) -> None:
             ).bindparams(now),
             {"sid": sid},
         )
-    with engine.connect() as c:  # fresh statistics, as autovacuum's analyze would have them after such growth
-        c.execution_options(isolation_level="AUTOCOMMIT").exec_driver_sql("ANALYZE")
+    # fresh statistics, as autovacuum's analyze would have them after such growth; on PostgreSQL the tables vacuumed
+    # as well, as autovacuum would have vacuumed them while they grew: otherwise its first vacuum of the million
+    # inserted rows (autovacuum_vacuum_insert_threshold) runs during the measured phase (seconds 12 to 19 of a run,
+    # 2026-12-24 21:13 UTC), which no study whose tables grew over weeks sees
+    with engine.connect() as c:
+        c.execution_options(isolation_level="AUTOCOMMIT").exec_driver_sql("VACUUM (ANALYZE)" if pg else "ANALYZE")
         n = c.exec_driver_sql("SELECT count(*) FROM labels").scalar_one()
     engine.dispose()
     print(f"prefill: {n} labels ({people} participants) in {time.monotonic() - t:.1f} s", flush=True)
@@ -520,6 +593,7 @@ def explain(url: str) -> None:
             .join(Study, Study.id == Participant.study_id)
             .where(Study.slug == "load", Participant.external_id == "p0")
         )
+        assert pid is not None, "the load study's participant p0"
         state = load_participant(session=s, participant_id=pid)
         assert state.run is not None and state.fs is not None
         pair = s.scalar(
@@ -532,13 +606,14 @@ def explain(url: str) -> None:
         # the statements themselves, captured as the server sends them
         captured: list[tuple[str, object]] = []
 
-        def grab(_c, _cur, statement, params, _ctx, _many):  # type: ignore[no-untyped-def]
+        def grab(_c: object, _cur: object, statement: str, params: object, _ctx: object, _many: bool) -> None:
             captured.append((statement, params))
 
         from sqlalchemy import event
 
         event.listen(engine, "before_cursor_execute", grab)
-        load_participant(session=s, participant_id=pid, query_id=pair.id)
+        load_participant(session=s, participant_id=pid)  # GET next's read
+        load_participant(session=s, participant_id=pid, query_id=pair.id)  # POST label's
         s.scalars(
             select(QueryPair)
             .outerjoin(Label, Label.query_id == QueryPair.id)
@@ -682,6 +757,8 @@ def load_one_database(name: str, url: str, args: argparse.Namespace) -> dict:
                 stdout=subprocess.DEVNULL,
                 stderr=subprocess.DEVNULL,
             )
+        pg = url.startswith("postgresql")
+        checkpoints0 = pg_checkpoints(url) if pg else 0
         cpu0, own0, machine0 = cpu_seconds(server.pid), own_cpu_seconds(), machine_cpu_seconds()
         res = asyncio.run(measure(base, claims, args, size))
         cpu = cpu_seconds(server.pid) - cpu0
@@ -690,6 +767,8 @@ def load_one_database(name: str, url: str, args: argparse.Namespace) -> dict:
         if prof is not None:
             prof.send_signal(2)  # SIGINT: py-spy writes its profile and exits
             prof.wait(timeout=60)
+        if pg:
+            maintenance, maintained_at = pg_maintenance(url, res["timings"].wall0, pg_checkpoints(url) - checkpoints0)
     if args.explain:
         explain(url)
     s = summarize(name, res)
@@ -710,9 +789,23 @@ def load_one_database(name: str, url: str, args: argparse.Namespace) -> dict:
     if slow:
         per_s = Counter(int(a) for a in slow)
         print(f"{name:10s} next/label slower than 100 ms, by second of the run: {dict(sorted(per_s.items()))}")
+        seconds = res["per_second"]
+        for sec in sorted(per_s):
+            row = seconds.get(sec, {})
+            print(
+                f"{name:10s}   second {sec}: {per_s[sec]} slow; the machine {100 * row.get('busy', math.nan):.0f}% "
+                f"busy, {100 * row.get('steal', math.nan):.0f}% stolen by the host; the load generator's lag up to "
+                f"{1000 * row.get('lag', math.nan):.1f} ms"
+            )
+    stolen = {k: round(100 * v["steal"]) for k, v in sorted(res["per_second"].items()) if v.get("steal", 0) >= 0.1}
+    if stolen:
+        print(f"{name:10s} seconds in which the host stole 10% or more of the cores (%): {stolen}")
     extra = res["feed_errors"] + res["poll_errors"]
     lag = res["client_lag"]
-    print(f"{name:10s} the client's own event-loop lag: p50 {pct(lag, 0.5):.1f} ms p99 {pct(lag, 0.99):.1f} ms")
+    print(
+        f"{name:10s} the client's own event-loop lag: p50 {pct(lag, 0.5):.1f} ms p99 {pct(lag, 0.99):.1f} ms "
+        f"max {pct(lag, 1.0):.1f} ms; its garbage collector: {res['client_gc']}"
+    )
     print(
         f"{name:10s} {requests / res['wall']:.1f} requests/s, server CPU {cpu:.1f} s = "
         f"{1000 * cpu / max(1, requests):.2f} ms per request | worker errors {len(extra)} | starved {res['starved']}",
@@ -726,6 +819,20 @@ def load_one_database(name: str, url: str, args: argparse.Namespace) -> dict:
         f"anything else), {100 * steal / max(total, 1e-9):.0f}% stolen by the host of this virtual machine",
         flush=True,
     )
+    if pg:
+        print(f"{name:10s} PostgreSQL's own work during the run: {maintenance}", flush=True)
+        both = [
+            (at, lat) for kind in ("next", "label") for at, lat in zip(timings.at[kind], timings.lat[kind], strict=True)
+        ]
+        for end in maintained_at:  # the requests begun in the 2 s before its end and the second after
+            near = [lat for at, lat in both if end - 2 <= at < end + 1]
+            print(
+                f"{name:10s}   around the end of that work (second {end - 2:.1f} to {end + 1:.1f}): "
+                f"{len(near)} next/label, "
+                f"p99 {pct(near, 0.99):.1f} ms, slowest {pct(near, 1.0):.1f} ms (the whole run: p99 "
+                f"{pct([lat for _, lat in both], 0.99):.1f} ms)",
+                flush=True,
+            )
     if res["errors"] or extra:
         print(f"{name}: errors by kind: {dict(Counter(res['errors'] + extra))}", flush=True)
     if args.profile:
@@ -738,46 +845,131 @@ def load_one_database(name: str, url: str, args: argparse.Namespace) -> dict:
 
 async def measure(base: str, claims: list[dict], args: argparse.Namespace, size: int) -> dict:
     n = len(claims)
-    timings = Timings()
-    progress, uploaded = [0] * n, [args.ahead if args.think_s > 0 else size] * n
-    stop_at = time.monotonic() + args.seconds
-    lag: list[float] = []
-    ticker = asyncio.create_task(loop_lag(stop_at, lag))
-    if args.participants_only:
-        res = await participants(base, claims, args.seconds, args.think_s, timings=timings, progress=progress)
-        res["feed_errors"], res["poll_errors"] = [], []
-        res["client_lag"] = lag
+    # every client made before the clock starts (each one made loads the CA bundle: ~50 ms of this event loop), then
+    # this process's collector kept out of the measured phase (:class:`GcPauses`)
+    ssl_ctx = httpx.create_ssl_context()
+    clients = participant_clients(base, claims, ssl_ctx)
+    wait_s = 20.0  # the workers' first long-polls spread over this
+    if not args.participants_only:
+        feeder = httpx.AsyncClient(base_url=base, timeout=30, verify=ssl_ctx)
+        poller = httpx.AsyncClient(base_url=base, timeout=wait_s + 30, verify=ssl_ctx)
+    with GcPauses() as pauses:
+        timings = Timings()
+        progress, uploaded = [0] * n, [args.ahead if args.think_s > 0 else size] * n
+        stop_at = time.monotonic() + args.seconds
+        lag: list[float] = []
+        per_second: dict[int, dict[str, float]] = {}
+        ticker = asyncio.create_task(loop_lag(stop_at, lag, timings=timings, seconds=per_second))
+        run = participants(
+            base, claims, args.seconds, args.think_s, timings=timings, progress=progress, clients=clients
+        )
+        if args.participants_only:
+            res = await run
+            res["feed_errors"], res["poll_errors"] = [], []
+        else:
+            res, res["feed_errors"], res["poll_errors"] = await asyncio.gather(
+                run,
+                feed(
+                    base,
+                    claims,
+                    progress,
+                    uploaded,
+                    size=size,
+                    ahead=args.ahead,
+                    chunk=args.chunk,
+                    stop_at=stop_at,
+                    timings=timings,
+                    single=args.uploads == "single",
+                    client=feeder,
+                ),
+                long_polls(base, claims, stop_at=stop_at, wait_s=wait_s, timings=timings, client=poller),
+            )
         ticker.cancel()
-        return res
-    res, feed_errors, poll_errors = await asyncio.gather(
-        participants(base, claims, args.seconds, args.think_s, timings=timings, progress=progress),
-        feed(
-            base,
-            claims,
-            progress,
-            uploaded,
-            size=size,
-            ahead=args.ahead,
-            chunk=args.chunk,
-            stop_at=stop_at,
-            timings=timings,
-            single=args.uploads == "single",
-        ),
-        long_polls(base, claims, stop_at=stop_at, wait_s=20.0, timings=timings),
-    )
-    res["feed_errors"], res["poll_errors"] = feed_errors, poll_errors
     res["client_lag"] = lag
-    ticker.cancel()
+    res["per_second"] = per_second
+    res["client_gc"] = pauses
     return res
 
 
-async def loop_lag(stop_at: float, out: list[float], every: float = 0.05) -> None:
+class GcPauses:
+    """This process's (the load generator's) garbage collector kept out of the measured phase: entering collects,
+    freezes what the process holds (the set-up's objects, the clients) and turns automatic collections off; leaving
+    turns them on again and unfreezes. With the collector on and the objects frozen, the generator still paused for
+    a full collection of 20-27 ms once in a 30 s run (10 to 14 middle-generation passes of 2-3 ms besides), every
+    request in flight timed that much slower. What the run leaves for the collector (its cyclic garbage) is
+    reported: ``tracked`` is the number of objects the collector tracks, when the phase began and when it ended.
+    Collections made anyway (an explicit ``gc.collect()``) are counted and timed."""
+
+    def __init__(self) -> None:
+        self.count = [0, 0, 0]
+        self.seconds = [0.0, 0.0, 0.0]
+        self.longest = 0.0
+        self.tracked = (0, 0)
+        self.frozen = 0
+        self._t = 0.0
+
+    def _callback(self, phase: str, info: dict[str, int]) -> None:
+        if phase == "start":
+            self._t = time.perf_counter()
+            return
+        dt = time.perf_counter() - self._t
+        g = info["generation"]
+        self.count[g] += 1
+        self.seconds[g] += dt
+        self.longest = max(self.longest, dt)
+
+    def __enter__(self) -> GcPauses:
+        gc.collect()
+        gc.freeze()
+        gc.disable()
+        self.frozen = gc.get_freeze_count()
+        self.tracked = (len(gc.get_objects()), 0)
+        gc.callbacks.append(self._callback)
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        gc.callbacks.remove(self._callback)
+        self.tracked = (self.tracked[0], len(gc.get_objects()))
+        gc.enable()
+        gc.unfreeze()
+
+    def __str__(self) -> str:
+        made = sum(self.count)
+        during = f"{made} made, longest {1000 * self.longest:.1f} ms" if made else "none"
+        return (
+            f"off during the run (collections: {during}); objects it tracks besides the "
+            f"{self.frozen} frozen: {self.tracked[0]} at the start, {self.tracked[1]} at the end"
+        )
+
+
+async def loop_lag(
+    stop_at: float,
+    out: list[float],
+    every: float = 0.05,
+    timings: Timings | None = None,
+    seconds: dict[int, dict[str, float]] | None = None,
+) -> None:
     """How late this (the client's) event loop wakes up from a sleep of ``every`` seconds: a busy client measures
-    its own delays as the server's."""
+    its own delays as the server's. With ``timings`` and ``seconds``: per second of the run (``timings``' clock), the
+    largest lag ("lag") and the shares of the machine's cores busy ("busy") and stolen by the host of this virtual
+    machine ("steal", /proc/stat read once a second), to tell a slow second of the server's from one of the host's."""
+    last_s, last_cpu = 0, machine_cpu_seconds()
     while time.monotonic() < stop_at:
         t = time.perf_counter()
         await asyncio.sleep(every)
-        out.append(time.perf_counter() - t - every)
+        lag = time.perf_counter() - t - every
+        out.append(lag)
+        if timings is None or seconds is None:
+            continue
+        now_s = int(time.perf_counter() - timings.t0)
+        row = seconds.setdefault(now_s, {"lag": 0.0})
+        row["lag"] = max(row["lag"], lag)
+        if now_s != last_s:
+            cpu = machine_cpu_seconds()
+            busy, idle, steal = (b - a for a, b in zip(last_cpu, cpu, strict=True))
+            total = max(busy + idle + steal, 1e-9)
+            seconds.setdefault(last_s, {"lag": 0.0}).update(busy=busy / total, steal=steal / total)
+            last_s, last_cpu = now_s, cpu
 
 
 @contextlib.contextmanager
