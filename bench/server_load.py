@@ -89,12 +89,36 @@ class Timings:
         self.lat: dict[str, list[float]] = defaultdict(list)
         self.at: dict[str, list[float]] = defaultdict(list)
         self.app: dict[str, list[float]] = defaultdict(list)
+        self.phases: dict[str, dict[str, list[float]]] = defaultdict(lambda: defaultdict(list))
+        self.rows: dict[str, list[dict[str, float]]] = defaultdict(list)
 
     def server(self, kind: str, r: httpx.Response) -> None:
-        """Record the server's Server-Timing of a response."""
-        value = r.headers.get("server-timing", "")
-        if value.startswith("app;dur="):
-            self.app[kind].append(float(value[8:]) / 1000)
+        """Record the server's Server-Timing of a response: the app's time, and the hot routes' phases (their wait
+        for a thread, the work and its CPU time, the hand-back)."""
+        row: dict[str, float] = {"total": self.lat[kind][-1]} if self.lat[kind] else {}
+        for metric in r.headers.get("server-timing", "").split(","):
+            name, _, dur = metric.strip().partition(";dur=")
+            if not dur:
+                continue
+            row[name] = float(dur) / 1000
+            if name == "app":
+                self.app[kind].append(row[name])
+            else:
+                self.phases[kind][name].append(row[name])
+        if "total" in row and "app" in row:
+            row["outside the app"] = row["total"] - row["app"]
+            self.rows[kind].append(row)
+
+    def slowest(self, kind: str, q: float = 0.99) -> tuple[int, dict[str, float]]:
+        """How many requests of ``kind`` took at least the ``q`` quantile of the latency, and the mean of each part
+        of their time (s): where a slow request's time went."""
+        rows = self.rows.get(kind, [])
+        if not rows:
+            return 0, {}
+        cut = sorted(r["total"] for r in rows)[min(len(rows) - 1, int(q * len(rows)))]
+        slow = [r for r in rows if r["total"] >= cut]
+        names = dict.fromkeys(n for r in slow for n in r)
+        return len(slow), {n: sum(r.get(n, 0.0) for r in slow) / len(slow) for n in names}
 
     @contextlib.contextmanager
     def time(self, kind: str) -> Iterator[None]:
@@ -780,6 +804,17 @@ def load_one_database(name: str, url: str, args: argparse.Namespace) -> dict:
             f" | in the server (Server-Timing) p50 {pct(app, 0.5):6.1f} ms p99 {pct(app, 0.99):7.1f} ms" if app else ""
         )
         print(f"{name:10s} {kind:8s} n {len(xs):6d}  p50 {pct(xs, 0.5):8.1f} ms  p99 {pct(xs, 0.99):8.1f} ms{inside}")
+        phases = timings.phases.get(kind, {})
+        if phases:
+            print(
+                f"{name:10s} {kind:8s} phases in the server, p50 / p99 ms: "
+                + ", ".join(f"{p} {pct(v, 0.5):.1f} / {pct(v, 0.99):.1f}" for p, v in phases.items())
+            )
+            n, mean = timings.slowest(kind)
+            print(
+                f"{name:10s} {kind:8s} the {n} slowest (at or over p99), mean ms: "
+                + ", ".join(f"{p} {v * 1000:.1f}" for p, v in mean.items())
+            )
     slow = sorted(
         at
         for kind in ("next", "label")

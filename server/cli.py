@@ -114,6 +114,10 @@ def study_link(slug: str, pid: str, base: str) -> str:
     return f"{base.rstrip('/')}/study/{slug}?{query}"
 
 
+KEEP_ALIVE_S = 20
+"""How long the server keeps an idle HTTP connection open."""
+
+
 def serve(host: str, port: int, workers: int = 1) -> int:
     """The study server under uvicorn (uvloop and httptools when installed: ``uvicorn[standard]``).
 
@@ -128,7 +132,11 @@ def serve(host: str, port: int, workers: int = 1) -> int:
 
     settings = get_settings().for_listening(host)  # refuses the default secrets on a reachable address
     migrate(settings.resolved_database_url)
+    # keep-alive: idle connections are kept 20 s, longer than clients keep theirs (httpx, the workers' client: 5 s;
+    # uvicorn's own default is also 5 s, so a client reusing a connection just as the server closed it got a
+    # ReadError: one upload in about 20 bench runs)
     opts = {"host": host, "port": port, "log_level": "warning", "timeout_graceful_shutdown": 5}
+    opts["timeout_keep_alive"] = KEEP_ALIVE_S
     if workers > 1:
         if settings.cookie_secure:  # the worker processes read their settings from the environment
             os.environ["PREFSTUDY_COOKIE_SECURE"] = "true"

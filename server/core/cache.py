@@ -40,6 +40,12 @@ class StudyCache:
             self._rows.setdefault(engine, {})[study_id] = (now, study)
         return study
 
+    def cached(self, engine: Engine, study_id: int) -> Study | None:
+        """The study if this process holds it, still fresh; None otherwise (:meth:`get` reads it)."""
+        with self._lock:
+            hit = self._rows.get(engine, {}).get(study_id)
+        return hit[1] if hit is not None and time.monotonic() - hit[0] < self.ttl_s else None
+
     def forget(self, study_id: int) -> None:
         """Drop a study in every database: the next request reads it again."""
         with self._lock:

@@ -14,6 +14,7 @@ from starlette.datastructures import Headers
 from starlette.responses import Response
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
+from server.core.routing import PHASES
 from server.core.settings import Settings, normalise_origin
 from server.core.templates import error_page
 
@@ -144,7 +145,8 @@ def cross_site(headers: Headers, public_origin: str = "") -> bool:
 class ServerTiming:
     """A ``Server-Timing: app;dur=<ms>`` header on every response: how long the app took from receiving the request
     to starting the answer (the browser's developer tools show it; bench/server_load.py separates it from the time
-    a request waited before the app saw it)."""
+    a request waited before the app saw it); for the hot routes also the phases of their trip to the thread pool
+    (:func:`server.core.routing.in_request_thread`)."""
 
     def __init__(self, app: ASGIApp) -> None:
         self.app = app
@@ -157,11 +159,10 @@ class ServerTiming:
 
         async def timed(message: Message) -> None:
             if message["type"] == "http.response.start":
-                ms = (time.perf_counter() - start) * 1000
-                message = {
-                    **message,
-                    "headers": [*message.get("headers", []), (b"server-timing", b"app;dur=%.1f" % ms)],
-                }
+                value = b"app;dur=%.1f" % ((time.perf_counter() - start) * 1000)
+                for name, s in scope.get(PHASES, {}).items():
+                    value += b", %s;dur=%.2f" % (name.encode(), s * 1000)
+                message = {**message, "headers": [*message.get("headers", []), (b"server-timing", value)]}
             await send(message)
 
         await self.app(scope, receive, timed)

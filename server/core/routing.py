@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import functools
 import inspect
+import time
 from collections.abc import Awaitable, Callable
 from typing import Any, TypeVar
 
@@ -191,6 +192,41 @@ def replay(messages: list[Message], receive: Receive) -> Receive:
         return pending.pop(0) if pending else await receive()
 
     return again
+
+
+PHASES = "prefstudy.phases"
+"""The scope key of a hot request's phases (seconds, by name), which :class:`server.core.middleware.ServerTiming`
+adds to its Server-Timing header (in ms)."""
+
+
+async def in_request_thread(scope: Scope, fn: Callable[..., R], /, *args: Any) -> R:
+    """``fn(*args)`` in the thread pool, as ``to_thread.run_sync`` runs it, with where the time went in the request's
+    Server-Timing: ``wait`` (from the hand-off until a thread runs it: the pool's queue, a thread's wake-up, the
+    GIL), ``work`` (the call), ``cpu`` (the thread's CPU time in the call; ``work`` minus ``cpu`` is the time it
+    waited for the database or the GIL) and ``back`` (from its end until the event loop takes the result up)."""
+    marks: list[float] = []
+
+    def timed() -> R:
+        marks.append(time.perf_counter())
+        cpu = time.thread_time()
+        try:
+            return fn(*args)
+        finally:
+            marks.append(time.thread_time() - cpu)
+            marks.append(time.perf_counter())
+
+    start = time.perf_counter()
+    try:
+        return await to_thread.run_sync(timed)
+    finally:
+        if len(marks) == 3:
+            began, cpu, ended = marks
+            scope[PHASES] = {
+                "wait": began - start,
+                "work": ended - began,
+                "cpu": cpu,
+                "back": time.perf_counter() - ended,
+            }
 
 
 async def send_json(send: Send, status_code: int, body: bytes) -> None:

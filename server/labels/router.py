@@ -2,14 +2,23 @@ from __future__ import annotations
 
 import json
 
-from anyio import to_thread
 from fastapi import APIRouter, Depends, Response, status
 from pydantic import ValidationError
+from sqlalchemy import Engine
 from sqlalchemy.orm import Session, sessionmaker
 from starlette.types import ASGIApp, Receive, Scope, Send
 
 from server.core.deps import ParticipantCookieDep, SessionDep
-from server.core.routing import OneHopRoute, answered_by, read_body, replay, request_cookie, request_header, send_json
+from server.core.routing import (
+    OneHopRoute,
+    answered_by,
+    in_request_thread,
+    read_body,
+    replay,
+    request_cookie,
+    request_header,
+    send_json,
+)
 from server.core.security import COOKIE_NAME, participant_session_from_cookie
 from server.labels import service
 from server.labels.ratelimit import rate_limit, take_label_token
@@ -31,7 +40,13 @@ def _label_in(content_type: str | None, body: bytes) -> LabelIn | None:
         return None
 
 
-def _submit_json(factory: sessionmaker[Session], participant_id: int, nonce: str, data: LabelIn) -> tuple[int, bytes]:
+def _submit_json(
+    engine: Engine, factory: sessionmaker[Session], participant_id: int, nonce: str, data: LabelIn
+) -> tuple[int, bytes]:
+    """POST label's answer: a new label stored from columns when it is one (the usual request), else the full path's."""
+    ack = service.submit_from_columns(engine, participant_id=participant_id, nonce=nonce, data=data)
+    if ack is not None:
+        return status.HTTP_201_CREATED, _ack_json(ack)
     with factory() as session:
         ack = service.submit(session=session, participant_id=participant_id, nonce=nonce, data=data)
     return (status.HTTP_200_OK if ack.duplicate else status.HTTP_201_CREATED), _ack_json(ack)
@@ -51,7 +66,9 @@ async def submit_label_hot(scope: Scope, receive: Receive, send: Send, fastapi: 
     settings = app.state.settings
     participant_id, nonce = participant_session_from_cookie(request_cookie(scope, COOKIE_NAME), settings)
     take_label_token(app.state.label_limit, participant_id, settings)
-    code, out = await to_thread.run_sync(_submit_json, app.state.sessionmaker, participant_id, nonce, data)
+    code, out = await in_request_thread(
+        scope, _submit_json, app.state.engine, app.state.sessionmaker, participant_id, nonce, data
+    )
     await send_json(send, code, out)
 
 

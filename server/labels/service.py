@@ -3,16 +3,17 @@
 from __future__ import annotations
 
 import functools
+import hmac
 from collections.abc import Callable
 from dataclasses import dataclass
 from datetime import datetime
 from typing import Any, cast
 
 from fastapi import HTTPException, status
-from sqlalchemy import Table, and_, bindparam, case, exists, select, true, update
+from sqlalchemy import Engine, Table, and_, bindparam, case, exists, select, true, update
 from sqlalchemy.dialects.postgresql import insert as pg_insert
 from sqlalchemy.dialects.sqlite import insert as sqlite_insert
-from sqlalchemy.exc import IntegrityError
+from sqlalchemy.exc import DBAPIError, IntegrityError
 from sqlalchemy.orm import Session
 from sqlalchemy.orm.attributes import set_committed_value
 
@@ -25,7 +26,7 @@ from server.labels.schemas import LabelAck, LabelIn
 from server.participants.models import Participant
 from server.participants.service import require_consent
 from server.queries.models import FeedbackSession, QueryPair
-from server.queries.service import load_participant
+from server.queries.service import current_run_id, load_participant
 from server.studies import controls, outcomes, placement, wording
 from server.studies.models import Study
 
@@ -40,14 +41,13 @@ def _ack(label: Label, duplicate: bool) -> LabelAck:
     )
 
 
-def label_values(
-    *, participant: Participant, study: Study, pair: QueryPair, data: LabelIn, now: datetime
-) -> dict[str, Any]:
-    """The columns of a new label other than its query: the one place that says what a label stores."""
+def label_values(*, participant_id: int, study: Study, swapped: bool, data: LabelIn, now: datetime) -> dict[str, Any]:
+    """The columns of a new label other than its query (of a pair shown ``swapped`` or not): the one place that says
+    what a label stores."""
     return {
-        "participant_id": participant.id,
+        "participant_id": participant_id,
         "choice": data.choice,
-        "y": placement.meant_y(data.choice, pair.swapped),  # as meant: a swapped pair's left is segment 1
+        "y": placement.meant_y(data.choice, swapped),  # as meant: a swapped pair's left is segment 1
         "response_ms": data.response_ms,
         "goal_answer": data.goal_answer,
         "definition_hash": data.definition_hash or study.definition_hash,  # checked by wording.check_label_hash
@@ -115,12 +115,14 @@ def _statements(dialect: str, columns: tuple[str, ...]) -> _Statements:
     return _Statements(insert, session_counter, participant_counter, at_once)
 
 
-def _params(*, participant_id: int, pair: QueryPair, run_id: int, values: dict[str, Any], now: datetime) -> dict:
+def _params(
+    *, participant_id: int, query_id: int, session_id: int, run_id: int, values: dict[str, Any], now: datetime
+) -> dict:
     return {f"v_{k}": v for k, v in values.items()} | {
         "b_pid": participant_id,
-        "b_qid": pair.id,
+        "b_qid": query_id,
         "b_rid": run_id,
-        "b_sid": pair.session_id,
+        "b_sid": session_id,
         "b_now": now,
     }
 
@@ -136,7 +138,8 @@ def _store_three_statements(
     labelled, size, status and index; None when nothing was stored."""
     st = _statements(session.get_bind().dialect.name, tuple(values))
     conn = session.connection()
-    params = _params(participant_id=participant.id, pair=pair, run_id=run_id, values=values, now=now)
+    params = _params(participant_id=participant.id, query_id=pair.id, session_id=pair.session_id, run_id=run_id,
+                     values=values, now=now)  # fmt: skip
     label_id = conn.execute(st.insert, params).scalar()
     if label_id is None:
         return None
@@ -154,7 +157,8 @@ def _store_in_one_statement(
     one round trip, atomic by itself, committed when it returns. The counter UPDATEs take their rows' locks as the
     three statements' do, so two last labels of a session still complete it exactly once."""
     st = _statements("postgresql", tuple(values))
-    params = _params(participant_id=participant.id, pair=pair, run_id=run_id, values=values, now=now)
+    params = _params(participant_id=participant.id, query_id=pair.id, session_id=pair.session_id, run_id=run_id,
+                     values=values, now=now)  # fmt: skip
     row = session.connection().execute(st.at_once, params).first()
     if row is None:
         return None
@@ -236,7 +240,7 @@ def _store_at_once(
 ) -> LabelAck:
     """:func:`_store` on PostgreSQL for a study without controls (nothing else written with the label)."""
     now = utcnow()
-    values = label_values(participant=participant, study=study, pair=pair, data=data, now=now)
+    values = label_values(participant_id=participant.id, study=study, swapped=pair.swapped, data=data, now=now)
     stored = _written(_store_in_one_statement, session, participant=participant, pair=pair, run_id=run_id,
                       values=values, now=now, query_id=data.query_id)  # fmt: skip
     if stored is None:
@@ -244,7 +248,7 @@ def _store_at_once(
         session.commit()
         return ack
     session.commit()  # nothing to send: the statement committed itself
-    return _acknowledged(pair, data, stored, now)
+    return _acknowledged(pair.run_id, pair.id, data, stored, now)
 
 
 @writes
@@ -252,14 +256,14 @@ def _store(
     *, session: Session, participant: Participant, study: Study, pair: QueryPair, run_id: int, data: LabelIn
 ) -> LabelAck:
     now = utcnow()
-    values = label_values(participant=participant, study=study, pair=pair, data=data, now=now)
+    values = label_values(participant_id=participant.id, study=study, swapped=pair.swapped, data=data, now=now)
     stored = _written(_store_three_statements, session, participant=participant, pair=pair, run_id=run_id,
                       values=values, now=now, query_id=data.query_id)  # fmt: skip
     if stored is None:
         return _duplicate(session, query_id=pair.id, choice=data.choice)
     controls.after_label(session=session, study=study, participant=participant, pair=pair, labelled=stored[1])
     session.commit()
-    return _acknowledged(pair, data, stored, now)
+    return _acknowledged(pair.run_id, pair.id, data, stored, now)
 
 
 Stored = tuple[int, int, int, str, int]
@@ -276,9 +280,95 @@ def _written(write: Callable[..., Stored | None], session: Session, *, query_id:
         raise HTTPException(status.HTTP_404_NOT_FOUND, f"no query {query_id} for this participant") from None
 
 
-def _acknowledged(pair: QueryPair, data: LabelIn, stored: Stored, now: datetime) -> LabelAck:
+def _acknowledged(run_id: int, query_id: int, data: LabelIn, stored: Stored, now: datetime) -> LabelAck:
     """The answer to a stored (committed) label; the session's last label wakes the worker's long-poll at once."""
     label_id, labelled, size, fs_status, fs_index = stored
     if fs_status == "labelled" and labelled >= size:
-        notifier.wake(session_key(pair.run_id, fs_index))
-    return LabelAck(label_id=label_id, query_id=pair.id, choice=data.choice, duplicate=False, created_at=now)
+        notifier.wake(session_key(run_id, fs_index))
+    return LabelAck(label_id=label_id, query_id=query_id, choice=data.choice, duplicate=False, created_at=now)
+
+
+# ---- a new label of a study without controls, in columns
+
+
+@functools.cache
+def _label_state_statement() -> Any:
+    """:func:`submit_from_columns`'s read: the participant's columns it checks, their current run and the pair asked
+    for when it is that run's (as :func:`server.queries.service.load_participant` with a pair, in columns)."""
+    pt, qp = (cast(Table, m.__table__) for m in (Participant, QueryPair))
+    run_id = current_run_id(pt.c.id)
+    return (
+        select(
+            pt.c.session_nonce,
+            pt.c.consent_at,
+            pt.c.finished_at,
+            pt.c.study_id,
+            pt.c.comprehension_passed,
+            run_id.label("run_id"),
+            qp.c.session_id,
+            qp.c.swapped,
+        )
+        .select_from(pt)
+        .outerjoin(qp, and_(qp.c.id == bindparam("qid"), qp.c.run_id == run_id))
+        .where(pt.c.id == bindparam("pid"))
+    )
+
+
+def submit_from_columns(engine: Engine, *, participant_id: int, nonce: str, data: LabelIn) -> LabelAck | None:
+    """POST /api/me/labels when it stores a new label of a study without controls (the usual request): one read of
+    columns and the write's statements (:func:`_store_in_one_statement`'s one on PostgreSQL, in autocommit;
+    :func:`_store_three_statements`' on SQLite, in one write transaction) on a plain connection, no ORM session or
+    entities. None whenever anything else is to be answered (the cookie refused, no consent, the end, a pair not the
+    participant's, a control pair's study, the comprehension check unanswered, an older definition hash or a choice
+    not allowed, a study not in the process's cache, nothing stored because the label is a duplicate or the
+    participant just finished, a foreign key that failed, a dropped connection): nothing was stored then, and
+    :func:`submit` answers, exactly as it answers every request. The checks are :func:`submit`'s, in its order."""
+    try:
+        with engine.connect() as conn:
+            pg = conn.dialect.name == "postgresql"
+            if pg:
+                conn = conn.execution_options(isolation_level="AUTOCOMMIT")  # the read and the write each on its own
+            row = conn.execute(_label_state_statement(), {"pid": participant_id, "qid": data.query_id}).first()
+            if row is None or not row[0] or not hmac.compare_digest(row[0].encode(), nonce.encode()):
+                return None
+            _, consent_at, finished_at, study_id, comprehension_passed, run_id, session_id, swapped = row
+            if consent_at is None or finished_at is not None or run_id is None or session_id is None:
+                return None
+            study = studies.cached(engine, study_id)
+            if study is None or study.controls or (study.comprehension and comprehension_passed is None):
+                return None
+            given = data.definition_hash
+            if (given is not None and given != study.definition_hash) or data.choice not in study.allowed_answers:
+                return None
+            now = utcnow()
+            values = label_values(participant_id=participant_id, study=study, swapped=swapped, data=data, now=now)
+            st = _statements(conn.dialect.name, tuple(values))
+            params = _params(participant_id=participant_id, query_id=data.query_id, session_id=session_id,
+                             run_id=run_id, values=values, now=now)  # fmt: skip
+            if pg:
+                out = conn.execute(st.at_once, params).first()
+                if out is None:
+                    return None
+                stored: Stored = (out[0], out[1], out[2], out[3], out[4])
+            else:
+                conn.rollback()  # end the read: the write is a transaction of its own, on SQLite's writer lock
+                conn = conn.execution_options(write=True)
+                try:
+                    label_id = conn.execute(st.insert, params).scalar()
+                    if label_id is None:
+                        conn.rollback()
+                        return None
+                    counter = conn.execute(st.session_counter, params).one()
+                    conn.execute(st.participant_counter, params)
+                    conn.commit()
+                except BaseException:
+                    conn.rollback()  # the writer lock is released with it
+                    raise
+                stored = (label_id, counter[0], counter[1], counter[2], counter[3])
+    except IntegrityError:
+        return None  # rolled back: the full path meets the same failure and answers it (404)
+    except DBAPIError as e:
+        if not e.connection_invalidated:
+            raise
+        return None  # the connection was dropped: the full path tries again on a fresh one, as retry_dropped does
+    return _acknowledged(run_id, data.query_id, data, stored, now)

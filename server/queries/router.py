@@ -4,10 +4,10 @@ import re
 import time
 from typing import Annotated
 
-from anyio import to_thread
 from fastapi import APIRouter, HTTPException, Query, Request, Response, status
 from fastapi.concurrency import run_in_threadpool
 from fastapi.responses import FileResponse
+from sqlalchemy import Engine
 from sqlalchemy.orm import Session, sessionmaker
 from starlette.types import ASGIApp, Receive, Scope, Send
 
@@ -22,7 +22,14 @@ from server.core.deps import (
 from server.core.notify import notifier, run_key, session_key, woken
 from server.core.params import PathId
 from server.core.responses import ERUN
-from server.core.routing import OneHopRoute, answered_by, in_trainer_thread, request_cookie, send_json
+from server.core.routing import (
+    OneHopRoute,
+    answered_by,
+    in_request_thread,
+    in_trainer_thread,
+    request_cookie,
+    send_json,
+)
 from server.core.security import COOKIE_NAME, ParticipantCookie, clip_signature_ok, participant_session_from_cookie
 from server.core.settings import Settings
 from server.participants.schemas import DecisionRequest
@@ -213,7 +220,13 @@ async def session_labels(
 _next_json = NextView.__pydantic_serializer__.to_json
 
 
-def _next_view_json(factory: sessionmaker[Session], cookie: ParticipantCookie, settings: Settings) -> bytes:
+def _next_view_json(
+    engine: Engine, factory: sessionmaker[Session], cookie: ParticipantCookie, settings: Settings
+) -> bytes:
+    """GET next's answer: a pair to label from columns when it is one (the usual answer), else the full path's."""
+    view = service.next_query_from_columns(engine, cookie, settings)
+    if view is not None:
+        return _next_json(view)
     with factory() as session:
         return _next_json(service.next_for_cookie(session=session, cookie=cookie, settings=settings))
 
@@ -224,7 +237,8 @@ async def next_view_hot(scope: Scope, receive: Receive, send: Send, fastapi: ASG
     app = scope["app"]
     settings = app.state.settings
     cookie = ParticipantCookie(*participant_session_from_cookie(request_cookie(scope, COOKIE_NAME), settings))
-    await send_json(send, 200, await to_thread.run_sync(_next_view_json, app.state.sessionmaker, cookie, settings))
+    body = await in_request_thread(scope, _next_view_json, app.state.engine, app.state.sessionmaker, cookie, settings)
+    await send_json(send, 200, body)
 
 
 @router.get(

@@ -12,11 +12,11 @@ import time
 from dataclasses import dataclass
 from datetime import timedelta
 from pathlib import Path
-from typing import Any
+from typing import Any, cast
 
 from fastapi import HTTPException, status
-from sqlalchemy import and_, bindparam, exists, func, or_, select
-from sqlalchemy.exc import IntegrityError
+from sqlalchemy import Engine, Table, and_, bindparam, exists, func, or_, select
+from sqlalchemy.exc import DBAPIError, IntegrityError
 from sqlalchemy.orm import Session
 
 from server.core.cache import studies
@@ -462,6 +462,97 @@ def next_for_cookie(*, session: Session, cookie: ParticipantCookie, settings: Se
     view = next_for(session=session, participant=state.participant, study=study, state=state)
     # end the read here, in the thread: the session's close in the event loop then has no ROLLBACK to send
     session.commit()
+    return sign_clips(view, settings=settings, participant_id=cookie.participant_id)
+
+
+# ---- GET next's usual answer (a pair to label) in columns
+
+
+@functools.cache
+def _query_state_statement() -> Any:
+    """:func:`next_query_from_columns`'s first read: the participant's columns it checks, their current run's status
+    and its current session (as :func:`_participant_statement`, in columns, no ORM entities)."""
+    p, r, fs = (cast(Table, m.__table__) for m in (Participant, Run, FeedbackSession))
+    return (
+        select(
+            p.c.session_nonce,
+            p.c.consent_at,
+            p.c.finished_at,
+            p.c.study_id,
+            p.c.labels_given,
+            r.c.status,
+            fs.c.id,
+            fs.c.index,
+            fs.c.size,
+            fs.c.status,
+        )
+        .select_from(p)
+        .outerjoin(r, r.c.id == current_run_id(p.c.id))
+        .outerjoin(fs, and_(fs.c.run_id == r.c.id, fs.c.index == r.c.session_count - 1))
+        .where(p.c.id == bindparam("pid"))
+    )
+
+
+@functools.cache
+def _pending_columns_statement() -> Any:
+    """:func:`_pending_statement` in the columns a pair's view shows."""
+    qp, lt = (cast(Table, m.__table__) for m in (QueryPair, Label))
+    return (
+        select(qp.c.id, qp.c.position, qp.c.clip0, qp.c.clip1, qp.c.swapped)
+        .select_from(qp)
+        .outerjoin(lt, lt.c.query_id == qp.c.id)
+        .where(qp.c.session_id == bindparam("sid"), lt.c.id.is_(None))
+        .order_by(qp.c.position)
+        .limit(2)
+    )
+
+
+def _column_view(pair: Any, index: int, size: int) -> QueryView:
+    """:func:`_view` of a pair's columns."""
+    return QueryView(
+        query_id=pair.id,
+        session_index=index,
+        position=pair.position,
+        session_size=size,
+        left_clip=pair.clip1 if pair.swapped else pair.clip0,
+        right_clip=pair.clip0 if pair.swapped else pair.clip1,
+        ask_goal=pair.position == size - 1,
+    )
+
+
+def next_query_from_columns(engine: Engine, cookie: ParticipantCookie, settings: Settings) -> NextView | None:
+    """GET /api/me/next's answer when it is a pair to label, in two reads of columns on a plain connection (no ORM
+    session or entities: about a quarter of :func:`next_for_cookie`'s CPU); None whenever the answer is anything else
+    or needs checking (the cookie refused, no consent, the end, waiting, a control pair's study, the session's end,
+    no pair uploaded yet, a study not in the process's cache, a dropped connection): :func:`next_for_cookie` then
+    answers, exactly as it answers every request. The conditions are :func:`next_for`'s, in its order."""
+    try:
+        with engine.connect() as conn:
+            if conn.dialect.name == "postgresql":
+                conn = conn.execution_options(isolation_level="AUTOCOMMIT")  # each read its own: no BEGIN, COMMIT
+            row = conn.execute(_query_state_statement(), {"pid": cookie.participant_id}).first()
+            if row is None or not row[0] or not hmac.compare_digest(row[0].encode(), cookie.nonce.encode()):
+                return None
+            _, consent_at, finished_at, study_id, labels_given, run_status, fs_id, fs_index, fs_size, fs_status = row
+            if consent_at is None or finished_at is not None or run_status in (None, "finished", "failed"):
+                return None
+            if fs_id is None or fs_status in ("decided", "labelled"):
+                return None
+            study = studies.cached(engine, study_id)
+            if study is None or study.controls:
+                return None
+            pending = conn.execute(_pending_columns_statement(), {"sid": fs_id}).all()
+            conn.commit()
+    except DBAPIError:
+        return None  # a dropped connection (invalidated: the full path retries) or any other error: the full path
+    if not pending:
+        return None
+    view = NextView(
+        state="query",
+        query=_column_view(pending[0], fs_index, fs_size),
+        labels_given=labels_given,
+        next_query=_column_view(pending[1], fs_index, fs_size) if len(pending) > 1 else None,
+    )
     return sign_clips(view, settings=settings, participant_id=cookie.participant_id)
 
 

@@ -230,3 +230,19 @@ def test_the_hot_endpoints_take_only_what_their_hot_handlers_do(app):
 
     assert needs("/api/me/next", "GET") == {"participant_cookie", "get_session", "get_app_settings"}
     assert needs("/api/me/labels", "POST") == {"rate_limit", "participant_cookie", "get_session", "get_app_settings"}
+
+
+def test_the_hot_routes_say_where_their_time_went(client: TestClient, study):
+    """Server-Timing: the app's time, then the trip to the thread pool's phases (server/core/routing.py:
+    in_request_thread), each a duration in ms; ``cpu`` is part of ``work``."""
+    nxt = client.get("/api/me/next")
+    q = nxt.json()["query"]["query_id"]
+    label = client.post("/api/me/labels", json={"query_id": q, "choice": "left", "response_ms": 1})
+    for r in (nxt, label):
+        metrics = dict(m.strip().split(";dur=") for m in r.headers["server-timing"].split(","))
+        assert list(metrics) == ["app", "wait", "work", "cpu", "back"]
+        ms = {k: float(v) for k, v in metrics.items()}
+        assert all(v >= 0 for v in ms.values()) and ms["cpu"] <= ms["work"] + 0.01
+        assert ms["wait"] + ms["work"] + ms["back"] <= ms["app"] + 0.1
+    other = client.get("/api/me").headers["server-timing"]  # any other route: the app's time only
+    assert other.startswith("app;dur=") and "," not in other
