@@ -714,7 +714,7 @@ def summarize_profile(path: Path, top: int = 15) -> list[tuple[float, str]]:
 
 PROFILE_KINDS = (
     # (what, a pattern of the stack): request threads by the request they serve, then the event loop's layers
-    ("thread: GET next", r"next_for_cookie"),
+    ("thread: GET next", r"next_for_cookie|next_query_from_columns|_next_view_json"),
     ("thread: POST label", r"server/labels/service\.py"),
     ("thread: pair uploads (one-pair and batch)", r"add_pairs? \(server/queries/(router|service|uploads)"),
     ("thread: segment uploads", r"store_segments"),
@@ -810,9 +810,9 @@ def load_one_database(name: str, url: str, args: argparse.Namespace) -> dict:
                 f"{name:10s} {kind:8s} phases in the server, p50 / p99 ms: "
                 + ", ".join(f"{p} {pct(v, 0.5):.1f} / {pct(v, 0.99):.1f}" for p, v in phases.items())
             )
-            n, mean = timings.slowest(kind)
+            n_slow, mean = timings.slowest(kind)
             print(
-                f"{name:10s} {kind:8s} the {n} slowest (at or over p99), mean ms: "
+                f"{name:10s} {kind:8s} the {n_slow} slowest (at or over p99), mean ms: "
                 + ", ".join(f"{p} {v * 1000:.1f}" for p, v in mean.items())
             )
     slow = sorted(
