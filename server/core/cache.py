@@ -27,11 +27,10 @@ class StudyCache:
         """The study (LookupError if there is none: a participant's study is never deleted, by foreign key)."""
         engine = session.get_bind()
         assert isinstance(engine, Engine)
+        hit = self.cached(engine, study_id)
+        if hit is not None:
+            return hit
         now = time.monotonic()
-        with self._lock:
-            hit = self._rows.get(engine, {}).get(study_id)
-        if hit is not None and now - hit[0] < self.ttl_s:
-            return hit[1]
         study = session.get(Study, study_id)
         if study is None:
             raise LookupError(f"no study {study_id}")

@@ -85,6 +85,12 @@ def participant_session_from_cookie(raw: str | None, settings: Settings) -> tupl
         raise HTTPException(status.HTTP_401_UNAUTHORIZED, "invalid participant session cookie") from None
 
 
+def nonce_matches(recorded: str | None, given: str) -> bool:
+    """Whether a cookie's session nonce is the participant's ``recorded`` one (compared in constant time); never when
+    none is recorded (the session was ended)."""
+    return recorded is not None and recorded != "" and hmac.compare_digest(recorded.encode(), given.encode())
+
+
 def link_signature(settings: Settings, slug: str, pid: str) -> str:
     """The ``sig`` of a signed participant link (``prefstudy study link``): an HMAC of the study and the id."""
     msg = f"prefstudy-link\0{slug}\0{pid}".encode()

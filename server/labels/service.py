@@ -3,14 +3,13 @@
 from __future__ import annotations
 
 import functools
-import hmac
 from collections.abc import Callable
 from dataclasses import dataclass
 from datetime import datetime
 from typing import Any, cast
 
 from fastapi import HTTPException, status
-from sqlalchemy import Engine, Table, and_, bindparam, case, exists, select, true, update
+from sqlalchemy import Connection, Engine, Table, and_, bindparam, case, exists, select, true, update
 from sqlalchemy.dialects.postgresql import insert as pg_insert
 from sqlalchemy.dialects.sqlite import insert as sqlite_insert
 from sqlalchemy.exc import DBAPIError, IntegrityError
@@ -21,6 +20,7 @@ from server.core.cache import studies
 from server.core.db import autocommit_reads, in_autocommit, retry_dropped, writes
 from server.core.models_base import UTCDateTime, utcnow
 from server.core.notify import notifier, session_key
+from server.core.security import nonce_matches
 from server.labels.models import Label
 from server.labels.schemas import LabelAck, LabelIn
 from server.participants.models import Participant
@@ -140,13 +140,11 @@ def _store_three_statements(
     conn = session.connection()
     params = _params(participant_id=participant.id, query_id=pair.id, session_id=pair.session_id, run_id=run_id,
                      values=values, now=now)  # fmt: skip
-    label_id = conn.execute(st.insert, params).scalar()
-    if label_id is None:
+    written = _write_three(conn, st, params)
+    if written is None:
         return None
-    row = conn.execute(st.session_counter, params).one()
-    given = conn.execute(st.participant_counter, params).scalar_one()
-    set_committed_value(participant, "labels_given", given)
-    return label_id, row[0], row[1], row[2], row[3]
+    set_committed_value(participant, "labels_given", written[1])
+    return written[0]
 
 
 def _store_in_one_statement(
@@ -159,11 +157,30 @@ def _store_in_one_statement(
     st = _statements("postgresql", tuple(values))
     params = _params(participant_id=participant.id, query_id=pair.id, session_id=pair.session_id, run_id=run_id,
                      values=values, now=now)  # fmt: skip
-    row = session.connection().execute(st.at_once, params).first()
+    written = _write_at_once(session.connection(), st, params)
+    if written is None:
+        return None
+    set_committed_value(participant, "labels_given", written[1])
+    return written[0]
+
+
+def _write_three(conn: Connection, st: _Statements, params: dict) -> tuple[Stored, int] | None:
+    """:func:`_store_three_statements`' statements on ``conn``: the stored label (None: nothing stored) and the
+    participant's new ``labels_given``."""
+    label_id = conn.execute(st.insert, params).scalar()
+    if label_id is None:
+        return None
+    row = conn.execute(st.session_counter, params).one()
+    given = conn.execute(st.participant_counter, params).scalar_one()
+    return (label_id, row[0], row[1], row[2], row[3]), given
+
+
+def _write_at_once(conn: Connection, st: _Statements, params: dict) -> tuple[Stored, int] | None:
+    """:func:`_store_in_one_statement`'s statement on ``conn``, answered as :func:`_write_three`."""
+    row = conn.execute(st.at_once, params).first()
     if row is None:
         return None
-    set_committed_value(participant, "labels_given", row[5])
-    return row[0], row[1], row[2], row[3], row[4]
+    return (row[0], row[1], row[2], row[3], row[4]), row[5]
 
 
 def _duplicate(session: Session, *, query_id: int, choice: str) -> LabelAck:
@@ -329,7 +346,7 @@ def submit_from_columns(engine: Engine, *, participant_id: int, nonce: str, data
             if pg:
                 conn = conn.execution_options(isolation_level="AUTOCOMMIT")  # the read and the write each on its own
             row = conn.execute(_label_state_statement(), {"pid": participant_id, "qid": data.query_id}).first()
-            if row is None or not row[0] or not hmac.compare_digest(row[0].encode(), nonce.encode()):
+            if row is None or not nonce_matches(row[0], nonce):
                 return None
             _, consent_at, finished_at, study_id, comprehension_passed, run_id, session_id, swapped = row
             if consent_at is None or finished_at is not None or run_id is None or session_id is None:
@@ -346,29 +363,25 @@ def submit_from_columns(engine: Engine, *, participant_id: int, nonce: str, data
             params = _params(participant_id=participant_id, query_id=data.query_id, session_id=session_id,
                              run_id=run_id, values=values, now=now)  # fmt: skip
             if pg:
-                out = conn.execute(st.at_once, params).first()
-                if out is None:
-                    return None
-                stored: Stored = (out[0], out[1], out[2], out[3], out[4])
+                written = _write_at_once(conn, st, params)
             else:
                 conn.rollback()  # end the read: the write is a transaction of its own, on SQLite's writer lock
                 conn = conn.execution_options(write=True)
                 try:
-                    label_id = conn.execute(st.insert, params).scalar()
-                    if label_id is None:
+                    written = _write_three(conn, st, params)
+                    if written is None:
                         conn.rollback()
-                        return None
-                    counter = conn.execute(st.session_counter, params).one()
-                    conn.execute(st.participant_counter, params)
-                    conn.commit()
+                    else:
+                        conn.commit()
                 except BaseException:
                     conn.rollback()  # the writer lock is released with it
                     raise
-                stored = (label_id, counter[0], counter[1], counter[2], counter[3])
+            if written is None:
+                return None
     except IntegrityError:
         return None  # rolled back: the full path meets the same failure and answers it (404)
     except DBAPIError as e:
         if not e.connection_invalidated:
             raise
         return None  # the connection was dropped: the full path tries again on a fresh one, as retry_dropped does
-    return _acknowledged(run_id, data.query_id, data, stored, now)
+    return _acknowledged(run_id, data.query_id, data, written[0], now)

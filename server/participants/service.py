@@ -9,7 +9,7 @@ from sqlalchemy.orm import Session
 
 from server.core.db import writes
 from server.core.models_base import utcnow
-from server.core.security import link_signature_ok, participant_session_from_cookie
+from server.core.security import link_signature_ok, nonce_matches, participant_session_from_cookie
 from server.core.settings import Settings
 from server.participants.models import Participant
 from server.participants.schemas import EnterRequest, ParticipantState
@@ -28,7 +28,7 @@ def authenticate(*, session: Session, cookie: str | None, settings: Settings) ->
     session.commit()
     if participant is None:
         raise HTTPException(status.HTTP_401_UNAUTHORIZED, "participant session refers to no participant")
-    if not participant.session_nonce or not hmac.compare_digest(participant.session_nonce.encode(), nonce.encode()):
+    if not nonce_matches(participant.session_nonce, nonce):
         raise HTTPException(status.HTTP_401_UNAUTHORIZED, "participant session was ended: open the study link again")
     return participant
 

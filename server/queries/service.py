@@ -5,10 +5,10 @@ from __future__ import annotations
 
 import functools
 import hashlib
-import hmac
 import os
 import tempfile
 import time
+from collections.abc import Sequence
 from dataclasses import dataclass
 from datetime import timedelta
 from pathlib import Path
@@ -23,7 +23,7 @@ from server.core.cache import studies
 from server.core.db import autocommit_reads, begin_write, retry_dropped, writes
 from server.core.models_base import utcnow
 from server.core.notify import notifier, run_key
-from server.core.security import ParticipantCookie, signed_clip_url
+from server.core.security import ParticipantCookie, nonce_matches, signed_clip_url
 from server.core.settings import Settings
 from server.labels.models import Label
 from server.participants.models import Participant
@@ -296,7 +296,7 @@ def check_session_nonce(participant: Participant | None, nonce: str) -> Particip
     """401 unless the cookie's participant exists and its session nonce is theirs (not revoked)."""
     if participant is None:
         raise HTTPException(status.HTTP_401_UNAUTHORIZED, "participant session refers to no participant")
-    if not participant.session_nonce or not hmac.compare_digest(participant.session_nonce.encode(), nonce.encode()):
+    if not nonce_matches(participant.session_nonce, nonce):
         raise HTTPException(status.HTTP_401_UNAUTHORIZED, "participant session was ended: open the study link again")
     return participant
 
@@ -350,15 +350,26 @@ def sign_clips(view: NextView, *, settings: Settings, participant_id: int) -> Ne
     return view
 
 
-def _view(pair: QueryPair, fs: FeedbackSession) -> QueryView:
+def _view(pair: Any, index: int, size: int) -> QueryView:
+    """The view of a pair (its columns: :func:`_pending_statement`'s row) of session ``index`` of ``size`` pairs."""
     return QueryView(
         query_id=pair.id,
-        session_index=fs.index,
+        session_index=index,
         position=pair.position,
-        session_size=fs.size,
+        session_size=size,
         left_clip=pair.clip1 if pair.swapped else pair.clip0,  # randomised placement (server/studies/placement.py)
         right_clip=pair.clip0 if pair.swapped else pair.clip1,
-        ask_goal=pair.position == fs.size - 1,
+        ask_goal=pair.position == size - 1,
+    )
+
+
+def _query_view(pending: Sequence[Any], index: int, size: int, labels_given: int) -> NextView:
+    """The answer showing the first of the ``pending`` pairs (and the next, for prefetching its clips)."""
+    return NextView(
+        state="query",
+        query=_view(pending[0], index, size),
+        labels_given=labels_given,
+        next_query=_view(pending[1], index, size) if len(pending) > 1 else None,
     )
 
 
@@ -419,25 +430,23 @@ def next_for(
         return NextView(
             state="session_end", behaviour_clips=clips, labels_given=labels_given, progress=_progress(session, run)
         )
-    pending = session.scalars(_pending_statement(), {"sid": fs.id}).all()
+    pending = session.execute(_pending_statement(), {"sid": fs.id}).all()
     if not pending:  # the next pair is still rendering
         return NextView(state="preparing", progress=_progress(session, run), labels_given=labels_given)
-    return NextView(
-        state="query",
-        query=_view(pending[0], fs),
-        labels_given=labels_given,
-        next_query=_view(pending[1], fs) if len(pending) > 1 else None,
-    )
+    return _query_view(pending, fs.index, fs.size, labels_given)
 
 
 @functools.cache
 def _pending_statement() -> Any:
-    """The first two unlabelled pairs of session ``sid``, built once (as :func:`_participant_statement`)."""
+    """The first two unlabelled pairs of session ``sid``, in the columns a pair's view shows, built once (as
+    :func:`_participant_statement`)."""
+    qp, lt = (cast(Table, m.__table__) for m in (QueryPair, Label))
     return (
-        select(QueryPair)
-        .outerjoin(Label, Label.query_id == QueryPair.id)
-        .where(QueryPair.session_id == bindparam("sid"), Label.id.is_(None))
-        .order_by(QueryPair.position)
+        select(qp.c.id, qp.c.position, qp.c.clip0, qp.c.clip1, qp.c.swapped)
+        .select_from(qp)
+        .outerjoin(lt, lt.c.query_id == qp.c.id)
+        .where(qp.c.session_id == bindparam("sid"), lt.c.id.is_(None))
+        .order_by(qp.c.position)
         .limit(2)
     )
 
@@ -493,45 +502,19 @@ def _query_state_statement() -> Any:
     )
 
 
-@functools.cache
-def _pending_columns_statement() -> Any:
-    """:func:`_pending_statement` in the columns a pair's view shows."""
-    qp, lt = (cast(Table, m.__table__) for m in (QueryPair, Label))
-    return (
-        select(qp.c.id, qp.c.position, qp.c.clip0, qp.c.clip1, qp.c.swapped)
-        .select_from(qp)
-        .outerjoin(lt, lt.c.query_id == qp.c.id)
-        .where(qp.c.session_id == bindparam("sid"), lt.c.id.is_(None))
-        .order_by(qp.c.position)
-        .limit(2)
-    )
-
-
-def _column_view(pair: Any, index: int, size: int) -> QueryView:
-    """:func:`_view` of a pair's columns."""
-    return QueryView(
-        query_id=pair.id,
-        session_index=index,
-        position=pair.position,
-        session_size=size,
-        left_clip=pair.clip1 if pair.swapped else pair.clip0,
-        right_clip=pair.clip0 if pair.swapped else pair.clip1,
-        ask_goal=pair.position == size - 1,
-    )
-
-
 def next_query_from_columns(engine: Engine, cookie: ParticipantCookie, settings: Settings) -> NextView | None:
     """GET /api/me/next's answer when it is a pair to label, in two reads of columns on a plain connection (no ORM
-    session or entities: about a quarter of :func:`next_for_cookie`'s CPU); None whenever the answer is anything else
-    or needs checking (the cookie refused, no consent, the end, waiting, a control pair's study, the session's end,
-    no pair uploaded yet, a study not in the process's cache, a dropped connection): :func:`next_for_cookie` then
+    session or entities: about half of :func:`next_for_cookie`'s CPU, docs/benchmarks.md "Eighth pass"); None
+    whenever the answer is anything else or needs checking (the cookie refused, no consent, the end, waiting, a
+    control pair's study, the session's end, no pair uploaded yet, a study not in the process's cache, a dropped
+    connection): :func:`next_for_cookie` then
     answers, exactly as it answers every request. The conditions are :func:`next_for`'s, in its order."""
     try:
         with engine.connect() as conn:
             if conn.dialect.name == "postgresql":
                 conn = conn.execution_options(isolation_level="AUTOCOMMIT")  # each read its own: no BEGIN, COMMIT
             row = conn.execute(_query_state_statement(), {"pid": cookie.participant_id}).first()
-            if row is None or not row[0] or not hmac.compare_digest(row[0].encode(), cookie.nonce.encode()):
+            if row is None or not nonce_matches(row[0], cookie.nonce):
                 return None
             _, consent_at, finished_at, study_id, labels_given, run_status, fs_id, fs_index, fs_size, fs_status = row
             if consent_at is None or finished_at is not None or run_status in (None, "finished", "failed"):
@@ -541,18 +524,15 @@ def next_query_from_columns(engine: Engine, cookie: ParticipantCookie, settings:
             study = studies.cached(engine, study_id)
             if study is None or study.controls:
                 return None
-            pending = conn.execute(_pending_columns_statement(), {"sid": fs_id}).all()
+            pending = conn.execute(_pending_statement(), {"sid": fs_id}).all()
             conn.commit()
-    except DBAPIError:
-        return None  # a dropped connection (invalidated: the full path retries) or any other error: the full path
+    except DBAPIError as e:
+        if not e.connection_invalidated:
+            raise
+        return None  # the connection was dropped: the full path tries again on a fresh one, as retry_dropped does
     if not pending:
         return None
-    view = NextView(
-        state="query",
-        query=_column_view(pending[0], fs_index, fs_size),
-        labels_given=labels_given,
-        next_query=_column_view(pending[1], fs_index, fs_size) if len(pending) > 1 else None,
-    )
+    view = _query_view(pending, fs_index, fs_size, labels_given)
     return sign_clips(view, settings=settings, participant_id=cookie.participant_id)
 
 
