@@ -78,7 +78,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     for r in (studies_router, participants_router, queries_router, labels_router, runs_router, admin_router):
         app.include_router(r)
     app.include_router(pages_router)
-    app.router.routes.insert(0, HotRoutes(queries_router, labels_router))  # GET next, POST label: past the routing
+    app.router.routes.insert(0, HotRoutes(queries_router, labels_router))  # GET next, POST label, batch upload
     app.mount("/static", StaticFiles(directory=STATIC_DIR), name="static")
     # the last added is the outermost: a cross-site write is refused before its size is looked at
     app.add_middleware(BodyLimit, settings=settings)

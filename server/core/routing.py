@@ -12,16 +12,18 @@ Workers' requests (``/api/trainer/...``: uploads, heartbeats, long-polls' looks)
 never takes the threads that answer participants; on SQLite their writes queue behind participants' on the writer
 lock.
 
-The participants' two hot routes (GET next, POST label) are answered by plain ASGI handlers (:func:`answered_by`):
-no FastAPI dependency solving, request object or response validation, the whole request's work (database, view,
-JSON) in one trip to the thread pool. Their FastAPI endpoints stay as they were: they document the routes (OpenAPI,
-``/docs``) and answer whatever the hot handler hands back (a body it does not take), so every refusal there is
-FastAPI's own."""
+The participants' two hot routes (GET next, POST label) and the workers' batch upload of pairs are answered by plain
+ASGI handlers (:func:`answered_by`): no FastAPI dependency solving, request object or response validation, the whole
+request's work (database, view, JSON) in one trip to the thread pool (the upload's on the workers' threads). Their
+FastAPI endpoints stay as they were: they document the routes (OpenAPI, ``/docs``) and answer whatever the hot
+handler hands back (a body, token or path id it does not take), so every refusal there is FastAPI's own."""
 
 from __future__ import annotations
 
 import functools
 import inspect
+import json
+import re
 import time
 from collections.abc import Awaitable, Callable
 from typing import Any, TypeVar
@@ -30,6 +32,8 @@ from anyio import CapacityLimiter, to_thread
 from anyio.lowlevel import RunVar
 from fastapi import APIRouter
 from fastapi.routing import APIRoute
+from fastapi.security.utils import get_authorization_scheme_param
+from pydantic import BaseModel, ValidationError
 from starlette._utils import get_route_path
 from starlette.datastructures import URLPath
 from starlette.requests import cookie_parser
@@ -37,6 +41,7 @@ from starlette.routing import BaseRoute, Match, NoMatchFound
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
 from server.core.db import TRAINER_THREADS, background_writes
+from server.core.params import INT_MAX
 
 R = TypeVar("R")
 TRAINER_PREFIX = "/api/trainer/"
@@ -101,6 +106,7 @@ HotHandler = Callable[[Scope, Receive, Send, ASGIApp], Awaitable[None]]
 handling, to hand a request over to (with :func:`replay` when the handler read the body)."""
 HOT_HANDLER = "prefstudy_hot_handler"
 _DECLINED = "prefstudy.hot_declined"
+_HANDLER = "prefstudy.hot_handler"
 
 
 def answered_by(hot: HotHandler) -> Callable[[Callable[..., R]], Callable[..., R]]:
@@ -124,18 +130,41 @@ class HotRoutes(BaseRoute):
 
     def __init__(self, *routers: APIRouter) -> None:
         self.handlers: dict[tuple[str, str], HotHandler] = {}
+        self.templated: list[tuple[str, re.Pattern[str], HotHandler]] = []
+        """Routes with path parameters (the workers' batch upload): method, the route's own path pattern, handler."""
         for router in routers:
             for route in router.routes:
                 hot = getattr(route.endpoint, HOT_HANDLER, None) if isinstance(route, APIRoute) else None
-                if isinstance(route, APIRoute) and hot is not None:
-                    self.handlers.update({(method, route.path): hot for method in route.methods or ()})
+                if not isinstance(route, APIRoute) or hot is None:
+                    continue
+                for method in route.methods or ():
+                    if route.param_convertors:
+                        self.templated.append((method, route.path_regex, hot))
+                    else:
+                        self.handlers[method, route.path] = hot
+
+    def _find(self, scope: Scope) -> tuple[HotHandler, dict[str, str]] | None:
+        if scope["type"] != "http" or scope.get(_DECLINED):
+            return None
+        method, path = scope["method"], get_route_path(scope)
+        hot = self.handlers.get((method, path))
+        if hot is not None:
+            return hot, {}
+        if path.startswith(TRAINER_PREFIX):
+            for wanted, pattern, handler in self.templated:
+                found = pattern.match(path) if method == wanted else None
+                if found is not None:
+                    return handler, found.groupdict()
+        return None
 
     def matches(self, scope: Scope) -> tuple[Match, Scope]:
-        hot = scope["type"] == "http" and (scope["method"], get_route_path(scope)) in self.handlers
-        return (Match.FULL if hot and not scope.get(_DECLINED) else Match.NONE), {}
+        found = self._find(scope)
+        if found is None:
+            return Match.NONE, {}
+        return Match.FULL, {"path_params": found[1], _HANDLER: found[0]}
 
     async def handle(self, scope: Scope, receive: Receive, send: Send) -> None:
-        await self.handlers[scope["method"], get_route_path(scope)](scope, receive, send, self.fastapi)
+        await scope[_HANDLER](scope, receive, send, self.fastapi)
 
     def url_path_for(self, name: str, /, **path_params: Any) -> URLPath:
         """No name of its own (the hot routes' endpoints keep theirs): ``app.url_path_for`` goes on to the next."""
@@ -169,6 +198,37 @@ def request_header(scope: Scope, name: bytes) -> str | None:
     return None
 
 
+M = TypeVar("M", bound=BaseModel)
+
+
+def json_body(model: type[M], content_type: str | None, body: bytes) -> M | None:
+    """The body as FastAPI would take it (JSON, by its content type), when it is a valid ``model``; else None (the
+    route's FastAPI handling then refuses it with its own answer)."""
+    if content_type is None or content_type.partition(";")[0].strip().lower() != "application/json":
+        return None
+    try:
+        return model.model_validate(json.loads(body))
+    except (ValueError, RecursionError, ValidationError):
+        # not JSON (JSONDecodeError, UnicodeDecodeError are ValueErrors), nested deeper than the parser goes, or not
+        # the model: FastAPI's own handling answers it (400 or 422)
+        return None
+
+
+def path_id(value: str) -> int | None:
+    """A path parameter as :data:`server.core.params.PathId` takes it, when it is written as plain digits (else
+    None: FastAPI's handling answers it)."""
+    if not (value.isascii() and value.isdigit()) or (len(value) > 1 and value[0] == "0"):
+        return None
+    number = int(value)
+    return number if number <= INT_MAX else None
+
+
+def bearer_token(scope: Scope) -> str | None:
+    """The request's bearer token as FastAPI's ``HTTPBearer`` reads it, or None where it would find none."""
+    scheme, token = get_authorization_scheme_param(request_header(scope, b"authorization"))
+    return token if scheme.lower() == "bearer" and token else None
+
+
 async def read_body(receive: Receive) -> tuple[bytes, list[Message], bool]:
     """The request's body, the messages it came in, and whether it is complete (False: the client disconnected)."""
     messages: list[Message] = []
@@ -199,11 +259,12 @@ PHASES = "prefstudy.phases"
 adds to its Server-Timing header (in ms)."""
 
 
-async def in_request_thread(scope: Scope, fn: Callable[..., R], /, *args: Any) -> R:
+async def in_request_thread(scope: Scope, fn: Callable[..., R], /, *args: Any, trainer: bool = False) -> R:
     """``fn(*args)`` in the thread pool, as ``to_thread.run_sync`` runs it, with where the time went in the request's
     Server-Timing: ``wait`` (from the hand-off until a thread runs it: the pool's queue, a thread's wake-up, the
     GIL), ``work`` (the call), ``cpu`` (the thread's CPU time in the call; ``work`` minus ``cpu`` is the time it
-    waited for the database or the GIL) and ``back`` (from its end until the event loop takes the result up)."""
+    waited for the database or the GIL) and ``back`` (from its end until the event loop takes the result up). With
+    ``trainer``, on the workers' threads, as :func:`in_trainer_thread` runs it."""
     marks: list[float] = []
 
     def timed() -> R:
@@ -217,6 +278,8 @@ async def in_request_thread(scope: Scope, fn: Callable[..., R], /, *args: Any) -
 
     start = time.perf_counter()
     try:
+        if trainer:
+            return await to_thread.run_sync(_as_background, timed, limiter=trainer_limiter())
         return await to_thread.run_sync(timed)
     finally:
         if len(marks) == 3:

@@ -1,9 +1,6 @@
 from __future__ import annotations
 
-import json
-
 from fastapi import APIRouter, Depends, Response, status
-from pydantic import ValidationError
 from sqlalchemy import Engine
 from sqlalchemy.orm import Session, sessionmaker
 from starlette.types import ASGIApp, Receive, Scope, Send
@@ -13,6 +10,7 @@ from server.core.routing import (
     OneHopRoute,
     answered_by,
     in_request_thread,
+    json_body,
     read_body,
     replay,
     request_cookie,
@@ -26,18 +24,6 @@ from server.labels.schemas import LabelAck, LabelIn
 
 router = APIRouter(route_class=OneHopRoute, tags=["labels"])
 _ack_json = LabelAck.__pydantic_serializer__.to_json
-
-
-def _label_in(content_type: str | None, body: bytes) -> LabelIn | None:
-    """The body as FastAPI would take it (JSON, by its content type), when it is a valid label; else None."""
-    if content_type is None or content_type.partition(";")[0].strip().lower() != "application/json":
-        return None
-    try:
-        return LabelIn.model_validate(json.loads(body))
-    except (ValueError, RecursionError, ValidationError):
-        # not JSON (JSONDecodeError, UnicodeDecodeError are ValueErrors), nested deeper than the parser goes, or not
-        # a label: FastAPI's own handling answers it (400 or 422), as before the hot route
-        return None
 
 
 def _submit_json(
@@ -58,7 +44,7 @@ async def submit_label_hot(scope: Scope, receive: Receive, send: Send, fastapi: 
     not a valid label (not JSON, a field missing or out of range, ...) goes to FastAPI's own handling, which refuses
     it with its own answer."""
     body, messages, complete = await read_body(receive)  # the app's body limit (413) applies, as it does to FastAPI
-    data = _label_in(request_header(scope, b"content-type"), body) if complete else None
+    data = json_body(LabelIn, request_header(scope, b"content-type"), body) if complete else None
     if data is None:
         await fastapi(scope, replay(messages, receive), send)
         return

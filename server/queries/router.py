@@ -11,6 +11,7 @@ from sqlalchemy import Engine
 from sqlalchemy.orm import Session, sessionmaker
 from starlette.types import ASGIApp, Receive, Scope, Send
 
+from server.core.db import autocommit_reads
 from server.core.deps import (
     CurrentParticipant,
     CurrentStudy,
@@ -25,9 +26,15 @@ from server.core.responses import ERUN
 from server.core.routing import (
     OneHopRoute,
     answered_by,
+    bearer_token,
     in_request_thread,
     in_trainer_thread,
+    json_body,
+    path_id,
+    read_body,
+    replay,
     request_cookie,
+    request_header,
     send_json,
 )
 from server.core.security import COOKIE_NAME, ParticipantCookie, clip_signature_ok, participant_session_from_cookie
@@ -47,6 +54,8 @@ from server.queries.schemas import (
     SessionOut,
     TrainedIn,
 )
+from server.runs.models import RunColumns
+from server.runs.service import run_columns_for_token
 
 router = APIRouter(route_class=OneHopRoute)
 CLIP_CACHE_CONTROL = "private, max-age=31536000, immutable"
@@ -101,6 +110,37 @@ def add_pair(index: PathId, data: PairIn, run: RunDep, session: SessionDep) -> N
     uploads.add_pair(session=session, run=run, index=index, data=data)
 
 
+_pairs_out_json = PairsOut.__pydantic_serializer__.to_json
+
+
+def _add_pairs_json(factory: sessionmaker[Session], run_id: int, token: str, index: int, data: PairsIn) -> bytes:
+    """The batch upload's answer, as :func:`add_pairs` gives it after its run dependency: the token checked (a read
+    of the run's columns), then the chunk stored, in one trip to the workers' threads."""
+    with factory() as session:
+        autocommit_reads(session)
+        run = run_columns_for_token(session.connection(), run_id, token)
+        session.commit()  # the read ends: the archives are checked before the write begins
+        return _pairs_out_json(uploads.add_pairs(session=session, run=run, index=index, pairs=data.pairs))
+
+
+async def add_pairs_hot(scope: Scope, receive: Receive, send: Send, fastapi: ASGIApp) -> None:
+    """POST .../pairs/batch as :func:`add_pairs` answers it, with the request's work (the token, the chunk) in one
+    trip to the workers' threads and none of FastAPI's request handling: a worker's upload of 10 pairs took about 9 ms
+    of the server's CPU that way, in blocks that every participant's request arriving meanwhile waited behind
+    (docs/benchmarks.md, "Ninth pass"). A request the route's FastAPI handling would refuse before the endpoint (no
+    bearer token, a path id or body it does not take) goes to it, which answers it."""
+    body, messages, complete = await read_body(receive)  # the app's body limit (413) applies, as it does to FastAPI
+    params = scope["path_params"]
+    run_id, index, token = path_id(params["run_id"]), path_id(params["index"]), bearer_token(scope)
+    data = json_body(PairsIn, request_header(scope, b"content-type"), body) if complete else None
+    if data is None or run_id is None or index is None or token is None:
+        await fastapi(scope, replay(messages, receive), send)
+        return
+    factory = scope["app"].state.sessionmaker
+    out = await in_request_thread(scope, _add_pairs_json, factory, run_id, token, index, data, trainer=True)
+    await send_json(send, status.HTTP_200_OK, out)
+
+
 @router.post(
     "/api/trainer/runs/{run_id}/sessions/{index}/pairs/batch",
     response_model=PairsOut,
@@ -112,12 +152,15 @@ def add_pair(index: PathId, data: PairIn, run: RunDep, session: SessionDep) -> N
         422: {"description": "a position outside the session or named twice, a clip missing, bad segments"},
     },
 )
+@answered_by(add_pairs_hot)
 def add_pairs(index: PathId, data: PairsIn, run: RunDep, session: SessionDep) -> PairsOut:
     """Add a chunk of pairs, each with its segment arrays (``segments``: base64 of the archive that PUT
     .../pairs/{position}/segments takes) or without, in one request: one token check and one write transaction
     instead of two requests per pair. All or nothing (the error names the pair refused); idempotent on positions,
-    as the one-pair endpoints are; the archives are checked before the write begins."""
-    return uploads.add_pairs(session=session, run=run, index=index, pairs=data.pairs)
+    as the one-pair endpoints are; the archives are checked before the write begins. Answered by
+    :func:`add_pairs_hot` (a plain ASGI handler); this endpoint documents the route and answers what it hands
+    over."""
+    return uploads.add_pairs(session=session, run=RunColumns.of(run), index=index, pairs=data.pairs)
 
 
 @router.put(

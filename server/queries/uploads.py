@@ -7,22 +7,24 @@ from __future__ import annotations
 import base64
 import binascii
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, cast
 
 from fastapi import HTTPException, status
-from sqlalchemy import insert, or_, select, update
+from sqlalchemy import Connection, Row, Table, insert, or_, select, update
 from sqlalchemy.engine import CursorResult
 from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session
 
 from server.core.cache import studies
+from server.core.db import writes
 from server.core.middleware import MAX_SEGMENT_BYTES
+from server.core.models_base import utcnow
 from server.queries import segments
 from server.queries.models import Clip, FeedbackSession, PairSegments, QueryPair
 from server.queries.schemas import PairIn, PairsOut, PairUploadIn
 from server.queries.service import get_session_row
-from server.runs.models import Run
-from server.runs.service import run_config, run_writes
+from server.runs.models import Run, RunColumns
+from server.runs.service import hold_columns, run_config, run_writes
 from server.studies import placement
 from server.studies.models import Study
 
@@ -41,6 +43,7 @@ def add_pair(*, session: Session, run: Run, index: int, data: PairIn) -> bool:
             raise HTTPException(status.HTTP_422_UNPROCESSABLE_CONTENT, f"clip {sha} was not uploaded")
     if not _place_pair(session=session, run=run, fs=fs, index=index, data=data):
         return False
+    run.phase = WAITING
     try:
         session.commit()
         return True
@@ -54,12 +57,16 @@ def add_pair(*, session: Session, run: Run, index: int, data: PairIn) -> bool:
         return False
 
 
-def _check_place(fs: FeedbackSession, position: int) -> None:
+WAITING = "waiting for labels"
+"""The run's phase once a pair of its session can be labelled."""
+
+
+def _check_place(fs: FeedbackSession | Row[Any, Any], position: int) -> None:
     if position >= fs.size:
         raise HTTPException(status.HTTP_422_UNPROCESSABLE_CONTENT, f"position {position} outside session of {fs.size}")
 
 
-def _same_pair(stored: QueryPair, data: PairIn, *, run: Run, index: int) -> None:
+def _same_pair(stored: QueryPair | Row[Any, Any], data: PairIn, *, run: Run | RunColumns, index: int) -> None:
     """409 unless the stored pair is the one uploaded again."""
     if (stored.segment0, stored.segment1, stored.clip0, stored.clip1) != (
         data.segment0,
@@ -81,17 +88,18 @@ PAIR_FIELDS = set(PairIn.model_fields)
 def _place_pair(
     *,
     session: Session,
-    run: Run,
-    fs: FeedbackSession,
+    run: Run | RunColumns,
+    fs: FeedbackSession | Row[Any, Any],
     index: int,
     data: PairIn,
     reads: _PlaceReads | None = None,
     study: Study | None = None,
 ) -> bool:
     """:func:`add_pair`'s rules inside the caller's write transaction (the place and the clips checked): the pair
-    added (True, not yet committed), or the same pair already there (False), or a 409. ``reads``: what the place
-    holds, when the caller read it (a batch reads all its places at once); ``study``: the run's."""
-    reads = reads or _read_places(session, fs, [data.position])
+    added (True, not yet committed; the caller sets the run's phase), or the same pair already there (False), or a
+    409. ``reads``: what the place holds, when the caller read it (a batch reads all its places at once); ``study``:
+    the run's (needed with a :class:`RunColumns`)."""
+    reads = reads or _read_places(session.connection(), fs.id, [data.position])
     stored = reads.pairs.get(data.position)
     if stored is not None:
         _same_pair(stored, data, run=run, index=index)
@@ -104,6 +112,7 @@ def _place_pair(
             f"{uploaded[1]}, {uploaded[2]}, not {data.segment0}, {data.segment1}: upload the pair's segments first",
         )
     if study is None:
+        assert isinstance(run, Run)
         swapped = placement.is_swapped(session=session, run=run, session_index=index, position=data.position)
     else:
         swapped = placement.swapped(study, run=run, session_index=index, position=data.position)
@@ -112,15 +121,15 @@ def _place_pair(
         reads.new_pairs.append(values)  # inserted by the caller, all in one statement
     else:
         session.add(QueryPair(**values))
-    run.phase = "waiting for labels"
     return True
 
 
 @dataclass
 class _PlaceReads:
-    """What places of a session hold: their pairs and their uploaded segments' (id, segment0, segment1)."""
+    """What places of a session hold: their pairs' columns (:data:`_PAIR_COLUMNS`) and their uploaded segments' (id,
+    segment0, segment1)."""
 
-    pairs: dict[int, QueryPair]
+    pairs: dict[int, Row[Any, Any]]
     segments: dict[int, tuple[int | None, str, str]]
     bulk: bool = False
     """New rows are collected (:attr:`new_pairs`, :attr:`new_segments`) for one INSERT each, not added one by one."""
@@ -128,20 +137,24 @@ class _PlaceReads:
     new_segments: list[dict[str, Any]] = field(default_factory=list)
 
 
-def _read_places(session: Session, fs: FeedbackSession, positions: list[int]) -> _PlaceReads:
-    """The pairs and uploaded segments at ``positions`` of session ``fs``: two statements however many places."""
-    pairs = session.scalars(
-        select(QueryPair).where(QueryPair.session_id == fs.id, QueryPair.position.in_(positions))
-    ).all()
-    segs = session.execute(  # the ids only: the stored archives (up to the upload limit each) are not read
-        select(PairSegments.position, PairSegments.id, PairSegments.segment0, PairSegments.segment1).where(
-            PairSegments.session_id == fs.id, PairSegments.position.in_(positions)
+_QP = cast(Table, QueryPair.__table__)
+_PS = cast(Table, PairSegments.__table__)
+_PAIR_COLUMNS = select(_QP.c.position, _QP.c.segment0, _QP.c.segment1, _QP.c.clip0, _QP.c.clip1)
+
+
+def _read_places(conn: Connection, session_id: int, positions: list[int]) -> _PlaceReads:
+    """The pairs and uploaded segments at ``positions`` of session ``session_id``: two statements however many
+    places, read as columns."""
+    pairs = conn.execute(_PAIR_COLUMNS.where(_QP.c.session_id == session_id, _QP.c.position.in_(positions))).all()
+    segs = conn.execute(  # the ids only: the stored archives (up to the upload limit each) are not read
+        select(_PS.c.position, _PS.c.id, _PS.c.segment0, _PS.c.segment1).where(
+            _PS.c.session_id == session_id, _PS.c.position.in_(positions)
         )
     ).all()
     return _PlaceReads({p.position: p for p in pairs}, {r[0]: (r[1], r[2], r[3]) for r in segs})
 
 
-def check_segments(*, session: Session, run: Run, body: bytes, where: str = "") -> segments.SegmentShapes:
+def check_segments(*, session: Session, run: Run | RunColumns, body: bytes, where: str = "") -> segments.SegmentShapes:
     """The shapes of a pair's segment archive (:func:`server.queries.segments.check`), or a 422 naming what is wrong
     (``where``: which pair of a batch). Called before any write transaction begins: SQLite's single writer is
     never held while an archive is read."""
@@ -153,12 +166,14 @@ def check_segments(*, session: Session, run: Run, body: bytes, where: str = "") 
         raise HTTPException(status.HTTP_422_UNPROCESSABLE_CONTENT, f"{where}segments: {e}") from None
 
 
-def add_pairs(*, session: Session, run: Run, index: int, pairs: list[PairUploadIn]) -> PairsOut:
+def add_pairs(*, session: Session, run: RunColumns, index: int, pairs: list[PairUploadIn]) -> PairsOut:
     """A chunk of pairs, each with its segment arrays (base64 of the archive :func:`store_segments` takes) or
     without, in one write transaction with one token check: for each pair in order, what :func:`store_segments`
     and then :func:`add_pair` do for it. All or nothing: a pair refused (a 422, 409 or 413 naming its position)
     stores none of the chunk. Idempotent as those are: a repeated chunk (a retry after a lost answer) stores
-    nothing again. The archives are decoded and checked whole before the write transaction begins."""
+    nothing again. The archives are decoded and checked whole before the write transaction begins. Read and
+    written as columns on the session's connection (no ORM entity: a chunk of ten took 5 ms of CPU through the ORM,
+    while every participant's request arriving meanwhile waited for the GIL)."""
     positions = [p.position for p in pairs]
     if len(set(positions)) != len(positions):
         raise HTTPException(status.HTTP_422_UNPROCESSABLE_CONTENT, "the batch names a position more than once")
@@ -180,23 +195,35 @@ def add_pairs(*, session: Session, run: Run, index: int, pairs: list[PairUploadI
                 f"{where}segment arrays larger than {MAX_SEGMENT_BYTES} bytes (compressed)",
             )
         checked.append((check_segments(session=session, run=run, body=body, where=where), body))
-    return _store_pairs(session=session, run=run, index=index, pairs=pairs, checked=checked)
+    study = studies.get(session, run.study_id)
+    return _store_pairs(session=session, run=run, study=study, index=index, pairs=pairs, checked=checked)
 
 
-@run_writes
+_FS = cast(Table, FeedbackSession.__table__)
+_SESSION_COLUMNS = select(_FS.c.id, _FS.c.size)
+_CLIP_SHAS = select(cast(Table, Clip.__table__).c.sha256)
+_RUNS = cast(Table, Run.__table__)
+
+
+@writes
 def _store_pairs(
     *,
     session: Session,
-    run: Run,
+    run: RunColumns,
+    study: Study,
     index: int,
     pairs: list[PairUploadIn],
     checked: list[tuple[segments.SegmentShapes, bytes] | None],
 ) -> PairsOut:
-    fs = get_session_row(session=session, run=run, index=index)
+    conn = session.connection()
+    hold_columns(conn, run)
+    fs = conn.execute(_SESSION_COLUMNS.where(_FS.c.run_id == run.id, _FS.c.index == index)).first()
+    if fs is None:
+        raise HTTPException(status.HTTP_404_NOT_FOUND, f"run {run.id} has no session {index}")
     for p in pairs:
         _check_place(fs, p.position)
     shas = {sha for p in pairs for sha in (p.clip0, p.clip1)}
-    have = set(session.scalars(select(Clip.sha256).where(Clip.sha256.in_(shas))))
+    have = set(conn.scalars(_CLIP_SHAS.where(_CLIP_SHAS.selected_columns[0].in_(shas))))
     for p in pairs:
         for sha in (p.clip0, p.clip1):
             if sha not in have:
@@ -204,9 +231,8 @@ def _store_pairs(
                     status.HTTP_422_UNPROCESSABLE_CONTENT, f"pair at position {p.position}: clip {sha} was not uploaded"
                 )
     created = []
-    reads = _read_places(session, fs, [p.position for p in pairs])
+    reads = _read_places(conn, fs.id, [p.position for p in pairs])
     reads.bulk = True
-    study = studies.get(session, run.study_id)
     try:
         for p, seg in zip(pairs, checked, strict=True):
             if seg is not None:
@@ -215,9 +241,14 @@ def _store_pairs(
             if _place_pair(session=session, run=run, fs=fs, index=index, data=p, reads=reads, study=study):
                 created.append(p.position)
         if reads.new_segments:
-            session.execute(insert(PairSegments), reads.new_segments)
+            conn.execute(insert(_PS), reads.new_segments)
         if reads.new_pairs:
-            session.execute(insert(QueryPair), reads.new_pairs)
+            conn.execute(insert(_QP), reads.new_pairs)
+            conn.execute(  # as the ORM would: only when the phase changes (and updated_at with it)
+                update(_RUNS)
+                .where(_RUNS.c.id == run.id, _RUNS.c.phase != WAITING)
+                .values(phase=WAITING, updated_at=utcnow())
+            )
         session.commit()
     except IntegrityError:  # the same places uploaded concurrently (the run's row lock makes this all but moot)
         session.rollback()
@@ -276,8 +307,8 @@ def _store_checked_segments(
 def _put_segments(
     *,
     session: Session,
-    run: Run,
-    fs: FeedbackSession,
+    run: Run | RunColumns,
+    fs: FeedbackSession | Row[Any, Any],
     index: int,
     position: int,
     ids: tuple[str, str],
@@ -287,7 +318,7 @@ def _put_segments(
 ) -> bool:
     """:func:`store_segments`'s rules inside the caller's write transaction (the place checked): whether anything
     was written (not yet committed), or a 409. ``reads``: what the place holds, when the caller read it."""
-    reads = reads or _read_places(session, fs, [position])
+    reads = reads or _read_places(session.connection(), fs.id, [position])
     pair = reads.pairs.get(position)
     if pair is not None and (pair.segment0, pair.segment1) != ids:
         raise HTTPException(

@@ -1,5 +1,6 @@
 from __future__ import annotations
 
+from dataclasses import dataclass
 from datetime import datetime
 from typing import Any
 
@@ -53,3 +54,21 @@ class RunMetric(Base):
     success_rate: Mapped[float] = mapped_column(Float)
     values: Mapped[dict[str, Any]] = mapped_column(JSON, default=dict)
     created_at: Mapped[datetime] = mapped_column(UTCDateTime, default=utcnow)
+
+
+@dataclass(frozen=True)
+class RunColumns:
+    """What a worker's upload needs of its run, read as columns (no ORM entity): its ids, its condition and the token
+    hash its request was authenticated with (:func:`server.runs.service.hold_columns` checks it again in the
+    write)."""
+
+    id: int
+    study_id: int
+    participant_id: int
+    sequence: int
+    arm: str | None
+    token_hash: str | None
+
+    @classmethod
+    def of(cls, run: Run) -> RunColumns:
+        return cls(run.id, run.study_id, run.participant_id, run.sequence, run.arm, run.token_hash)

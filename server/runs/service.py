@@ -9,7 +9,7 @@ from datetime import datetime, timedelta
 from typing import ParamSpec, TypeVar
 
 from fastapi import HTTPException, status
-from sqlalchemy import and_, func, or_, select, update
+from sqlalchemy import Connection, and_, func, or_, select, update
 from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session
 
@@ -19,7 +19,7 @@ from server.core.security import hash_token, new_token
 from server.labels.models import Label
 from server.participants.models import Participant
 from server.queries.models import FeedbackSession, QueryPair
-from server.runs.models import Run, RunMetric
+from server.runs.models import Run, RunColumns, RunMetric
 from server.runs.schemas import ClaimResponse, FinishIn, MetricIn, Progress
 from server.studies import arms
 from server.studies.models import Study
@@ -29,7 +29,33 @@ R = TypeVar("R")
 TRAIN_FIELDS = ("env_id", "algo", "feedback_budget", "queries_per_session", "feedback_every", "segment_length", "steps")
 
 
-def run_config(study: Study, run: Run) -> dict:
+_RUN_COLUMNS = select(
+    *(Run.__table__.c[name] for name in ("id", "study_id", "participant_id", "sequence", "arm", "token_hash"))
+)
+
+
+def run_columns_for_token(conn: Connection, run_id: int, token: str) -> RunColumns:
+    """:func:`authenticate_run` as columns: the run whose token this is, 403 as there (a wrong token, a superseded
+    one, an unknown run alike)."""
+    row = conn.execute(_RUN_COLUMNS.where(Run.__table__.c.id == run_id)).first()
+    check_run_token(None if row is None else row.token_hash, token)
+    assert row is not None
+    return RunColumns(*row)
+
+
+def hold_columns(conn: Connection, run: RunColumns) -> None:
+    """:func:`hold` for a write made as columns: the run's token and status read again in the write transaction (the
+    row locked on PostgreSQL; SQLite's writer lock is held already), 403 if the token no longer holds the run, 409 if
+    the run is finished or failed."""
+    rt = Run.__table__
+    row = conn.execute(select(rt.c.token_hash, rt.c.status).where(rt.c.id == run.id).with_for_update()).first()
+    if row is None or row.token_hash != run.token_hash:
+        raise HTTPException(status.HTTP_403_FORBIDDEN, WRONG_RUN_TOKEN)
+    if row.status in ("finished", "failed"):
+        raise HTTPException(status.HTTP_409_CONFLICT, f"run {run.id} is {row.status}: its token no longer writes")
+
+
+def run_config(study: Study, run: Run | RunColumns) -> dict:
     cfg = {("env" if k == "env_id" else k): getattr(study, k) for k in TRAIN_FIELDS}
     cfg.update(study.trainer_options or {})
     cfg.update(arms.run_options(study, run))  # the run's condition: its algo, env and options

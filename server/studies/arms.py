@@ -26,7 +26,7 @@ from sqlalchemy.orm import Session
 
 from server.core.models_base import utcnow
 from server.participants.models import Participant
-from server.runs.models import Run
+from server.runs.models import Run, RunColumns
 from server.studies.models import Study
 
 
@@ -188,7 +188,7 @@ def shown(study: Study, arm_name: str | None) -> dict[str, Any]:
     }
 
 
-def run_options(study: Study, run: Run) -> dict[str, Any]:
+def run_options(study: Study, run: Run | RunColumns) -> dict[str, Any]:
     """What the run's arm changes of the study's trainer config: its algo, env and options."""
     arm = arm_of(study, run.arm)
     if arm is None:

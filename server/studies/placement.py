@@ -14,7 +14,7 @@ import random
 from sqlalchemy.orm import Session
 
 from server.labels.models import CHOICES
-from server.runs.models import Run
+from server.runs.models import Run, RunColumns
 from server.studies.models import Study
 
 
@@ -22,7 +22,7 @@ def is_swapped(*, session: Session, run: Run, session_index: int, position: int)
     return swapped(session.get(Study, run.study_id), run=run, session_index=session_index, position=position)
 
 
-def swapped(study: Study | None, *, run: Run, session_index: int, position: int) -> bool:
+def swapped(study: Study | None, *, run: Run | RunColumns, session_index: int, position: int) -> bool:
     """:func:`is_swapped` with the run's study at hand (a batch of pairs draws for each of its pairs)."""
     if study is None or not study.randomise_placement:
         return False

@@ -22,7 +22,7 @@ import uvicorn
 from sqlalchemy import event, func, select
 from sqlalchemy.orm import Session
 
-from server.core.all_models import Clip, FeedbackSession, Label, Run
+from server.core.all_models import Clip, FeedbackSession, Label, QueryPair, Run
 from server.core.db import engine_writer_locks, make_engine
 from server.core.settings import Settings
 from server.main import create_app
@@ -160,11 +160,13 @@ def test_a_finished_runs_token_no_longer_writes(client, app):
     rid, h = run["run_id"], {"Authorization": f"Bearer {run['token']}"}
     assert client.post(f"/api/trainer/runs/{rid}/finish", json={"reason": "budget"}, headers=h).status_code == 204
     sha, body = fake_mp4(777)
+    batch_pair = {"position": 0, "segment0": "e1:0", "segment1": "e2:0", "clip0": shas[0], "clip1": shas[1]}
     writes = [
         ("put", f"/api/trainer/runs/{rid}/clips/{sha}", {"content": body}),
         ("post", f"/api/trainer/runs/{rid}/sessions", {"json": {"index": 1, "step": 1, "size": 1}}),
         ("post", f"/api/trainer/runs/{rid}/metrics", {"json": {"step": 9, "feedback_used": 0, "success_rate": 1.0}}),
         ("post", f"/api/trainer/runs/{rid}/sessions/0/behaviour", {"json": {"clips": [shas[0]]}}),
+        ("post", f"/api/trainer/runs/{rid}/sessions/0/pairs/batch", {"json": {"pairs": [batch_pair]}}),  # hot
     ]
     for method, url, kw in writes:
         r = client.request(method, url, headers=h, **kw)
@@ -202,6 +204,46 @@ def test_a_superseded_worker_cannot_extend_the_new_owners_lease(client, app):
     with app.state.sessionmaker() as s:
         row = s.get(Run, rid)
         assert row.worker_id == "w2" and row.lease_expires_at == lease and row.phase != "stale"
+
+
+def test_a_batch_upload_by_a_superseded_worker_writes_nothing(client, app):
+    """The batch upload reads its run as columns (the token checked), then writes: a token superseded in between
+    (the lease lapsed, another worker claimed the run) is refused in the write's own transaction, 403, and nothing
+    of the chunk is stored."""
+    from fastapi import HTTPException
+
+    from server.queries import uploads
+    from server.queries.schemas import PairUploadIn
+    from server.runs.service import run_columns_for_token
+
+    client.post("/api/admin/studies", json=study_body(queries_per_session=2), headers=ADMIN)
+    enter(client, "alice")
+    first = claim(client)
+    rid, h = first["run_id"], {"Authorization": f"Bearer {first['token']}"}
+    assert client.post(f"/api/trainer/runs/{rid}/sessions", json={"index": 0, "step": 1, "size": 2},
+                       headers=h).status_code == 201  # fmt: skip
+    shas = []
+    for seed in (1, 2):
+        sha, body = fake_mp4(seed)
+        assert client.put(f"/api/trainer/runs/{rid}/clips/{sha}", content=body, headers=h).status_code == 204
+        shas.append(sha)
+    pair = PairUploadIn(position=0, segment0="a", segment1="b", clip0=shas[0], clip1=shas[1])
+    with app.state.sessionmaker() as stale:
+        cols = run_columns_for_token(stale.connection(), rid, first["token"])
+        stale.commit()
+        with app.state.sessionmaker() as s:
+            s.get(Run, rid).lease_expires_at -= timedelta(seconds=60)
+            s.commit()
+        assert claim(client, "w2")["run_id"] == rid
+        with pytest.raises(HTTPException) as e:
+            uploads.add_pairs(session=stale, run=cols, index=0, pairs=[pair])
+        assert e.value.status_code == 403
+    with app.state.sessionmaker() as s:
+        assert s.scalar(select(func.count()).select_from(QueryPair)) == 0
+        assert s.get(Run, rid).phase != "waiting for labels"
+    wrong = client.post(f"/api/trainer/runs/{rid}/sessions/0/pairs/batch", headers=h,
+                        json={"pairs": [pair.model_dump(exclude_none=True)]})  # fmt: skip
+    assert wrong.status_code == 403, wrong.text  # the same through HTTP: the first worker's token is refused
 
 
 # ---- a re-uploaded pair that differs (item 6)

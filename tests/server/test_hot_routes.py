@@ -1,7 +1,8 @@
-"""The participants' two hot routes (GET /api/me/next, POST /api/me/labels) are answered by plain ASGI handlers
-(server/core/routing.py: HotRoutes), past FastAPI's routing and request handling: they answer every request exactly
-as FastAPI's own handling of the same endpoints does (status, headers, body; refusals included), FastAPI's dependency
-solving is not run for them, and /docs still lists them."""
+"""The participants' two hot routes (GET /api/me/next, POST /api/me/labels) and the workers' batch upload (POST
+/api/trainer/runs/R/sessions/I/pairs/batch) are answered by plain ASGI handlers (server/core/routing.py: HotRoutes),
+past FastAPI's routing and request handling: they answer every request exactly as FastAPI's own handling of the same
+endpoints does (status, headers, body; refusals included), FastAPI's dependency solving is not run for them, and /docs
+still lists them."""
 
 from __future__ import annotations
 
@@ -224,12 +225,15 @@ def test_the_hot_endpoints_take_only_what_their_hot_handlers_do(app):
         todo, names = list(route.dependant.dependencies), set()
         while todo:
             d = todo.pop()
-            names.add(d.call.__name__)
+            names.add(getattr(d.call, "__name__", type(d.call).__name__))
             todo.extend(d.dependencies)
         return names
 
     assert needs("/api/me/next", "GET") == {"participant_cookie", "get_session", "get_app_settings"}
     assert needs("/api/me/labels", "POST") == {"rate_limit", "participant_cookie", "get_session", "get_app_settings"}
+    # the batch upload's: the run's token (HTTPBearer) and the session
+    batch = "/api/trainer/runs/{run_id}/sessions/{index}/pairs/batch"
+    assert needs(batch, "POST") == {"current_run", "HTTPBearer", "get_session"}
 
 
 def test_the_hot_routes_say_where_their_time_went(client: TestClient, study):
@@ -246,3 +250,107 @@ def test_the_hot_routes_say_where_their_time_went(client: TestClient, study):
         assert ms["wait"] + ms["work"] + ms["back"] <= ms["app"] + 0.1
     other = client.get("/api/me").headers["server-timing"]  # any other route: the app's time only
     assert other.startswith("app;dur=") and "," not in other
+
+
+# ---- the workers' batch upload
+
+
+def test_a_batch_upload_answers_as_fastapi_does(client: TestClient, app):
+    """POST .../pairs/batch: the hot handler (one trip to the workers' threads, the run read and written as columns)
+    gives FastAPI's answer to every request, refusals included, and stores what FastAPI's handling stores."""
+    from sqlalchemy import select
+
+    from server.core.all_models import QueryPair, Run
+    from tests.server.conftest import upload_clips
+
+    assert client.post("/api/admin/studies", json=study_body(queries_per_session=6, feedback_budget=6),
+                       headers=ADMIN).status_code == 201  # fmt: skip
+    enter(client, "alice")
+    run = claim(client)
+    rid, h = run["run_id"], {"Authorization": f"Bearer {run['token']}"}
+    base = f"/api/trainer/runs/{rid}"
+    assert client.post(f"{base}/sessions", json={"index": 0, "step": 1, "size": 6}, headers=h).status_code == 201
+    shas = upload_clips(client, base, h, range(12))
+    slow = fastapi_client(app, {})
+    url = f"{base}/sessions/0/pairs/batch"
+
+    def pair(k: int, **kw) -> dict:
+        return {"position": k, "segment0": f"e{k}:a", "segment1": f"e{k}:b", "clip0": shas[2 * k % 12],
+                "clip1": shas[(2 * k + 1) % 12], "true_return0": float(k), **kw}  # fmt: skip
+
+    ok = {"pairs": [pair(0), pair(1)]}
+    refused = {
+        "no token": {"json": ok, "headers": {}},
+        "another scheme": {"json": ok, "headers": {"Authorization": f"Basic {run['token']}"}},
+        "a wrong token": {"json": ok, "headers": {"Authorization": "Bearer nope"}},
+        "not JSON": {"content": b"{nope", "headers": {**h, **JSON}},
+        "no content type": {"content": b'{"pairs": []}', "headers": h},
+        "no pairs": {"json": {"pairs": []}, "headers": h},
+        "an unknown field": {"json": {"pairs": [pair(0, extra=1)]}, "headers": h},
+        "a bad clip name": {"json": {"pairs": [pair(0, clip0="x")]}, "headers": h},
+        "a position twice": {"json": {"pairs": [pair(0), pair(0)]}, "headers": h},
+        "a position outside the session": {"json": {"pairs": [pair(6)]}, "headers": h},
+        "a clip not uploaded": {"json": {"pairs": [pair(0, clip1="0" * 64)]}, "headers": h},
+        "segments not base64": {"json": {"pairs": [pair(0, segments="!!")]}, "headers": h},
+        "segments not an archive": {"json": {"pairs": [pair(0, segments="AAAA")]}, "headers": h},
+    }
+    want = {"no token": 401, "another scheme": 401, "a wrong token": 403, "not JSON": 422, "no content type": 422,
+            "no pairs": 422, "an unknown field": 422, "a bad clip name": 422, "a position twice": 422,
+            "a position outside the session": 422, "a clip not uploaded": 422, "segments not base64": 422,
+            "segments not an archive": 422}  # fmt: skip
+    for what, kw in refused.items():
+        assert same(client, slow, "POST", url, **kw)[0] == want[what], what
+    for path, code in ((f"/api/trainer/runs/{rid + 999}/sessions/0/pairs/batch", 403),  # an unknown run
+                       (f"{base}/sessions/5/pairs/batch", 404),  # no such session
+                       (f"/api/trainer/runs/x{rid}/sessions/0/pairs/batch", 422),  # path ids FastAPI refuses
+                       (f"/api/trainer/runs/{2**31}/sessions/0/pairs/batch", 422)):  # fmt: skip
+        assert same(client, slow, "POST", path, json=ok, headers=h)[0] == code, path
+    with app.state.sessionmaker() as s:
+        assert s.scalars(select(QueryPair)).all() == [] and s.get(Run, rid).phase != "waiting for labels"
+
+    hot_r = client.post(url, json=ok, headers=h)
+    slow_r = slow.post(url, json={"pairs": [pair(2), pair(3)]}, headers=h)
+    assert (hot_r.status_code, hot_r.json()) == (200, {"created": [0, 1]})
+    assert (slow_r.status_code, slow_r.json()) == (200, {"created": [2, 3]})
+    assert answer(hot_r)[1] == [(k, "<ms>" if k == "server-timing" else v) for k, v in slow_r.headers.multi_items()]
+    code, body = same(client, slow, "POST", url, json={"pairs": [pair(1), pair(2)]}, headers=h)  # a repeat
+    assert (code, body) == (200, b'{"created":[]}')
+    assert same(client, slow, "POST", url, json={"pairs": [pair(4), pair(0, segment0="other")]},
+                headers=h)[0] == 409  # fmt: skip
+    with app.state.sessionmaker() as s:
+        stored = {p.position: p for p in s.scalars(select(QueryPair))}
+        assert sorted(stored) == [0, 1, 2, 3] and s.get(Run, rid).phase == "waiting for labels"
+    columns = ("session_id", "run_id", "segment0", "segment1", "clip0", "clip1", "true_return0", "true_return1",
+               "swapped")  # fmt: skip
+    for k in range(4):
+        assert {c: getattr(stored[k], c) for c in columns} == {
+            **{c: getattr(stored[0], c) for c in ("session_id", "run_id", "true_return1", "swapped")},
+            "segment0": f"e{k}:a", "segment1": f"e{k}:b", "clip0": shas[2 * k], "clip1": shas[2 * k + 1],
+            "true_return0": float(k)}  # fmt: skip
+
+
+def test_a_batch_upload_runs_no_dependency_solving(client: TestClient, app, monkeypatch):
+    calls: list[str] = []
+    real = fastapi.routing.solve_dependencies
+
+    async def counted(*a, **kw):
+        calls.append(kw["request"].url.path)
+        return await real(*a, **kw)
+
+    assert client.post("/api/admin/studies", json=study_body(queries_per_session=2), headers=ADMIN).status_code == 201
+    enter(client, "alice")
+    run = claim(client)
+    rid, h = run["run_id"], {"Authorization": f"Bearer {run['token']}"}
+    assert client.post(f"/api/trainer/runs/{rid}/sessions", json={"index": 0, "step": 1, "size": 2},
+                       headers=h).status_code == 201  # fmt: skip
+    from tests.server.conftest import upload_clips
+
+    shas = upload_clips(client, f"/api/trainer/runs/{rid}", h, (1, 2))
+    monkeypatch.setattr(fastapi.routing, "solve_dependencies", counted)
+    body = {"pairs": [{"position": 0, "segment0": "a", "segment1": "b", "clip0": shas[0], "clip1": shas[1]}]}
+    r = client.post(f"/api/trainer/runs/{rid}/sessions/0/pairs/batch", json=body, headers=h)
+    assert r.status_code == 200 and calls == []
+    metrics = [m.split(";")[0].strip() for m in r.headers["server-timing"].split(",")]
+    assert metrics == ["app", "wait", "work", "cpu", "back"]  # timed as the participants' hot routes are
+    assert client.post(f"/api/trainer/runs/{rid}/sessions/0/pairs", json=body["pairs"][0], headers=h).status_code == 204
+    assert calls == [f"/api/trainer/runs/{rid}/sessions/0/pairs"]  # the one-pair route: FastAPI's handling

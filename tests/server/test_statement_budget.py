@@ -185,12 +185,13 @@ def test_hot_path_statements_stay_within_budget_whatever_the_tables_hold(client,
     assert not [s for s in seen if "count(" in s.lower()], seen
 
 
-BATCH_BUDGET = {"sqlite": 11, "postgresql": 12}
+BATCH_BUDGET = {"sqlite": 11, "postgresql": 11}
 """Statements (PostgreSQL: round trips) of one batch upload of pairs with their segments, whatever its size: the
-run token's check (SQLite: with its read's BEGIN; PostgreSQL: psycopg's BEGIN and COMMIT), the write's BEGIN, the
-token held again (the run's row locked), the session, the clips (one IN), the places' pairs and segments (two INs),
-the run's phase, the segments' and the pairs' inserts (one executemany each however many rows), COMMIT (SQLite's
-is not a cursor statement). The one-pair endpoints cost about ten per pair."""
+run token's check (the run's columns; SQLite: with its read's BEGIN; PostgreSQL: in autocommit, no BEGIN or COMMIT),
+the write's BEGIN, the token held again (the run's row locked), the session, the clips (one IN), the places' pairs
+and segments (two INs), the segments' and the pairs' inserts (one executemany each however many rows), the run's
+phase (changed only where it differs), COMMIT (SQLite's is not a cursor statement). The one-pair endpoints cost
+about ten per pair."""
 
 
 @pytest.mark.parametrize("pairs", [1, 10])
