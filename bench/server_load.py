@@ -35,6 +35,7 @@ import asyncio
 import contextlib
 import gc
 import hashlib
+import json
 import math
 import os
 import random
@@ -48,7 +49,9 @@ import uuid
 from collections import Counter, defaultdict
 from collections.abc import Iterator
 from pathlib import Path
+from typing import Any
 
+import httptools
 import httpx
 
 from server.cli import wait_healthy
@@ -293,11 +296,116 @@ async def participants(
     }
 
 
+class LightResponse:
+    """What the participants' loop reads of an answer: status, headers (names in lower case), body."""
+
+    __slots__ = ("content", "headers", "status_code")
+
+    def __init__(self, status_code: int, headers: dict[str, str], content: bytes) -> None:
+        self.status_code, self.headers, self.content = status_code, headers, content
+
+    def json(self) -> Any:
+        return json.loads(self.content)
+
+
+class _Answer:
+    """httptools' callbacks for one response."""
+
+    def __init__(self) -> None:
+        self.headers: dict[str, str] = {}
+        self.body: list[bytes] = []
+        self.complete = False
+
+    def on_header(self, name: bytes, value: bytes) -> None:
+        self.headers[name.decode("latin-1").lower()] = value.decode("latin-1")
+
+    def on_body(self, body: bytes) -> None:
+        self.body.append(body)
+
+    def on_message_complete(self) -> None:
+        self.complete = True
+
+
+class LightClient:
+    """A participant's HTTP/1.1 client for the load generator: one keep-alive connection to a loopback server, the
+    participant's cookie, JSON in and out, the response parsed by httptools (uvicorn's parser). It is a tenth of
+    httpx's CPU per request (0.10-0.11 ms against 1.06-1.25 ms, GET next in a loop on this machine), and the load
+    generator shares the server's two cores: what the simulated browsers cost is kept out of the server's latency
+    as far as it can be (the workers keep httpx, the worker's own client). Not a general client: no redirects,
+    TLS or chunked requests; a connection the server closed is opened again once."""
+
+    def __init__(self, base: str, cookies: dict[str, str], timeout: float = 30.0) -> None:
+        url = httpx.URL(base)
+        self.host, self.port = url.host, url.port or 80
+        self.cookie = "; ".join(f"{k}={v}" for k, v in cookies.items())
+        self.timeout = timeout
+        self.reader: asyncio.StreamReader | None = None
+        self.writer: asyncio.StreamWriter | None = None
+
+    async def __aenter__(self) -> LightClient:
+        return self
+
+    async def __aexit__(self, *exc: object) -> None:
+        await self.aclose()
+
+    async def aclose(self) -> None:
+        if self.writer is not None:
+            self.writer.close()
+            self.reader = self.writer = None
+
+    async def get(self, path: str) -> LightResponse:
+        return await self.request("GET", path)
+
+    async def post(self, path: str, json: Any = None) -> LightResponse:
+        return await self.request("POST", path, json)
+
+    async def request(self, method: str, path: str, body: Any = None) -> LightResponse:
+        data = b"" if body is None else json.dumps(body).encode()
+        head = (
+            f"{method} {path} HTTP/1.1\r\nhost: {self.host}:{self.port}\r\naccept: */*\r\n"
+            f"cookie: {self.cookie}\r\ncontent-length: {len(data)}\r\n"
+            + ("content-type: application/json\r\n" if body is not None else "")
+        )
+        message = head.encode() + b"\r\n" + data
+        async with asyncio.timeout(self.timeout):
+            for again in (False, True):
+                try:
+                    return await self._exchange(message)
+                except (OSError, asyncio.IncompleteReadError, httptools.HttpParserError) as e:
+                    await self.aclose()
+                    if again:
+                        raise httpx.TransportError(f"{type(e).__name__}: {e}") from e
+        raise AssertionError("unreachable")
+
+    async def _exchange(self, message: bytes) -> LightResponse:
+        if self.writer is None:
+            self.reader, self.writer = await asyncio.open_connection(self.host, self.port)
+        assert self.reader is not None
+        self.writer.write(message)
+        answer = _Answer()
+        parser = httptools.HttpResponseParser(answer)
+        while not answer.complete:
+            chunk = await self.reader.read(65536)
+            if not chunk:
+                raise ConnectionResetError("the server closed the connection")
+            parser.feed_data(chunk)
+        if answer.headers.get("connection", "").lower() == "close":
+            await self.aclose()
+        return LightResponse(parser.get_status_code(), answer.headers, b"".join(answer.body))
+
+
+CLIENTS = ("light", "httpx")
+"""The participants' HTTP clients (--client): :class:`LightClient`, or httpx as before the ninth pass."""
+
+
 def participant_clients(
-    base: str, claims: list[dict], ssl_ctx: ssl.SSLContext | None = None
-) -> list[httpx.AsyncClient]:
-    """Every participant's client, made before the clock starts (making one loads the CA bundle: ~50 ms of this
-    process's event loop each, which would show as the server's latency), sharing one SSL context."""
+    base: str, claims: list[dict], ssl_ctx: ssl.SSLContext | None = None, kind: str = "light"
+) -> list[Any]:
+    """Every participant's client, made before the clock starts: a :class:`LightClient`, or with ``kind`` "httpx"
+    an ``httpx.AsyncClient`` (making one loads the CA bundle: ~50 ms of this process's event loop each, which would
+    show as the server's latency), sharing one SSL context."""
+    if kind == "light":
+        return [LightClient(base, c["cookies"]) for c in claims]
     verify = ssl_ctx or httpx.create_ssl_context()
     return [httpx.AsyncClient(base_url=base, timeout=30, cookies=c["cookies"], verify=verify) for c in claims]
 
@@ -883,7 +991,7 @@ async def measure(base: str, claims: list[dict], args: argparse.Namespace, size:
     # every client made before the clock starts (each one made loads the CA bundle: ~50 ms of this event loop), then
     # this process's collector kept out of the measured phase (:class:`GcPauses`)
     ssl_ctx = httpx.create_ssl_context()
-    clients = participant_clients(base, claims, ssl_ctx)
+    clients = participant_clients(base, claims, ssl_ctx, args.client)
     wait_s = 20.0  # the workers' first long-polls spread over this
     if not args.participants_only:
         feeder = httpx.AsyncClient(base_url=base, timeout=30, verify=ssl_ctx)
@@ -1049,6 +1157,12 @@ def main() -> None:
         action="store_true",
         help="no workers' uploads and long-polls (every pair uploaded up front): the participants' load alone",
     )
+    p.add_argument(
+        "--client",
+        choices=CLIENTS,
+        default="light",
+        help="the participants' HTTP client: light (LightClient: a tenth of httpx's CPU per request) or httpx",
+    )
     p.add_argument("--explain", action="store_true", help="print the hot statements' query plans after the load")
     p.add_argument("--prefill", type=int, default=0, help="labels of another study put in the tables first")
     p.add_argument("--workers", type=int, default=1, help="server processes (prefstudy serve --workers)")
@@ -1071,7 +1185,8 @@ def main() -> None:
         p.error("--chunk must be at least 1 and smaller than --ahead")
     print(
         f"{args.participants} participants and their workers for {args.seconds:.0f} s on loopback, "
-        f"{args.think_s:.1f} s per pair on average, tables pre-filled with {args.prefill} labels",
+        f"{args.think_s:.1f} s per pair on average, tables pre-filled with {args.prefill} labels, the participants' "
+        f"client: {args.client}",
         flush=True,
     )
     out = {}
