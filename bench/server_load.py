@@ -872,7 +872,8 @@ def load_one_database(name: str, url: str, args: argparse.Namespace) -> dict:
         first = args.ahead
     else:
         size = first = args.pairs if think_s <= 0 else min(MAX_SESSION, math.ceil(args.seconds / (0.5 * think_s)) + 5)
-    server_args = ("--workers", str(args.workers)) if args.workers > 1 else ()
+    processes = args.workers if name == "PostgreSQL" else 1  # SQLite has one writer: one server process
+    server_args = ("--workers", str(processes)) if processes > 1 else ()
     with serve(url, server_args) as (base, server):
         if args.prefill:
             asyncio.run(make_prefill_study(base))
@@ -884,7 +885,7 @@ def load_one_database(name: str, url: str, args: argparse.Namespace) -> dict:
             out = args.profile / f"{name.lower()}.txt"
             prof = subprocess.Popen(
                 ["py-spy", "record", "--pid", str(server.pid), "--format", "raw", "-o", str(out), "--nonblocking"]
-                + (["--subprocesses"] if args.workers > 1 else [])
+                + (["--subprocesses"] if processes > 1 else [])
                 + (["--gil"] if args.profile_gil else []),
                 stdout=subprocess.DEVNULL,
                 stderr=subprocess.DEVNULL,
@@ -1165,7 +1166,12 @@ def main() -> None:
     )
     p.add_argument("--explain", action="store_true", help="print the hot statements' query plans after the load")
     p.add_argument("--prefill", type=int, default=0, help="labels of another study put in the tables first")
-    p.add_argument("--workers", type=int, default=1, help="server processes (prefstudy serve --workers)")
+    p.add_argument(
+        "--workers",
+        type=int,
+        default=1,
+        help="server processes on PostgreSQL (prefstudy serve --workers; SQLite is always served by one)",
+    )
     p.add_argument("--databases", default="sqlite,postgres", help="comma-separated: sqlite, postgres (or postgresql)")
     p.add_argument("--profile", type=Path, help="record the server with py-spy into this directory")
     p.add_argument("--profile-gil", action="store_true", help="profile only threads holding the GIL (CPU time)")
