@@ -134,7 +134,8 @@ def test_the_rate_limit_answers_as_fastapi_does(client: TestClient, app, study, 
     assert client.get("/api/me/next").json()["labels_given"] == 1
 
 
-def test_the_hot_routes_run_no_dependency_solving(client: TestClient, study, monkeypatch):
+def count_dependency_solving(monkeypatch) -> list[str]:
+    """From now on, the path of each request FastAPI solves the dependencies of (its own handling: not a hot one)."""
     calls: list[str] = []
     real = fastapi.routing.solve_dependencies
 
@@ -143,6 +144,11 @@ def test_the_hot_routes_run_no_dependency_solving(client: TestClient, study, mon
         return await real(*a, **kw)
 
     monkeypatch.setattr(fastapi.routing, "solve_dependencies", counted)
+    return calls
+
+
+def test_the_hot_routes_run_no_dependency_solving(client: TestClient, study, monkeypatch):
+    calls = count_dependency_solving(monkeypatch)
     q = client.get("/api/me/next").json()["query"]["query_id"]
     ok = {"query_id": q, "choice": "left", "response_ms": 1}
     assert client.post("/api/me/labels", json=ok).status_code == 201 and calls == []
@@ -330,13 +336,6 @@ def test_a_batch_upload_answers_as_fastapi_does(client: TestClient, app):
 
 
 def test_a_batch_upload_runs_no_dependency_solving(client: TestClient, app, monkeypatch):
-    calls: list[str] = []
-    real = fastapi.routing.solve_dependencies
-
-    async def counted(*a, **kw):
-        calls.append(kw["request"].url.path)
-        return await real(*a, **kw)
-
     assert client.post("/api/admin/studies", json=study_body(queries_per_session=2), headers=ADMIN).status_code == 201
     enter(client, "alice")
     run = claim(client)
@@ -346,7 +345,7 @@ def test_a_batch_upload_runs_no_dependency_solving(client: TestClient, app, monk
     from tests.server.conftest import upload_clips
 
     shas = upload_clips(client, f"/api/trainer/runs/{rid}", h, (1, 2))
-    monkeypatch.setattr(fastapi.routing, "solve_dependencies", counted)
+    calls = count_dependency_solving(monkeypatch)
     body = {"pairs": [{"position": 0, "segment0": "a", "segment1": "b", "clip0": shas[0], "clip1": shas[1]}]}
     r = client.post(f"/api/trainer/runs/{rid}/sessions/0/pairs/batch", json=body, headers=h)
     assert r.status_code == 200 and calls == []
