@@ -201,7 +201,7 @@ def add_pairs(*, session: Session, run: RunColumns, index: int, pairs: list[Pair
 
 _FS = cast(Table, FeedbackSession.__table__)
 _SESSION_COLUMNS = select(_FS.c.id, _FS.c.size)
-_CLIP_SHAS = select(cast(Table, Clip.__table__).c.sha256)
+_CLIPS = cast(Table, Clip.__table__)
 _RUNS = cast(Table, Run.__table__)
 
 
@@ -223,7 +223,7 @@ def _store_pairs(
     for p in pairs:
         _check_place(fs, p.position)
     shas = {sha for p in pairs for sha in (p.clip0, p.clip1)}
-    have = set(conn.scalars(_CLIP_SHAS.where(_CLIP_SHAS.selected_columns[0].in_(shas))))
+    have = set(conn.scalars(select(_CLIPS.c.sha256).where(_CLIPS.c.sha256.in_(shas))))
     for p in pairs:
         for sha in (p.clip0, p.clip1):
             if sha not in have:

@@ -1,6 +1,6 @@
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, fields
 from datetime import datetime
 from typing import Any
 
@@ -71,4 +71,4 @@ class RunColumns:
 
     @classmethod
     def of(cls, run: Run) -> RunColumns:
-        return cls(run.id, run.study_id, run.participant_id, run.sequence, run.arm, run.token_hash)
+        return cls(*(getattr(run, f.name) for f in fields(cls)))

@@ -5,6 +5,7 @@ from __future__ import annotations
 import functools
 import hmac
 from collections.abc import Callable
+from dataclasses import fields
 from datetime import datetime, timedelta
 from typing import ParamSpec, TypeVar
 
@@ -29,9 +30,7 @@ R = TypeVar("R")
 TRAIN_FIELDS = ("env_id", "algo", "feedback_budget", "queries_per_session", "feedback_every", "segment_length", "steps")
 
 
-_RUN_COLUMNS = select(
-    *(Run.__table__.c[name] for name in ("id", "study_id", "participant_id", "sequence", "arm", "token_hash"))
-)
+_RUN_COLUMNS = select(*(Run.__table__.c[f.name] for f in fields(RunColumns)))
 
 
 def run_columns_for_token(conn: Connection, run_id: int, token: str) -> RunColumns:
@@ -49,10 +48,7 @@ def hold_columns(conn: Connection, run: RunColumns) -> None:
     the run is finished or failed."""
     rt = Run.__table__
     row = conn.execute(select(rt.c.token_hash, rt.c.status).where(rt.c.id == run.id).with_for_update()).first()
-    if row is None or row.token_hash != run.token_hash:
-        raise HTTPException(status.HTTP_403_FORBIDDEN, WRONG_RUN_TOKEN)
-    if row.status in ("finished", "failed"):
-        raise HTTPException(status.HTTP_409_CONFLICT, f"run {run.id} is {row.status}: its token no longer writes")
+    _check_held(run.id, run.token_hash, None if row is None else row.token_hash, None if row is None else row.status)
 
 
 def run_config(study: Study, run: Run | RunColumns) -> dict:
@@ -157,10 +153,18 @@ def hold(*, session: Session, run: Run, finished_ok: bool = False) -> None:
     (409) unless ``finished_ok``."""
     held = run.token_hash
     session.refresh(run, with_for_update=True)
-    if run.token_hash != held:
+    _check_held(run.id, held, run.token_hash, run.status, finished_ok=finished_ok)
+
+
+def _check_held(
+    run_id: int, held: str | None, now: str | None, run_status: str | None, *, finished_ok: bool = False
+) -> None:
+    """:func:`hold`'s rule: 403 unless the token hash the request was authenticated with (``held``) is the run's
+    ``now`` (None: no such run any more); 409 for a finished or failed run unless ``finished_ok``."""
+    if now is None or now != held:
         raise HTTPException(status.HTTP_403_FORBIDDEN, WRONG_RUN_TOKEN)
-    if not finished_ok and run.status in ("finished", "failed"):
-        raise HTTPException(status.HTTP_409_CONFLICT, f"run {run.id} is {run.status}: its token no longer writes")
+    if not finished_ok and run_status in ("finished", "failed"):
+        raise HTTPException(status.HTTP_409_CONFLICT, f"run {run_id} is {run_status}: its token no longer writes")
 
 
 def run_writes(fn: Callable[P, R]) -> Callable[P, R]:
