@@ -667,9 +667,10 @@ def prefill(url: str, labels: int) -> None:
         )
         c.execute(
             text(
-                "INSERT INTO query_pairs (session_id, run_id, position, segment0, segment1, clip0, clip1, created_at) "
-                f"SELECT fs.id, fs.run_id, q.n, 'a', 'b', :sha, :sha, :now FROM feedback_sessions fs "
-                f"JOIN runs r ON r.id = fs.run_id CROSS JOIN {nums(per)} AS q WHERE r.study_id = :sid"
+                "INSERT INTO query_pairs (session_id, run_id, position, segment0, segment1, clip0, clip1, labelled, "
+                f"created_at) SELECT fs.id, fs.run_id, q.n, 'a', 'b', :sha, :sha, {'true' if pg else '1'}, :now "
+                f"FROM feedback_sessions fs JOIN runs r ON r.id = fs.run_id CROSS JOIN {nums(per)} AS q "
+                "WHERE r.study_id = :sid"
             ).bindparams(now),
             {"sid": sid, "sha": "f" * 64},
         )
@@ -710,7 +711,7 @@ def explain(url: str) -> None:
     from sqlalchemy.orm import Session
 
     from server.labels.models import Label
-    from server.labels.service import _store_in_one_statement, _store_three_statements
+    from server.labels.service import _store_in_one_statement, _store_in_statements
     from server.participants.models import Participant
     from server.queries.models import FeedbackSession, QueryPair
     from server.queries.service import current_run_id, load_participant
@@ -756,7 +757,7 @@ def explain(url: str) -> None:
         now = datetime.now(UTC)
         values = {"participant_id": pid, "choice": "left", "y": 0.0, "response_ms": 1, "goal_answer": None,
                   "definition_hash": None, "created_at": now}  # fmt: skip
-        store = _store_in_one_statement if pg else _store_three_statements  # the write as the server sends it
+        store = _store_in_one_statement if pg else _store_in_statements  # the write as the server sends it
         store(s, participant=state.participant, pair=pair, run_id=state.run.id, values=values, now=now)
         s.execute(select(FeedbackSession.id).where(FeedbackSession.run_id == current_run_id(pid)))
         event.remove(engine, "before_cursor_execute", grab)

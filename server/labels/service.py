@@ -63,10 +63,12 @@ def label_values(*, participant_id: int, study: Study, swapped: bool, data: Labe
 class _Statements:
     insert: Any
     """INSERT INTO labels ... SELECT ... ON CONFLICT (query_id) DO NOTHING RETURNING id."""
+    pair_flag: Any
+    """UPDATE query_pairs SET labelled: the pair leaves GET next's index of unlabelled pairs (migration 0008)."""
     session_counter: Any
     participant_counter: Any
     at_once: Any
-    """PostgreSQL: the three as one statement (data-modifying CTEs); None on SQLite (which has none)."""
+    """PostgreSQL: the four as one statement (data-modifying CTEs); None on SQLite (which has none)."""
 
 
 @functools.cache
@@ -83,6 +85,7 @@ def _statements(dialect: str, columns: tuple[str, ...]) -> _Statements:
     insert = (
         dialect_insert(lt).from_select(list(cols), source).on_conflict_do_nothing(index_elements=["query_id"])
     ).returning(lt.c.id)
+    pair_flag = update(qp).where(qp.c.id == bindparam("b_qid")).values(labelled=True)
     done = and_(ft.c.labelled + 1 >= ft.c.size, ft.c.status == "open")
     session_counter = (
         update(ft)
@@ -104,15 +107,17 @@ def _statements(dialect: str, columns: tuple[str, ...]) -> _Statements:
     if dialect == "postgresql":
         ins = insert.cte("new_label")
         stored = exists(select(ins.c.id))
+        flag_cte = pair_flag.where(stored).returning(qp.c.id).cte("pair_flag")
         fs_cte = session_counter.where(stored).cte("session_counter")
         p_cte = participant_counter.where(stored).cte("participant_counter")
         at_once = (
             select(ins.c.id, fs_cte.c.labelled, fs_cte.c.size, fs_cte.c.status, fs_cte.c.index, p_cte.c.labels_given)
             .select_from(ins)
+            .join(flag_cte, true())
             .join(fs_cte, true())
             .join(p_cte, true())
         )
-    return _Statements(insert, session_counter, participant_counter, at_once)
+    return _Statements(insert, pair_flag, session_counter, participant_counter, at_once)
 
 
 def _params(
@@ -127,20 +132,21 @@ def _params(
     }
 
 
-def _store_three_statements(
+def _store_in_statements(
     session: Session, *, participant: Participant, pair: QueryPair, run_id: int, values: dict[str, Any], now: datetime
 ) -> tuple[int, int, int, str, int] | None:
     """The insert (ownership, the end of the study and exactly-once are all decided by it: the pair must be the
-    run's, the participant unfinished, the query unlabelled), then, if it stored a row, the counters a new label
-    moves, atomically: the session's ``labelled`` (and its status: labelled when it reaches its size; of two last
-    labels at once the second's UPDATE waits for the first's row and sees its count, so exactly one of them
-    completes the session) and the participant's ``labels_given``. Returns the label's id and the session's
-    labelled, size, status and index; None when nothing was stored."""
+    run's, the participant unfinished, the query unlabelled), then, if it stored a row, the pair's ``labelled`` flag
+    (GET next's index of unlabelled pairs) and the counters a new label moves, atomically: the session's
+    ``labelled`` (and its status: labelled when it reaches its size; of two last labels at once the second's UPDATE
+    waits for the first's row and sees its count, so exactly one of them completes the session) and the
+    participant's ``labels_given``. Returns the label's id and the session's labelled, size, status and index; None
+    when nothing was stored."""
     st = _statements(session.get_bind().dialect.name, tuple(values))
     conn = session.connection()
     params = _params(participant_id=participant.id, query_id=pair.id, session_id=pair.session_id, run_id=run_id,
                      values=values, now=now)  # fmt: skip
-    written = _write_three(conn, st, params)
+    written = _write_each(conn, st, params)
     if written is None:
         return None
     set_committed_value(participant, "labels_given", written[1])
@@ -150,10 +156,10 @@ def _store_three_statements(
 def _store_in_one_statement(
     session: Session, *, participant: Participant, pair: QueryPair, run_id: int, values: dict[str, Any], now: datetime
 ) -> tuple[int, int, int, str, int] | None:
-    """PostgreSQL: :func:`_store_three_statements` as one statement (data-modifying CTEs: the counters move only when
+    """PostgreSQL: :func:`_store_in_statements` as one statement (data-modifying CTEs: the counters move only when
     the insert stored a row), run on its own outside a transaction block (:func:`server.core.db.autocommit_reads`):
     one round trip, atomic by itself, committed when it returns. The counter UPDATEs take their rows' locks as the
-    three statements' do, so two last labels of a session still complete it exactly once."""
+    separate statements' do, so two last labels of a session still complete it exactly once."""
     st = _statements("postgresql", tuple(values))
     params = _params(participant_id=participant.id, query_id=pair.id, session_id=pair.session_id, run_id=run_id,
                      values=values, now=now)  # fmt: skip
@@ -164,19 +170,20 @@ def _store_in_one_statement(
     return written[0]
 
 
-def _write_three(conn: Connection, st: _Statements, params: dict) -> tuple[Stored, int] | None:
-    """:func:`_store_three_statements`' statements on ``conn``: the stored label (None: nothing stored) and the
+def _write_each(conn: Connection, st: _Statements, params: dict) -> tuple[Stored, int] | None:
+    """:func:`_store_in_statements`' statements on ``conn``: the stored label (None: nothing stored) and the
     participant's new ``labels_given``."""
     label_id = conn.execute(st.insert, params).scalar()
     if label_id is None:
         return None
+    conn.execute(st.pair_flag, params)
     row = conn.execute(st.session_counter, params).one()
     given = conn.execute(st.participant_counter, params).scalar_one()
     return (label_id, row[0], row[1], row[2], row[3]), given
 
 
 def _write_at_once(conn: Connection, st: _Statements, params: dict) -> tuple[Stored, int] | None:
-    """:func:`_store_in_one_statement`'s statement on ``conn``, answered as :func:`_write_three`."""
+    """:func:`_store_in_one_statement`'s statement on ``conn``, answered as :func:`_write_each`."""
     row = conn.execute(st.at_once, params).first()
     if row is None:
         return None
@@ -224,7 +231,7 @@ def submit(*, session: Session, participant_id: int, nonce: str, data: LabelIn) 
     """Store one label, committed before it is acknowledged; once per query.
 
     One read (the participant with their run and the pair, checked against the cookie's nonce), then one write
-    transaction of three statements: the insert and the counters (:func:`_store_three_statements`). On
+    transaction of four statements: the insert, the pair's flag and the counters (:func:`_store_in_statements`). On
     PostgreSQL the read and the write (one statement, :func:`_store_in_one_statement`) each run on their own: two
     round trips in all, no BEGIN or COMMIT."""
     autocommit_reads(session)
@@ -274,7 +281,7 @@ def _store(
 ) -> LabelAck:
     now = utcnow()
     values = label_values(participant_id=participant.id, study=study, swapped=pair.swapped, data=data, now=now)
-    stored = _written(_store_three_statements, session, participant=participant, pair=pair, run_id=run_id,
+    stored = _written(_store_in_statements, session, participant=participant, pair=pair, run_id=run_id,
                       values=values, now=now, query_id=data.query_id)  # fmt: skip
     if stored is None:
         return _duplicate(session, query_id=pair.id, choice=data.choice)
@@ -288,7 +295,7 @@ Stored = tuple[int, int, int, str, int]
 
 
 def _written(write: Callable[..., Stored | None], session: Session, *, query_id: int, **kw: Any) -> Stored | None:
-    """One of the label's writes (:func:`_store_in_one_statement`, :func:`_store_three_statements`); a foreign key
+    """One of the label's writes (:func:`_store_in_one_statement`, :func:`_store_in_statements`); a foreign key
     that fails (the pair or the participant was deleted meanwhile) is a 404 and nothing is written."""
     try:
         return write(session, **kw)
@@ -334,7 +341,7 @@ def _label_state_statement() -> Any:
 def submit_from_columns(engine: Engine, *, participant_id: int, nonce: str, data: LabelIn) -> LabelAck | None:
     """POST /api/me/labels when it stores a new label of a study without controls (the usual request): one read of
     columns and the write's statements (:func:`_store_in_one_statement`'s one on PostgreSQL, in autocommit;
-    :func:`_store_three_statements`' on SQLite, in one write transaction) on a plain connection, no ORM session or
+    :func:`_store_in_statements`' on SQLite, in one write transaction) on a plain connection, no ORM session or
     entities. None whenever anything else is to be answered (the cookie refused, no consent, the end, a pair not the
     participant's, a control pair's study, the comprehension check unanswered, an older definition hash or a choice
     not allowed, a study not in the process's cache, nothing stored because the label is a duplicate or the
@@ -368,7 +375,7 @@ def submit_from_columns(engine: Engine, *, participant_id: int, nonce: str, data
                 conn.rollback()  # end the read: the write is a transaction of its own, on SQLite's writer lock
                 conn = conn.execution_options(write=True)
                 try:
-                    written = _write_three(conn, st, params)
+                    written = _write_each(conn, st, params)
                     if written is None:
                         conn.rollback()
                     else:

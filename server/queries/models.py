@@ -3,7 +3,19 @@ from __future__ import annotations
 from datetime import datetime
 from typing import Any
 
-from sqlalchemy import JSON, Boolean, Float, ForeignKey, Integer, LargeBinary, String, UniqueConstraint
+from sqlalchemy import (
+    JSON,
+    Boolean,
+    Float,
+    ForeignKey,
+    Index,
+    Integer,
+    LargeBinary,
+    String,
+    UniqueConstraint,
+    not_,
+    text,
+)
 from sqlalchemy.orm import Mapped, mapped_column
 
 from server.core.db import Base
@@ -55,7 +67,18 @@ class FeedbackSession(Base):
 class QueryPair(Base):
     __tablename__ = "query_pairs"
     # AUTOINCREMENT on SQLite (migration 0006): control pairs take ids of this space from its counter (issue 17)
-    __table_args__ = (UniqueConstraint("session_id", "position"), {"sqlite_autoincrement": True})
+    __table_args__ = (
+        UniqueConstraint("session_id", "position"),
+        # GET next's pending pairs (migration 0008): a session's unlabelled pairs in order, however many are labelled
+        Index(
+            "ix_query_pairs_unlabelled",
+            "session_id",
+            "position",
+            sqlite_where=text("labelled = 0"),
+            postgresql_where=text("NOT labelled"),
+        ),
+        {"sqlite_autoincrement": True},
+    )
 
     id: Mapped[int] = mapped_column(Integer, primary_key=True)
     session_id: Mapped[int] = mapped_column(ForeignKey("feedback_sessions.id", ondelete="CASCADE"), index=True)
@@ -71,6 +94,15 @@ class QueryPair(Base):
     created_at: Mapped[datetime] = mapped_column(UTCDateTime, default=utcnow)
     swapped: Mapped[bool] = mapped_column(Boolean, default=False, server_default="0")
     """Shown with segment 1 on the left (randomised placement): the participant's left means segment 1."""
+    labelled: Mapped[bool] = mapped_column(Boolean, default=False, server_default="0")
+    """The pair has its label: set in the label's write transaction, with the label's insert (migration 0008), so
+    a session's unlabelled pairs are read from a partial index instead of probing the labels of every labelled
+    pair before them."""
+
+
+UNLABELLED = not_(QueryPair.__table__.c.labelled)
+"""A pair without its label, as ``ix_query_pairs_unlabelled``'s condition says it (SQLite uses a partial index only
+for a query whose WHERE clause contains the index's condition)."""
 
 
 class PairSegments(Base):

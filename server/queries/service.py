@@ -27,7 +27,7 @@ from server.core.security import ParticipantCookie, nonce_matches, signed_clip_u
 from server.core.settings import Settings
 from server.labels.models import Label
 from server.participants.models import Participant
-from server.queries.models import BehaviourClip, Clip, FeedbackSession, QueryPair
+from server.queries.models import UNLABELLED, BehaviourClip, Clip, FeedbackSession, QueryPair
 from server.queries.schemas import (
     BehaviourIn,
     LabelOut,
@@ -439,13 +439,12 @@ def next_for(
 @functools.cache
 def _pending_statement() -> Any:
     """The first two unlabelled pairs of session ``sid``, in the columns a pair's view shows, built once (as
-    :func:`_participant_statement`)."""
-    qp, lt = (cast(Table, m.__table__) for m in (QueryPair, Label))
+    :func:`_participant_statement`): the first two entries of the session in the index of unlabelled pairs
+    (migration 0008), however many of its pairs are labelled."""
+    qp = cast(Table, QueryPair.__table__)
     return (
         select(qp.c.id, qp.c.position, qp.c.clip0, qp.c.clip1, qp.c.swapped)
-        .select_from(qp)
-        .outerjoin(lt, lt.c.query_id == qp.c.id)
-        .where(qp.c.session_id == bindparam("sid"), lt.c.id.is_(None))
+        .where(qp.c.session_id == bindparam("sid"), UNLABELLED)
         .order_by(qp.c.position)
         .limit(2)
     )

@@ -19,7 +19,7 @@ from server.core.models_base import utcnow
 from server.core.security import hash_token, new_token
 from server.labels.models import Label
 from server.participants.models import Participant
-from server.queries.models import FeedbackSession, QueryPair
+from server.queries.models import UNLABELLED, FeedbackSession, QueryPair
 from server.runs.models import Run, RunColumns, RunMetric
 from server.runs.schemas import ClaimResponse, FinishIn, MetricIn, Progress
 from server.studies import arms
@@ -210,11 +210,7 @@ def idle_since(*, session: Session, run: Run) -> datetime | None:
         return None
     if fs.status == "labelled":
         return fs.completed_at
-    unanswered = session.scalar(
-        select(func.min(QueryPair.created_at))
-        .outerjoin(Label, Label.query_id == QueryPair.id)
-        .where(QueryPair.session_id == fs.id, Label.id.is_(None))
-    )
+    unanswered = session.scalar(select(func.min(QueryPair.created_at)).where(QueryPair.session_id == fs.id, UNLABELLED))
     if unanswered is None:
         return None
     last = session.scalar(

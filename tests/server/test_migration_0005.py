@@ -19,9 +19,11 @@ def upgrade(url: str, revision: str) -> None:
 NOW = "2026-12-01 10:00:00+00:00"
 
 
-def test_counters_are_backfilled_from_existing_rows(empty_url):
-    upgrade(empty_url, "0004")
-    engine = create_engine(empty_url)
+def insert_rows(url: str) -> None:
+    """A study, participant 1 with two sessions of two pairs each and labels of three of the pairs (both of session
+    1's, the first of session 2's), participant 2 with a run without sessions: rows as the schema of 0004 has them
+    (and every later one takes)."""
+    engine = create_engine(url)
     with engine.begin() as c:
         c.execute(
             text(
@@ -73,6 +75,11 @@ def test_counters_are_backfilled_from_existing_rows(empty_url):
                 {"q": q, "now": NOW},
             )
     engine.dispose()
+
+
+def test_counters_are_backfilled_from_existing_rows(empty_url):
+    upgrade(empty_url, "0004")
+    insert_rows(empty_url)
     upgrade(empty_url, "0005")
     engine = create_engine(empty_url)
     with engine.connect() as c:

@@ -21,7 +21,7 @@ from tests.server.test_api import claim, enter, upload_session
 
 BUDGET = {
     # database: {request: statements}
-    "sqlite": {"next": 3, "label": 6, "clip_signed": 0, "clip_cookie": 3},
+    "sqlite": {"next": 3, "label": 7, "clip_signed": 0, "clip_cookie": 3},
     "postgresql": {"next": 2, "label": 2, "clip_signed": 0, "clip_cookie": 2},
 }
 """Statements on SQLite, where its BEGINs (a read's, and a write's BEGIN IMMEDIATE) are among them; round trips on
@@ -31,8 +31,8 @@ database a request makes.
 - next: the participant with their run and current session in one statement; the first two unlabelled pairs
   (PostgreSQL: each its own transaction, no BEGIN or COMMIT: server.core.db.autocommit_reads).
 - label: the participant, run and pair in one read; the write: INSERT ... SELECT ... ON CONFLICT DO NOTHING
-  RETURNING, the session's counter UPDATE ... RETURNING, the participant's counter (PostgreSQL: the three as one
-  statement, data-modifying CTEs, committed by itself).
+  RETURNING, the pair's labelled flag (migration 0008), the session's counter UPDATE ... RETURNING, the
+  participant's counter (PostgreSQL: the four as one statement, data-modifying CTEs, committed by itself).
 - clip with its signed URL: none. Clip by cookie only: the participant; ownership (one EXISTS)."""
 
 
@@ -126,8 +126,9 @@ def fill(app, labels: int) -> None:
         )
         c.execute(
             text(
-                "INSERT INTO query_pairs (session_id, run_id, position, segment0, segment1, clip0, clip1, created_at) "
-                "SELECT fs.id, fs.run_id, q.n, 'a', 'b', :sha, :sha, :now FROM feedback_sessions fs "
+                "INSERT INTO query_pairs (session_id, run_id, position, segment0, segment1, clip0, clip1, labelled, "
+                f"created_at) SELECT fs.id, fs.run_id, q.n, 'a', 'b', :sha, :sha, {'true' if pg else '1'}, :now "
+                "FROM feedback_sessions fs "
                 f"CROSS JOIN {nums(per)} q"
             ).bindparams(now),
             {"sha": "f" * 64},
