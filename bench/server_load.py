@@ -32,9 +32,12 @@ from __future__ import annotations
 
 import argparse
 import asyncio
+import base64
 import contextlib
+import functools
 import gc
 import hashlib
+import io
 import json
 import math
 import os
@@ -48,11 +51,13 @@ import time
 import uuid
 from collections import Counter, defaultdict
 from collections.abc import Iterator
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import httptools
 import httpx
+import numpy as np
 
 from server.cli import wait_healthy
 
@@ -61,6 +66,16 @@ ADMIN = {"Authorization": "Bearer bench-admin"}
 WORKER = {"Authorization": "Bearer bench-worker"}
 MAX_SESSION = 1000  # the trainer API's largest feedback session (SessionIn.size)
 BATCH_PAIRS = 100  # the most pairs of one batch upload (server/queries/schemas.py: MAX_BATCH_PAIRS)
+
+
+def add_segment_steps(p: argparse.ArgumentParser) -> None:
+    """The option of the simulated workers' segment arrays (this benchmark's and bench/soak.py's)."""
+    p.add_argument(
+        "--segment-steps",
+        type=int,
+        default=50,
+        help="steps per segment of each uploaded pair's arrays (a study's default segment_length); 0: no arrays",
+    )
 
 
 def free_port() -> int:
@@ -133,35 +148,83 @@ class Timings:
             self.at[kind].append(t - self.t0)
 
 
+OBS_DIM, ACT_DIM = 39, 4
+"""A Meta-World task's observation and action sizes: the segment arrays of the simulated workers' pairs."""
+
+
+def segment_archive(steps: int, seed: int = 0) -> bytes | None:
+    """One pair's segment arrays as a worker uploads them (trainer/study/worker.py: segment_arrays), ``steps`` steps
+    per segment of random float32 values (about as incompressible as a trajectory's); None for ``steps`` 0."""
+    if steps <= 0:
+        return None
+    rng = np.random.default_rng(seed)
+    arrays = {}
+    for k in "01":
+        arrays[f"obs{k}"] = rng.standard_normal((steps, OBS_DIM), dtype=np.float32)
+        arrays[f"act{k}"] = rng.uniform(-1, 1, (steps, ACT_DIM)).astype(np.float32)
+        arrays[f"reward{k}"] = rng.uniform(0, 10, steps).astype(np.float32)
+    buf = io.BytesIO()
+    np.savez_compressed(buf, **arrays)
+    return buf.getvalue()
+
+
+@dataclass(frozen=True)
+class Uploads:
+    """How the simulated workers upload pairs: they keep ``ahead`` unlabelled pairs uploaded, ``chunk`` at a time,
+    each pair with the segment ``archive`` (one archive for every pair: the server stores what it is sent; None: no
+    arrays, as the benchmark ran before the tenth pass), in one request per chunk (POST .../pairs/batch, as
+    trainer/study/client.py does) or with ``single`` one request per pair (a segment upload first, where there is an
+    archive: the workers before the batch upload)."""
+
+    ahead: int = 20
+    chunk: int = 10
+    archive: bytes | None = None
+    single: bool = False
+
+    @classmethod
+    def of(cls, args: argparse.Namespace) -> Uploads:
+        single = getattr(args, "uploads", "batch") == "single"
+        return cls(args.ahead, args.chunk, segment_archive(args.segment_steps), single)
+
+    @functools.cached_property
+    def archive_b64(self) -> str | None:
+        return None if self.archive is None else base64.b64encode(self.archive).decode("ascii")
+
+
 async def add_pairs(
-    http: httpx.AsyncClient,
-    claim: dict,
-    start: int,
-    stop: int,
-    timings: Timings | None = None,
-    *,
-    single: bool = False,
+    http: httpx.AsyncClient, claim: dict, start: int, stop: int, uploads: Uploads, timings: Timings | None = None
 ) -> None:
-    """Upload pairs ``start`` to ``stop`` (positions) of session 0 of a claimed run, in order, as a worker does: in
-    one request (POST .../pairs/batch, as trainer/study/client.py does), or with ``single`` one request per pair
-    (the workers before the batch upload). Timed as kind "pair": one upload request."""
+    """Upload pairs ``start`` to ``stop`` (positions) of session 0 of a claimed run, in order, as ``uploads`` says.
+    Timed as kind "pair": one upload request (with ``single``, the pair's request, its segments' request before
+    it untimed)."""
     h = {"Authorization": f"Bearer {claim['token']}"}
     url = f"/api/trainer/runs/{claim['run_id']}/sessions/0/pairs"
     bodies = [
         {"position": pos, "segment0": f"a{pos}", "segment1": f"b{pos}", "clip0": CLIPS[0][0], "clip1": CLIPS[1][0]}
         for pos in range(start, stop)
     ]
-    batches = [{"pairs": bodies[k : k + BATCH_PAIRS]} for k in range(0, len(bodies), BATCH_PAIRS)]
-    for body in bodies if single else batches:
+    if uploads.single:
+        for body in bodies:
+            if uploads.archive is not None:
+                params = {"segment0": body["segment0"], "segment1": body["segment1"]}
+                seg = f"{url}/{body['position']}/segments"
+                (await http.put(seg, params=params, content=uploads.archive, headers=h)).raise_for_status()
+            with timings.time("pair") if timings else contextlib.nullcontext():
+                r = await http.post(url, headers=h, json=body)
+            r.raise_for_status()
+        return
+    for k in range(0, len(bodies), BATCH_PAIRS):
+        batch = {"pairs": [{**b, "segments": uploads.archive_b64} for b in bodies[k : k + BATCH_PAIRS]]}
         with timings.time("pair") if timings else contextlib.nullcontext():
-            r = await http.post(url if single else f"{url}/batch", headers=h, json=body)
+            r = await http.post(f"{url}/batch", headers=h, json=batch)
         r.raise_for_status()
 
 
-async def setup(base: str, n: int, pairs: int, size: int | None = None) -> list[dict]:
+async def setup(base: str, n: int, pairs: int, size: int | None = None, uploads: Uploads = Uploads()) -> list[dict]:
     """A study, n consenting participants p0..p{n-1} and their claimed runs, each with session 0 of ``size``
-    (default ``pairs``) pairs of which the first ``pairs`` are uploaded. Returns the claims: claims[i] is p{i}'s run,
-    with p{i}'s session cookie under "cookies" (an unsigned pid entry cannot be repeated without it)."""
+    (default ``pairs``) pairs of which the first ``pairs`` are uploaded (as ``uploads`` says). Returns the claims:
+    claims[i] is p{i}'s run, with p{i}'s session cookie under "cookies" (an unsigned pid entry cannot be repeated
+    without it)."""
     size = size or pairs
     async with httpx.AsyncClient(base_url=base, timeout=60) as http:
         r = await http.post(
@@ -202,7 +265,7 @@ async def setup(base: str, n: int, pairs: int, size: int | None = None) -> list[
                     f"/api/trainer/runs/{rid}/sessions", json={"index": 0, "step": 0, "size": size}, headers=h
                 )
                 r.raise_for_status()
-                await add_pairs(w, c, 0, pairs)
+                await add_pairs(w, c, 0, pairs, uploads)
 
         await asyncio.gather(*(upload(c) for c in claims))
     return claims
@@ -417,24 +480,23 @@ async def feed(
     uploaded: list[int],
     *,
     size: int,
-    ahead: int,
-    chunk: int,
+    uploads: Uploads,
     stop_at: float,
     timings: Timings,
-    single: bool = False,
     client: httpx.AsyncClient | None = None,
 ) -> list[str]:
     """A worker per run (claims[i] is participant i's): once only ``ahead - chunk`` of its uploaded pairs are left
-    unlabelled, it uploads the next ``chunk``, up to the session's ``size`` (in one request; with ``single`` one
-    request per pair). Returns its errors. ``client``: the workers' HTTP client, made beforehand; closed here."""
+    unlabelled, it uploads the next ``chunk`` (``uploads``), up to the session's ``size``. Returns its errors.
+    ``client``: the workers' HTTP client, made beforehand; closed here."""
     errors: list[str] = []
+    ahead, chunk = uploads.ahead, uploads.chunk
 
     async def one(i: int, claim: dict, w: httpx.AsyncClient) -> None:
         while time.monotonic() < stop_at:
             if uploaded[i] < size and uploaded[i] - progress[i] <= ahead - chunk:
                 stop = min(size, uploaded[i] + chunk)
                 try:
-                    await add_pairs(w, claim, uploaded[i], stop, timings, single=single)
+                    await add_pairs(w, claim, uploaded[i], stop, uploads, timings)
                     uploaded[i] = stop
                 except httpx.HTTPError as e:  # a status error or a transport error: counted, then tried again
                     errors.append(f"pair {type(e).__name__}")
@@ -879,7 +941,7 @@ def load_one_database(name: str, url: str, args: argparse.Namespace) -> dict:
         if args.prefill:
             asyncio.run(make_prefill_study(base))
             prefill(url, args.prefill)
-        claims = asyncio.run(setup(base, n, first, size=size))
+        claims = asyncio.run(setup(base, n, first, size=size, uploads=Uploads.of(args)))
         prof = None
         if args.profile:
             args.profile.mkdir(parents=True, exist_ok=True)
@@ -995,6 +1057,7 @@ async def measure(base: str, claims: list[dict], args: argparse.Namespace, size:
     ssl_ctx = httpx.create_ssl_context()
     clients = participant_clients(base, claims, ssl_ctx, args.client)
     wait_s = 20.0  # the workers' first long-polls spread over this
+    uploads = Uploads.of(args)
     if not args.participants_only:
         feeder = httpx.AsyncClient(base_url=base, timeout=30, verify=ssl_ctx)
         poller = httpx.AsyncClient(base_url=base, timeout=wait_s + 30, verify=ssl_ctx)
@@ -1020,11 +1083,9 @@ async def measure(base: str, claims: list[dict], args: argparse.Namespace, size:
                     progress,
                     uploaded,
                     size=size,
-                    ahead=args.ahead,
-                    chunk=args.chunk,
+                    uploads=uploads,
                     stop_at=stop_at,
                     timings=timings,
-                    single=args.uploads == "single",
                     client=feeder,
                 ),
                 long_polls(base, claims, stop_at=stop_at, wait_s=wait_s, timings=timings, client=poller),
@@ -1148,6 +1209,7 @@ def main() -> None:
     )
     p.add_argument("--ahead", type=int, default=20, help="unlabelled pairs each simulated worker keeps uploaded")
     p.add_argument("--chunk", type=int, default=10, help="pairs a simulated worker uploads at a time")
+    add_segment_steps(p)
     p.add_argument(
         "--uploads",
         choices=("batch", "single"),

@@ -30,6 +30,8 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from server_load import (
     Timings,
+    Uploads,
+    add_segment_steps,
     feed,
     participants,
     pct,
@@ -69,17 +71,7 @@ async def soak(base: str, pid: int, claims: list[dict], args: argparse.Namespace
     rss: list[float] = []
     res, feed_errors, _ = await asyncio.gather(
         participants(base, claims, args.seconds, args.think_s, timings=timings, progress=progress),
-        feed(
-            base,
-            claims,
-            progress,
-            uploaded,
-            size=size,
-            ahead=args.ahead,
-            chunk=args.chunk,
-            stop_at=stop_at,
-            timings=timings,
-        ),
+        feed(base, claims, progress, uploaded, size=size, uploads=Uploads.of(args), stop_at=stop_at, timings=timings),
         sample_rss(pid, args.bucket_s, args.seconds, rss),
     )
     res["feed_errors"] = feed_errors
@@ -122,7 +114,7 @@ def run_db(name: str, url: str, args: argparse.Namespace, size: int) -> dict:
     with serve(url) as (base, server):
         mem_ready = rss_mib(server.pid)["VmRSS"]
         t = time.monotonic()
-        claims = asyncio.run(setup(base, args.participants, args.ahead, size=size))
+        claims = asyncio.run(setup(base, args.participants, args.ahead, size=size, uploads=Uploads.of(args)))
         print(f"set-up: {len(claims)} runs with {args.ahead} pairs each in {time.monotonic() - t:.1f} s", flush=True)
         mem_start = rss_mib(server.pid)["VmRSS"]
         res = asyncio.run(soak(base, server.pid, claims, args, size))
@@ -212,6 +204,7 @@ def main() -> int:
     p.add_argument("--bucket-s", type=float, default=60.0, help="interval of the latency and memory drift table")
     p.add_argument("--ahead", type=int, default=20, help="unlabelled pairs each simulated worker keeps uploaded")
     p.add_argument("--chunk", type=int, default=10, help="pairs a simulated worker uploads at a time")
+    add_segment_steps(p)
     p.add_argument("--databases", default="sqlite,postgres", help="comma-separated: sqlite, postgres (in that order)")
     p.add_argument(
         "--postgres",

@@ -7,8 +7,8 @@ The archive holds, for segment ``i`` in 0 and 1 (segment 0 is the pair's first, 
 rewards: privileged, read only by the admin side and the release). T is the run's segment length. Checking costs
 no decompression of the data: each member's header is in its first few hundred bytes, and the sizes the zip
 directory declares must be those the headers imply (a member that would inflate past them is refused, so a zip
-bomb is refused before anything is inflated). Only then is every member read in full (its CRC checked) and
-loaded, and every value must be finite: an archive the release could not read back is refused at upload.
+bomb is refused before anything is inflated). Only then is the member read in full (its CRC checked), and every
+value must be finite: an archive the release could not read back is refused at upload. Each member is read once.
 
 The archive must be exactly six members (no duplicate names), each stored or deflated (no LZMA or bzip2), with no
 bytes beyond what its zip directory accounts for.
@@ -19,9 +19,12 @@ held while an archive is read."""
 from __future__ import annotations
 
 import io
+import math
+import re
 import zipfile
 import zlib
 from dataclasses import dataclass
+from typing import IO
 
 import numpy as np
 from numpy.lib import format as npy_format
@@ -46,32 +49,44 @@ class SegmentShapes:
     act_dim: int
 
 
-def _header(zf: zipfile.ZipFile, info: zipfile.ZipInfo) -> tuple[tuple[int, ...], np.dtype, int]:
+_FLOAT32_HEADER = re.compile(
+    rb"\{'descr': '<f4', 'fortran_order': False, 'shape': \((\d{1,9}),(?: (\d{1,9}))?\), \} *\n"
+)
+"""The header numpy writes for a C-ordered float32 array of one or two dimensions (what a worker sends): read
+without numpy's parser, which evaluates the header as a Python literal (about 40 us each). Any other header is
+read by numpy's parser."""
+
+
+def _header(f: IO[bytes], filename: str) -> tuple[tuple[int, ...], np.dtype, int]:
     """A member's shape, dtype and header length, from its first bytes only (the magic, the header's length, the
-    header: a zip member is inflated only as far as it is read)."""
-    with zf.open(info) as f:
-        head = f.read(10)
-        if len(head) < 10 or not head.startswith(NPY_MAGIC):
-            raise BadSegments(f"{info.filename}: not a .npy array")
-        if head[6] == 1:
-            size = int.from_bytes(head[8:10], "little")
-        elif head[6] in (2, 3):
-            head += f.read(2)
-            size = int.from_bytes(head[8:12], "little")
-        else:
-            raise BadSegments(f"{info.filename}: .npy version {head[6]} is not supported")
-        if size > MAX_HEADER:
-            raise BadSegments(f"{info.filename}: a .npy header of {size} bytes")
-        head += f.read(size)
+    header: a zip member is inflated only as far as it is read), read from the member's open file ``f``."""
+    head = f.read(10)
+    if len(head) < 10 or not head.startswith(NPY_MAGIC):
+        raise BadSegments(f"{filename}: not a .npy array")
+    if head[6] == 1:
+        size = int.from_bytes(head[8:10], "little")
+    elif head[6] in (2, 3):
+        head += f.read(2)
+        size = int.from_bytes(head[8:12], "little")
+    else:
+        raise BadSegments(f"{filename}: .npy version {head[6]} is not supported")
+    if size > MAX_HEADER:
+        raise BadSegments(f"{filename}: a .npy header of {size} bytes")
+    start = len(head)
+    head += f.read(size)
+    simple = _FLOAT32_HEADER.fullmatch(head, start)
+    if simple is not None:
+        shape = tuple(int(n) for n in simple.groups() if n is not None)
+        return shape, np.dtype("<f4"), len(head)
     buf = io.BytesIO(head)
     try:
         version = npy_format.read_magic(buf)
         read = npy_format.read_array_header_1_0 if version == (1, 0) else npy_format.read_array_header_2_0
         shape, fortran, dtype = read(buf)
     except (ValueError, EOFError, SyntaxError) as e:
-        raise BadSegments(f"{info.filename}: not a .npy array ({e})") from None
+        raise BadSegments(f"{filename}: not a .npy array ({e})") from None
     if fortran:
-        raise BadSegments(f"{info.filename}: Fortran-ordered arrays are not accepted")
+        raise BadSegments(f"{filename}: Fortran-ordered arrays are not accepted")
     return tuple(int(n) for n in shape), dtype, len(head)
 
 
@@ -106,13 +121,22 @@ def check(body: bytes, *, length: int) -> SegmentShapes:
                 f"the archive is {len(body)} bytes, but its zip directory accounts for at most {implied} (trailing "
                 "or hidden data)"
             )
-        shapes: dict[str, tuple[int, ...]] = {}
-        for name in ARRAYS:
-            info = members[f"{name}.npy"]
-            try:
-                shape, dtype, header_len = _header(zf, info)
-            except (zipfile.BadZipFile, OSError, RuntimeError, NotImplementedError) as e:
-                raise BadSegments(f"{name}: unreadable member ({e})") from None
+        shapes = {name: _check_member(zf, members[f"{name}.npy"], name, length) for name in ARRAYS}
+    for kind in ("obs", "act"):
+        if shapes[f"{kind}0"] != shapes[f"{kind}1"]:
+            raise BadSegments(
+                f"{kind}0 and {kind}1 differ in shape: {list(shapes[kind + '0'])}, {list(shapes[kind + '1'])}"
+            )
+    return SegmentShapes(length=length, obs_dim=shapes["obs0"][1], act_dim=shapes["act0"][1])
+
+
+def _check_member(zf: zipfile.ZipFile, info: zipfile.ZipInfo, name: str, length: int) -> tuple[int, ...]:
+    """The shape of member ``name``, in one pass over it: its header (inflated only that far), its dtype, shape and
+    the size the zip directory declares for it checked against the header, and only then the rest of it read (no
+    more than the declared size: zipfile stops there; its CRC checked at the end) and every value checked finite."""
+    try:
+        with zf.open(info) as f:
+            shape, dtype, header_len = _header(f, info.filename)
             if dtype != np.dtype("<f4"):
                 raise BadSegments(f"{name}: dtype {dtype} (float32 expected)")
             ndim = 1 if name.startswith("reward") else 2
@@ -122,17 +146,17 @@ def check(body: bytes, *, length: int) -> SegmentShapes:
                 raise BadSegments(f"{name}: {shape[0]} steps, but the run's segments have {length}")
             if ndim == 2 and not 1 <= shape[1] <= MAX_DIM:
                 raise BadSegments(f"{name}: dimension {shape[1]} outside 1..{MAX_DIM}")
-            if info.file_size != header_len + 4 * int(np.prod(shape)):
+            if info.file_size != header_len + 4 * math.prod(shape):
                 raise BadSegments(f"{name}: the archive declares {info.file_size} bytes, the header implies others")
-            shapes[name] = shape
-        for name in ARRAYS:  # only now, every size bounded: read each member whole (CRC) and load it
-            _load_member(zf, members[f"{name}.npy"], name)
-    for kind in ("obs", "act"):
-        if shapes[f"{kind}0"] != shapes[f"{kind}1"]:
-            raise BadSegments(
-                f"{kind}0 and {kind}1 differ in shape: {list(shapes[kind + '0'])}, {list(shapes[kind + '1'])}"
-            )
-    return SegmentShapes(length=length, obs_dim=shapes["obs0"][1], act_dim=shapes["act0"][1])
+            data = f.read()
+    except (zipfile.BadZipFile, zlib.error, OSError, EOFError, RuntimeError, NotImplementedError) as e:
+        raise BadSegments(f"{name}: unreadable member ({e})") from None
+    values = np.frombuffer(data, dtype="<f4")
+    if values.size * 4 != len(data) or values.size != math.prod(shape):
+        raise BadSegments(f"{name}: unreadable member ({len(data)} bytes of data, the header implies others)")
+    if not np.isfinite(values).all():
+        raise BadSegments(f"{name}: {int((~np.isfinite(values)).sum())} values are NaN or infinite")
+    return shape
 
 
 def _implied_size(body: bytes, infos: list[zipfile.ZipInfo], comment: bytes) -> int:
