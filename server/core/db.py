@@ -83,7 +83,9 @@ class WriterLock:
             gate = threading.Lock()
             gate.acquire()
             self._queues[background].append(gate)
+        began = time.perf_counter()
         gate.acquire()  # opened by release(), which hands the lock over still held
+        _lock_waits.seconds = getattr(_lock_waits, "seconds", 0.0) + time.perf_counter() - began
 
     def release(self) -> None:
         with self._mutex:
@@ -104,6 +106,18 @@ class WriterLock:
         """How many writers of that class wait (for tests)."""
         with self._mutex:
             return len(self._queues[background])
+
+
+_lock_waits = threading.local()
+"""Seconds each thread has waited for a writer lock (its ``seconds``) since :func:`take_lock_wait` last asked."""
+
+
+def take_lock_wait() -> float:
+    """The seconds this thread has queued for an SQLite writer lock since the last call (and start again from 0):
+    the hot routes' ``lock`` phase in Server-Timing (server/core/routing.py: in_request_thread)."""
+    waited = getattr(_lock_waits, "seconds", 0.0)
+    _lock_waits.seconds = 0.0
+    return waited
 
 
 engine_writer_locks: weakref.WeakKeyDictionary[Engine, WriterLock] = weakref.WeakKeyDictionary()

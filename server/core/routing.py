@@ -40,7 +40,7 @@ from starlette.requests import cookie_parser
 from starlette.routing import BaseRoute, Match, NoMatchFound
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
-from server.core.db import TRAINER_THREADS, background_writes
+from server.core.db import TRAINER_THREADS, background_writes, take_lock_wait
 from server.core.params import INT_MAX
 
 R = TypeVar("R")
@@ -263,17 +263,20 @@ async def in_request_thread(scope: Scope, fn: Callable[..., R], /, *args: Any, t
     """``fn(*args)`` in the thread pool, as ``to_thread.run_sync`` runs it, with where the time went in the request's
     Server-Timing: ``wait`` (from the hand-off until a thread runs it: the pool's queue, a thread's wake-up, the
     GIL), ``work`` (the call), ``cpu`` (the thread's CPU time in the call; ``work`` minus ``cpu`` is the time it
-    waited for the database or the GIL) and ``back`` (from its end until the event loop takes the result up). With
-    ``trainer``, on the workers' threads, as :func:`in_trainer_thread` runs it."""
+    waited for the database or the GIL), ``lock`` (the part of ``work`` it queued for this process's SQLite writer
+    lock behind another write: 0 when it did not, and on PostgreSQL) and ``back`` (from its end until the event
+    loop takes the result up). With ``trainer``, on the workers' threads, as :func:`in_trainer_thread` runs it."""
     marks: list[float] = []
 
     def timed() -> R:
         marks.append(time.perf_counter())
         cpu = time.thread_time()
+        take_lock_wait()  # anything an earlier call on this thread left
         try:
             return fn(*args)
         finally:
             marks.append(time.thread_time() - cpu)
+            marks.append(take_lock_wait())
             marks.append(time.perf_counter())
 
     start = time.perf_counter()
@@ -282,12 +285,13 @@ async def in_request_thread(scope: Scope, fn: Callable[..., R], /, *args: Any, t
             return await to_thread.run_sync(_as_background, timed, limiter=trainer_limiter())
         return await to_thread.run_sync(timed)
     finally:
-        if len(marks) == 3:
-            began, cpu, ended = marks
+        if len(marks) == 4:
+            began, cpu, lock, ended = marks
             scope[PHASES] = {
                 "wait": began - start,
                 "work": ended - began,
                 "cpu": cpu,
+                "lock": lock,
                 "back": time.perf_counter() - ended,
             }
 

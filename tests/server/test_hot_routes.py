@@ -6,10 +6,14 @@ still lists them."""
 
 from __future__ import annotations
 
+import threading
+import time
+
 import fastapi.routing
 import pytest
 from fastapi.testclient import TestClient
 
+from server.core.db import engine_writer_locks
 from server.core.security import COOKIE_NAME
 from tests.server.conftest import ADMIN, study_body
 from tests.server.test_api import claim, enter, upload_session
@@ -250,12 +254,38 @@ def test_the_hot_routes_say_where_their_time_went(client: TestClient, study):
     label = client.post("/api/me/labels", json={"query_id": q, "choice": "left", "response_ms": 1})
     for r in (nxt, label):
         metrics = dict(m.strip().split(";dur=") for m in r.headers["server-timing"].split(","))
-        assert list(metrics) == ["app", "wait", "work", "cpu", "back"]
+        assert list(metrics) == ["app", "wait", "work", "cpu", "lock", "back"]
         ms = {k: float(v) for k, v in metrics.items()}
         assert all(v >= 0 for v in ms.values()) and ms["cpu"] <= ms["work"] + 0.01
+        assert ms["lock"] == 0  # no other write: it queued for no writer lock
         assert ms["wait"] + ms["work"] + ms["back"] <= ms["app"] + 0.1
     other = client.get("/api/me").headers["server-timing"]  # any other route: the app's time only
     assert other.startswith("app;dur=") and "," not in other
+
+
+def test_a_label_queued_behind_another_write_says_so_in_its_lock_phase(client: TestClient, app, study):
+    """SQLite: a label whose write waits for the process's writer lock (held here by another thread's write
+    transaction until the label has queued) reports that wait as its ``lock`` phase, within ``work``."""
+    if app.state.engine.dialect.name != "sqlite":
+        pytest.skip("the writer lock is SQLite's (PostgreSQL's label takes no lock of this process)")
+    q = client.get("/api/me/next").json()["query"]["query_id"]
+    writer = engine_writer_locks[app.state.engine]
+    writer.acquire()  # another write in progress
+    answer: dict = {}
+    poster = threading.Thread(target=lambda: answer.update(r=client.post(
+        "/api/me/labels", json={"query_id": q, "choice": "left", "response_ms": 1})))  # fmt: skip
+    poster.start()
+    deadline = time.monotonic() + 30
+    while writer.waiting(False) == 0 and time.monotonic() < deadline:
+        time.sleep(0.005)
+    assert writer.waiting(False) == 1  # the label's write queued
+    time.sleep(0.05)
+    writer.release()
+    poster.join(30)
+    r = answer["r"]
+    assert r.status_code == 201, r.text
+    ms = {k: float(v) for k, v in (m.strip().split(";dur=") for m in r.headers["server-timing"].split(","))}
+    assert 50 <= ms["lock"] <= ms["work"] + 0.01, ms  # it queued from before the 50 ms sleep until the release
 
 
 # ---- the workers' batch upload
@@ -350,6 +380,6 @@ def test_a_batch_upload_runs_no_dependency_solving(client: TestClient, app, monk
     r = client.post(f"/api/trainer/runs/{rid}/sessions/0/pairs/batch", json=body, headers=h)
     assert r.status_code == 200 and calls == []
     metrics = [m.split(";")[0].strip() for m in r.headers["server-timing"].split(",")]
-    assert metrics == ["app", "wait", "work", "cpu", "back"]  # timed as the participants' hot routes are
+    assert metrics == ["app", "wait", "work", "cpu", "lock", "back"]  # timed as the participants' hot routes are
     assert client.post(f"/api/trainer/runs/{rid}/sessions/0/pairs", json=body["pairs"][0], headers=h).status_code == 204
     assert calls == [f"/api/trainer/runs/{rid}/sessions/0/pairs"]  # the one-pair route: FastAPI's handling
