@@ -13,7 +13,7 @@ from fastapi.staticfiles import StaticFiles
 from sqlalchemy.orm import sessionmaker
 
 from server.admin.router import router as admin_router
-from server.core.db import REQUEST_THREADS, make_engine
+from server.core.db import REQUEST_THREADS, BackgroundCheckpoints, make_engine
 from server.core.errors import add_error_handlers
 from server.core.middleware import BodyLimit, SameOriginWrites, ServerTiming
 from server.core.notify import bridged
@@ -54,8 +54,11 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         try:
             # request threads sized for the database (its connection pool), not anyio's default of 40
             to_thread.current_default_thread_limiter().total_tokens = REQUEST_THREADS
-            with bridged(engine) as bridge:  # PostgreSQL: wake-ups to and from the other server processes
-                app.state.wake_bridge = bridge
+            with (
+                bridged(engine) as bridge,  # PostgreSQL: wake-ups to and from the other server processes
+                BackgroundCheckpoints(engine, settings.sqlite_checkpoint_interval_s) as checkpoints,  # SQLite
+            ):
+                app.state.wake_bridge, app.state.checkpoints = bridge, checkpoints
                 yield
             engine.dispose()
         finally:

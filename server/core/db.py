@@ -7,6 +7,8 @@ import collections
 import contextlib
 import contextvars
 import functools
+import logging
+import sqlite3
 import threading
 import time
 import weakref
@@ -19,6 +21,8 @@ from sqlalchemy.orm import DeclarativeBase, Session
 
 P = ParamSpec("P")
 R = TypeVar("R")
+
+log = logging.getLogger(__name__)
 
 REQUEST_THREADS = 12
 """Threads that run requests' database work (anyio's limiter, set by the app at startup; anyio's default is 40). The
@@ -149,6 +153,8 @@ def make_engine(url: str, *, sqlite_synchronous: str = "FULL") -> Engine:
             # last commits), FULL fsyncs the WAL at every commit (docs/operations.md, "How the server stores data")
             cur.execute(f"PRAGMA synchronous={sqlite_synchronous}")
             cur.execute("PRAGMA busy_timeout=30000")
+            if engine in _checkpointed:  # a thread of its own checkpoints (:class:`BackgroundCheckpoints`)
+                cur.execute("PRAGMA wal_autocheckpoint=0")
             cur.close()
 
         # Writers of this process queue on a lock before BEGIN IMMEDIATE: a waiting thread wakes the moment the
@@ -188,6 +194,60 @@ def make_engine(url: str, *, sqlite_synchronous: str = "FULL") -> Engine:
 
         return engine
     return create_engine(url, pool_size=POOL_SIZE, max_overflow=0, pool_recycle=POOL_RECYCLE_S)
+
+
+_checkpointed: weakref.WeakSet[Engine] = weakref.WeakSet()
+"""The SQLite engines whose write-ahead log a :class:`BackgroundCheckpoints` thread checkpoints."""
+
+
+class BackgroundCheckpoints:
+    """SQLite: the write-ahead log copied into the database file by a thread of its own every ``interval_s`` (a
+    passive checkpoint: it waits for no reader or writer, and writers go on committing while it copies), in place
+    of SQLite's automatic checkpoint. That one runs inside the commit that fills 1,000 pages of log, while the
+    committing write still holds this process's writer lock: the label or upload whose commit it was, and every
+    write queued behind it, waited for the copy (docs/benchmarks.md, "Tenth pass"). The engine's connections opened
+    while it runs make no automatic checkpoints (idle pooled ones are closed when it starts). Stopping runs a last
+    checkpoint. A no-op for PostgreSQL, an in-memory database or ``interval_s`` 0."""
+
+    def __init__(self, engine: Engine, interval_s: float) -> None:
+        self.engine, self.interval_s = engine, interval_s
+        path = engine.url.database if engine.dialect.name == "sqlite" else None
+        self.path = path if path and path != ":memory:" and interval_s > 0 else None
+        self._stop = threading.Event()
+        self._thread: threading.Thread | None = None
+        self.checkpoints = 0
+        """Checkpoints run so far (for tests)."""
+
+    def __enter__(self) -> BackgroundCheckpoints:
+        if self.path is not None:
+            _checkpointed.add(self.engine)
+            self.engine.dispose()  # idle connections opened before now would still checkpoint in their commits
+            self._thread = threading.Thread(target=self._run, name="sqlite-checkpoints", daemon=True)
+            self._thread.start()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        if self._thread is not None:
+            self._stop.set()
+            self._thread.join(timeout=30)
+            _checkpointed.discard(self.engine)
+
+    def _run(self) -> None:
+        assert self.path is not None
+        conn = sqlite3.connect(self.path, timeout=30, isolation_level=None, check_same_thread=False)
+        try:
+            while not self._stop.wait(self.interval_s):
+                self._checkpoint(conn)
+            self._checkpoint(conn)
+        finally:
+            conn.close()
+
+    def _checkpoint(self, conn: sqlite3.Connection) -> None:
+        try:
+            conn.execute("PRAGMA wal_checkpoint(PASSIVE)").fetchall()  # the GIL is released while SQLite copies
+            self.checkpoints += 1
+        except sqlite3.Error as e:  # the next one tries again; a checkpoint is never needed for durability
+            log.warning("SQLite checkpoint failed: %s", e)
 
 
 def retry_dropped(fn: Callable[P, R]) -> Callable[P, R]:

@@ -30,6 +30,10 @@ class Settings(BaseSettings):
     """SQLite only: NORMAL keeps every acknowledged label through a killed or crashed server process, and an
     operating-system crash or power loss may lose the last ones (no fsync per commit); FULL fsyncs every commit, so
     they survive a power loss too, at one fsync per label (docs/operations.md, "How the server stores data")."""
+    sqlite_checkpoint_interval_s: float = Field(default=1.0, ge=0.0)
+    """SQLite only: the server copies the write-ahead log into the database file (a passive checkpoint) this often,
+    in a thread of its own, so no label's commit does it while holding the writer lock; 0: SQLite checkpoints in
+    the commit that fills 1,000 pages of log, as it does by default (docs/benchmarks.md, "Tenth pass")."""
     secret_key: str = DEV_SECRET
     """Signs participant session cookies."""
     admin_token: str = DEV_ADMIN_TOKEN
