@@ -772,11 +772,10 @@ def explain(url: str) -> None:
     from sqlalchemy import create_engine, select
     from sqlalchemy.orm import Session
 
-    from server.labels.models import Label
     from server.labels.service import _store_in_one_statement, _store_in_statements
     from server.participants.models import Participant
-    from server.queries.models import FeedbackSession, QueryPair
-    from server.queries.service import current_run_id, load_participant
+    from server.queries.models import UNLABELLED, FeedbackSession, QueryPair
+    from server.queries.service import _pending_statement, current_run_id, load_participant
     from server.studies.models import Study
 
     engine = create_engine(url)
@@ -791,12 +790,7 @@ def explain(url: str) -> None:
         assert pid is not None, "the load study's participant p0"
         state = load_participant(session=s, participant_id=pid)
         assert state.run is not None and state.fs is not None
-        pair = s.scalar(
-            select(QueryPair)
-            .outerjoin(Label, Label.query_id == QueryPair.id)
-            .where(QueryPair.session_id == state.fs.id, Label.id.is_(None))
-            .limit(1)
-        )
+        pair = s.scalar(select(QueryPair).where(QueryPair.session_id == state.fs.id, UNLABELLED).limit(1))
         assert pair is not None
         # the statements themselves, captured as the server sends them
         captured: list[tuple[str, object]] = []
@@ -809,13 +803,7 @@ def explain(url: str) -> None:
         event.listen(engine, "before_cursor_execute", grab)
         load_participant(session=s, participant_id=pid)  # GET next's read
         load_participant(session=s, participant_id=pid, query_id=pair.id)  # POST label's
-        s.scalars(
-            select(QueryPair)
-            .outerjoin(Label, Label.query_id == QueryPair.id)
-            .where(QueryPair.session_id == state.fs.id, Label.id.is_(None))
-            .order_by(QueryPair.position)
-            .limit(2)
-        ).all()
+        s.execute(_pending_statement(), {"sid": state.fs.id}).all()  # GET next's pending pairs
         now = datetime.now(UTC)
         values = {"participant_id": pid, "choice": "left", "y": 0.0, "response_ms": 1, "goal_answer": None,
                   "definition_hash": None, "created_at": now}  # fmt: skip
