@@ -113,7 +113,7 @@ def _statements(dialect: str, columns: tuple[str, ...]) -> _Statements:
         at_once = (
             select(ins.c.id, fs_cte.c.labelled, fs_cte.c.size, fs_cte.c.status, fs_cte.c.index, p_cte.c.labels_given)
             .select_from(ins)
-            .join(flag_cte, true())
+            .outerjoin(flag_cte, true())  # the flag's row answers nothing: it can never hide a stored label
             .join(fs_cte, true())
             .join(p_cte, true())
         )
