@@ -7,6 +7,11 @@
   pair of the session first (one probe each: a 1,000-pair session's GET next took 4.7 ms at its start and 11 ms
   600 labels later on PostgreSQL, docs/benchmarks.md "Tenth pass").
 
+PostgreSQL only: ``query_pairs`` now takes one UPDATE per label (the flag), which cannot be a HOT update (the flag
+is in the partial index's condition), so it is vacuumed after 5% dead rows (docs/operations.md, "PostgreSQL
+tuning"), as the other tables updated per label are; its old row versions and index entries are then cleared
+about every 20th label of its size instead of every 5th.
+
 Revision ID: 0008
 Revises: 0007
 Create Date: 2026-12-25
@@ -37,9 +42,13 @@ def upgrade() -> None:
         sqlite_where=ON_SQLITE,
         postgresql_where=ON_POSTGRESQL,
     )
+    if op.get_bind().dialect.name == "postgresql":
+        op.execute("ALTER TABLE query_pairs SET (autovacuum_vacuum_scale_factor = 0.05)")
 
 
 def downgrade() -> None:
+    if op.get_bind().dialect.name == "postgresql":
+        op.execute("ALTER TABLE query_pairs RESET (autovacuum_vacuum_scale_factor)")
     op.drop_index("ix_query_pairs_unlabelled", table_name="query_pairs")
     with op.batch_alter_table("query_pairs") as batch:
         batch.drop_column("labelled")

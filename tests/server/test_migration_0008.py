@@ -44,6 +44,12 @@ def test_flags_are_backfilled_from_the_labels_and_the_index_is_made(empty_url):
         )  # fmt: skip
     engine.dispose()
     assert "ix_query_pairs_unlabelled" in plan, plan
+    if not sqlite:  # the flag's UPDATE per label: vacuumed after 5% dead rows
+        engine = create_engine(empty_url)
+        with engine.connect() as c:
+            options = c.exec_driver_sql("SELECT reloptions FROM pg_class WHERE relname = 'query_pairs'").scalar_one()
+        engine.dispose()
+        assert "autovacuum_vacuum_scale_factor=0.05" in options, options
     upgrade(empty_url, "head")
     cfg = Config(str(ROOT / "alembic.ini"))
     cfg.set_main_option("sqlalchemy.url", empty_url)
@@ -51,4 +57,8 @@ def test_flags_are_backfilled_from_the_labels_and_the_index_is_made(empty_url):
     assert "ix_query_pairs_unlabelled" not in index_names(empty_url)
     engine = create_engine(empty_url)
     assert "labelled" not in {col["name"] for col in inspect(engine).get_columns("query_pairs")}
+    if not sqlite:
+        with engine.connect() as c:
+            options = c.exec_driver_sql("SELECT reloptions FROM pg_class WHERE relname = 'query_pairs'").scalar_one()
+        assert "autovacuum_vacuum_scale_factor=0.05" not in (options or []), options  # 0005's own stay
     engine.dispose()
