@@ -180,11 +180,14 @@ class Uploads:
     chunk: int = 10
     archive: bytes | None = None
     single: bool = False
+    steps: int = 0
+    """Steps per segment of the archive (the study's ``segment_length``, which the server checks it against)."""
 
     @classmethod
     def of(cls, args: argparse.Namespace) -> Uploads:
         single = getattr(args, "uploads", "batch") == "single"
-        return cls(args.ahead, args.chunk, segment_archive(args.segment_steps), single)
+        steps = max(0, args.segment_steps)
+        return cls(args.ahead, args.chunk, segment_archive(steps), single, steps)
 
     @functools.cached_property
     def archive_b64(self) -> str | None:
@@ -240,6 +243,7 @@ async def setup(base: str, n: int, pairs: int, size: int | None = None, uploads:
                 "allowed_answers": ["left", "right"],
                 "require_signed_links": False,  # plain ?pid= entries
                 "max_pending_runs": 1_000_000,
+                **({"segment_length": uploads.steps} if uploads.archive is not None else {}),
             },
         )
         r.raise_for_status()
