@@ -154,7 +154,8 @@ OBS_DIM, ACT_DIM = 39, 4
 
 def segment_archive(steps: int, seed: int = 0) -> bytes | None:
     """One pair's segment arrays as a worker uploads them (trainer/study/worker.py: segment_arrays), ``steps`` steps
-    per segment of random float32 values (about as incompressible as a trajectory's); None for ``steps`` 0."""
+    per segment of random float32 values (deflate barely shrinks them; a real trajectory's may compress better, which
+    this does not measure); None for ``steps`` 0."""
     if steps <= 0:
         return None
     rng = np.random.default_rng(seed)
