@@ -16,7 +16,7 @@ from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session
 
 from server.core.cache import studies
-from server.core.db import writes
+from server.core.db import autocommit_reads, writes
 from server.core.middleware import MAX_SEGMENT_BYTES
 from server.core.models_base import utcnow
 from server.queries import segments
@@ -85,25 +85,36 @@ PAIR_FIELDS = set(PairIn.model_fields)
 """A pair's columns as uploaded (a batch's items carry their segments besides)."""
 
 
-def _place_pair(
+def _place_pair(*, session: Session, run: Run, fs: FeedbackSession, index: int, data: PairIn) -> bool:
+    """:func:`add_pair`'s rules inside the caller's write transaction (the place and the clips checked): the pair
+    added (True, not yet committed; the caller sets the run's phase), or the same pair already there (False), or a
+    409."""
+    reads = _read_places(session.connection(), fs.id, [data.position])
+    values = _plan_pair(run=run, fs=fs, index=index, data=data, reads=reads, session=session)
+    if values is None:
+        return False
+    session.add(QueryPair(**values))
+    return True
+
+
+def _plan_pair(
     *,
-    session: Session,
     run: Run | RunColumns,
     fs: FeedbackSession | Row[Any, Any],
     index: int,
     data: PairIn,
-    reads: _PlaceReads | None = None,
+    reads: _PlaceReads,
     study: Study | None = None,
-) -> bool:
-    """:func:`add_pair`'s rules inside the caller's write transaction (the place and the clips checked): the pair
-    added (True, not yet committed; the caller sets the run's phase), or the same pair already there (False), or a
-    409. ``reads``: what the place holds, when the caller read it (a batch reads all its places at once); ``study``:
-    the run's (needed with a :class:`RunColumns`)."""
-    reads = reads or _read_places(session.connection(), fs.id, [data.position])
+    session: Session | None = None,
+) -> dict[str, Any] | None:
+    """The row of the pair ``data`` at its place, which ``reads`` says what holds (nothing written): None when the
+    same pair is there already, a 409 when another pair is, or segments of other ids. With ``reads.bulk`` the row is
+    also collected for the batch's one INSERT. ``study``: the run's (needed with a :class:`RunColumns`; otherwise
+    the run's placement is read on ``session``)."""
     stored = reads.pairs.get(data.position)
     if stored is not None:
         _same_pair(stored, data, run=run, index=index)
-        return False
+        return None
     uploaded = reads.segments.get(data.position)
     if uploaded is not None and (uploaded[1], uploaded[2]) != (data.segment0, data.segment1):
         raise HTTPException(
@@ -112,16 +123,14 @@ def _place_pair(
             f"{uploaded[1]}, {uploaded[2]}, not {data.segment0}, {data.segment1}: upload the pair's segments first",
         )
     if study is None:
-        assert isinstance(run, Run)
+        assert isinstance(run, Run) and session is not None
         swapped = placement.is_swapped(session=session, run=run, session_index=index, position=data.position)
     else:
         swapped = placement.swapped(study, run=run, session_index=index, position=data.position)
     values = {"session_id": fs.id, "run_id": run.id, "swapped": swapped, **data.model_dump(include=PAIR_FIELDS)}
     if reads.bulk:
         reads.new_pairs.append(values)  # inserted by the caller, all in one statement
-    else:
-        session.add(QueryPair(**values))
-    return True
+    return values
 
 
 @dataclass
@@ -135,6 +144,20 @@ class _PlaceReads:
     """New rows are collected (:attr:`new_pairs`, :attr:`new_segments`) for one INSERT each, not added one by one."""
     new_pairs: list[dict[str, Any]] = field(default_factory=list)
     new_segments: list[dict[str, Any]] = field(default_factory=list)
+    updates: list[tuple[int, dict[str, Any]]] = field(default_factory=list)
+    """Stored segment rows (id, new values) that a batch replaces (their place holds no pair)."""
+    created: list[int] = field(default_factory=list)
+    """The positions whose pairs a batch adds."""
+    seen: dict[int, tuple[str, str]] = field(default_factory=dict)
+    """The segment ids the places held when read (before what a batch plans)."""
+    session_id: int = 0
+    """The feedback session's id (a batch's)."""
+    depends: list[int] = field(default_factory=list)
+    """The places whose new pair a batch planned from the segments they held (:attr:`seen`) rather than with
+    segments it inserts (which the places' unique constraint guards): read again in the write transaction."""
+
+    def seen_at(self, positions: list[int]) -> dict[int, tuple[str, str]]:
+        return {k: v for k, v in self.seen.items() if k in positions}
 
 
 _QP = cast(Table, QueryPair.__table__)
@@ -146,12 +169,22 @@ def _read_places(conn: Connection, session_id: int, positions: list[int]) -> _Pl
     """The pairs and uploaded segments at ``positions`` of session ``session_id``: two statements however many
     places, read as columns."""
     pairs = conn.execute(_PAIR_COLUMNS.where(_QP.c.session_id == session_id, _QP.c.position.in_(positions))).all()
-    segs = conn.execute(  # the ids only: the stored archives (up to the upload limit each) are not read
-        select(_PS.c.position, _PS.c.id, _PS.c.segment0, _PS.c.segment1).where(
-            _PS.c.session_id == session_id, _PS.c.position.in_(positions)
-        )
-    ).all()
-    return _PlaceReads({p.position: p for p in pairs}, {r[0]: (r[1], r[2], r[3]) for r in segs})
+    segs = _segment_ids(conn, session_id, positions)
+    reads = _PlaceReads({p.position: p for p in pairs}, {r[0]: (r[1], r[2], r[3]) for r in segs})
+    reads.seen = {r[0]: (r[2], r[3]) for r in segs}
+    return reads
+
+
+def _seen(conn: Connection, session_id: int, positions: list[int]) -> dict[int, tuple[str, str]]:
+    """:attr:`_PlaceReads.seen` read again."""
+    return {r[0]: (r[2], r[3]) for r in _segment_ids(conn, session_id, positions)}
+
+
+def _segment_ids(conn: Connection, session_id: int, positions: list[int]) -> list[Any]:
+    """(position, id, segment0, segment1) of the segments uploaded at ``positions`` of session ``session_id`` (the
+    ids only: the stored archives, up to the upload limit each, are not read)."""
+    where = (_PS.c.session_id == session_id, _PS.c.position.in_(positions))
+    return list(conn.execute(select(_PS.c.position, _PS.c.id, _PS.c.segment0, _PS.c.segment1).where(*where)))
 
 
 def check_segments(*, session: Session, run: Run | RunColumns, body: bytes, where: str = "") -> segments.SegmentShapes:
@@ -205,7 +238,6 @@ _CLIPS = cast(Table, Clip.__table__)
 _RUNS = cast(Table, Run.__table__)
 
 
-@writes
 def _store_pairs(
     *,
     session: Session,
@@ -215,8 +247,85 @@ def _store_pairs(
     pairs: list[PairUploadIn],
     checked: list[tuple[segments.SegmentShapes, bytes] | None],
 ) -> PairsOut:
+    """:func:`add_pairs`' reads and rules before the write transaction, its writes in it. Where a chunk only adds
+    rows (the usual case: new places, or a repeat of pairs stored already), what it adds is decided from a read
+    before SQLite's writer lock is taken, and the write transaction is the run's token check and the inserts: SQLite's
+    one writer is held about half as long, and the participants' labels queue behind it for less (docs/benchmarks.md,
+    "Eleventh pass"). That read can only be overtaken by this run's own uploads (its token holder's: no other
+    writer adds a run's pairs or segments), and the places' unique constraints catch that: the chunk is then
+    planned and written again with everything read under the lock, as are a chunk that replaces segments stored
+    without their pair and one the read refuses (so the answer, and its error, are the write transaction's)."""
+    autocommit_reads(session)
+    try:
+        plan: _PlaceReads | None = _plan_pairs(
+            session.connection(), run=run, study=study, index=index, pairs=pairs, checked=checked
+        )
+    except HTTPException:
+        plan = None
+    session.commit()  # the read ends before the write transaction begins
+    if plan is not None and plan.updates:
+        plan = None
+    try:
+        return _write_pairs(session=session, run=run, study=study, index=index, pairs=pairs, checked=checked, plan=plan)
+    except _Overtaken:
+        return _write_pairs(session=session, run=run, study=study, index=index, pairs=pairs, checked=checked, plan=None)
+
+
+class _Overtaken(Exception):
+    """A chunk planned before its write transaction met a row written since (a unique constraint)."""
+
+
+@writes
+def _write_pairs(
+    *,
+    session: Session,
+    run: RunColumns,
+    study: Study,
+    index: int,
+    pairs: list[PairUploadIn],
+    checked: list[tuple[segments.SegmentShapes, bytes] | None],
+    plan: _PlaceReads | None,
+) -> PairsOut:
+    """:func:`_store_pairs`' write transaction: the token checked again, then ``plan``'s rows written, or (``plan``
+    None) the chunk planned in the transaction and written."""
     conn = session.connection()
-    hold_columns(conn, run)
+    phase = hold_columns(conn, run)
+    if plan is not None and plan.depends and plan.seen_at(plan.depends) != _seen(conn, plan.session_id, plan.depends):
+        plan = None  # segments uploaded at a place since the plan's read (which the place's rules depend on)
+    reads = plan or _plan_pairs(conn, run=run, study=study, index=index, pairs=pairs, checked=checked)
+    try:
+        for update_ in reads.updates:
+            conn.execute(_replace_segments(*update_))
+        if reads.new_segments:
+            conn.execute(insert(_PS), reads.new_segments)
+        if reads.new_pairs:
+            conn.execute(insert(_QP), reads.new_pairs)
+            if phase != WAITING:  # as the ORM would: only when the phase changes (and updated_at with it)
+                conn.execute(update(_RUNS).where(_RUNS.c.id == run.id).values(phase=WAITING, updated_at=utcnow()))
+        session.commit()
+    except IntegrityError:  # a place written since the plan's read, or (under the lock) uploaded concurrently
+        session.rollback()
+        if plan is not None:
+            raise _Overtaken from None
+        raise HTTPException(
+            status.HTTP_409_CONFLICT,
+            f"pairs of session {index} of run {run.id} were uploaded concurrently; upload them again",
+        ) from None
+    return PairsOut(created=reads.created)
+
+
+def _plan_pairs(
+    conn: Connection,
+    *,
+    run: RunColumns,
+    study: Study,
+    index: int,
+    pairs: list[PairUploadIn],
+    checked: list[tuple[segments.SegmentShapes, bytes] | None],
+) -> _PlaceReads:
+    """What a chunk writes, by :func:`add_pair`'s and :func:`store_segments`' rules for each of its pairs in order,
+    read on ``conn`` (nothing written): its rows to insert, its segment rows to replace, the positions it creates;
+    or the error (404, 409, 422 naming the pair) that refuses it whole."""
     fs = conn.execute(_SESSION_COLUMNS.where(_FS.c.run_id == run.id, _FS.c.index == index)).first()
     if fs is None:
         raise HTTPException(status.HTTP_404_NOT_FOUND, f"run {run.id} has no session {index}")
@@ -230,33 +339,17 @@ def _store_pairs(
                 raise HTTPException(
                     status.HTTP_422_UNPROCESSABLE_CONTENT, f"pair at position {p.position}: clip {sha} was not uploaded"
                 )
-    created = []
     reads = _read_places(conn, fs.id, [p.position for p in pairs])
-    reads.bulk = True
-    try:
-        for p, seg in zip(pairs, checked, strict=True):
-            if seg is not None:
-                _put_segments(session=session, run=run, fs=fs, index=index, position=p.position,
-                              ids=(p.segment0, p.segment1), shapes=seg[0], body=seg[1], reads=reads)  # fmt: skip
-            if _place_pair(session=session, run=run, fs=fs, index=index, data=p, reads=reads, study=study):
-                created.append(p.position)
-        if reads.new_segments:
-            conn.execute(insert(_PS), reads.new_segments)
-        if reads.new_pairs:
-            conn.execute(insert(_QP), reads.new_pairs)
-            conn.execute(  # as the ORM would: only when the phase changes (and updated_at with it)
-                update(_RUNS)
-                .where(_RUNS.c.id == run.id, _RUNS.c.phase != WAITING)
-                .values(phase=WAITING, updated_at=utcnow())
-            )
-        session.commit()
-    except IntegrityError:  # the same places uploaded concurrently (the run's row lock makes this all but moot)
-        session.rollback()
-        raise HTTPException(
-            status.HTTP_409_CONFLICT,
-            f"pairs of session {index} of run {run.id} were uploaded concurrently; upload them again",
-        ) from None
-    return PairsOut(created=created)
+    reads.bulk, reads.session_id = True, fs.id
+    for p, seg in zip(pairs, checked, strict=True):
+        if seg is not None:
+            _plan_segments(run=run, fs=fs, index=index, position=p.position, ids=(p.segment0, p.segment1),
+                           shapes=seg[0], body=seg[1], reads=reads)  # fmt: skip
+        if _plan_pair(run=run, fs=fs, index=index, data=p, reads=reads, study=study):
+            reads.created.append(p.position)
+            if seg is None or p.position in reads.seen:  # the pair's rule read the place's stored segments
+                reads.depends.append(p.position)
+    return reads
 
 
 def store_segments(
@@ -307,6 +400,29 @@ def _store_checked_segments(
 def _put_segments(
     *,
     session: Session,
+    run: Run,
+    fs: FeedbackSession,
+    index: int,
+    position: int,
+    ids: tuple[str, str],
+    shapes: segments.SegmentShapes,
+    body: bytes,
+) -> bool:
+    """:func:`store_segments`'s rules inside the caller's write transaction (the place checked): whether anything
+    was written (not yet committed), or a 409."""
+    reads = _read_places(session.connection(), fs.id, [position])
+    _plan_segments(run=run, fs=fs, index=index, position=position, ids=ids, shapes=shapes, body=body, reads=reads)
+    if reads.new_segments:
+        session.add(PairSegments(**reads.new_segments[0]))
+        return True
+    if not reads.updates:
+        return False
+    changed: CursorResult[Any] = session.execute(_replace_segments(*reads.updates[0]))  # type: ignore[assignment]
+    return bool(changed.rowcount)  # the same archive again: nothing changed (204)
+
+
+def _plan_segments(
+    *,
     run: Run | RunColumns,
     fs: FeedbackSession | Row[Any, Any],
     index: int,
@@ -314,11 +430,11 @@ def _put_segments(
     ids: tuple[str, str],
     shapes: segments.SegmentShapes,
     body: bytes,
-    reads: _PlaceReads | None = None,
-) -> bool:
-    """:func:`store_segments`'s rules inside the caller's write transaction (the place checked): whether anything
-    was written (not yet committed), or a 409. ``reads``: what the place holds, when the caller read it."""
-    reads = reads or _read_places(session.connection(), fs.id, [position])
+    reads: _PlaceReads,
+) -> None:
+    """:func:`store_segments`'s rules for the place that ``reads`` says what holds (nothing written): the row to
+    insert (``reads.new_segments``), or the stored row to replace (``reads.updates``: no pair names it), or nothing
+    (the place's pair names these segments: what it was labelled against is kept), or a 409."""
     pair = reads.pairs.get(position)
     if pair is not None and (pair.segment0, pair.segment1) != ids:
         raise HTTPException(
@@ -337,22 +453,18 @@ def _put_segments(
         "data": body,
     }
     if stored is None:
-        row = {"run_id": run.id, "session_id": fs.id, "position": position, **values}
-        if reads.bulk:
-            reads.new_segments.append(row)
-        else:
-            session.add(PairSegments(**row))
+        reads.new_segments.append({"run_id": run.id, "session_id": fs.id, "position": position, **values})
         reads.segments[position] = (None, ids[0], ids[1])  # inserted at the commit
-        return True
-    if pair is not None:  # the pair names these segments: what it was labelled against is kept
-        return False
-    changed: CursorResult[Any] = session.execute(  # type: ignore[assignment]
-        update(PairSegments)
-        .where(
-            PairSegments.id == stored[0],
-            or_(PairSegments.segment0 != ids[0], PairSegments.segment1 != ids[1], PairSegments.data != body),
-        )
-        .values(**values)
+    elif pair is None:
+        assert stored[0] is not None
+        reads.updates.append((stored[0], values))
+        reads.segments[position] = (stored[0], ids[0], ids[1])
+
+
+def _replace_segments(ps_id: int, values: dict[str, Any]) -> Any:
+    """The UPDATE that replaces stored segments (row ``ps_id``) with ``values``, and changes no row when they are the
+    same already."""
+    differs = or_(
+        _PS.c.segment0 != values["segment0"], _PS.c.segment1 != values["segment1"], _PS.c.data != values["data"]
     )
-    reads.segments[position] = (stored[0], ids[0], ids[1])
-    return bool(changed.rowcount)  # the same archive again: nothing changed (204)
+    return update(_PS).where(_PS.c.id == ps_id, differs).values(**values)

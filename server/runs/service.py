@@ -42,13 +42,17 @@ def run_columns_for_token(conn: Connection, run_id: int, token: str) -> RunColum
     return RunColumns(*row)
 
 
-def hold_columns(conn: Connection, run: RunColumns) -> None:
+def hold_columns(conn: Connection, run: RunColumns) -> str:
     """:func:`hold` for a write made as columns: the run's token and status read again in the write transaction (the
     row locked on PostgreSQL; SQLite's writer lock is held already), 403 if the token no longer holds the run, 409 if
-    the run is finished or failed."""
+    the run is finished or failed. Returns the run's phase (as the write transaction sees it)."""
     rt = Run.__table__
-    row = conn.execute(select(rt.c.token_hash, rt.c.status).where(rt.c.id == run.id).with_for_update()).first()
+    row = conn.execute(
+        select(rt.c.token_hash, rt.c.status, rt.c.phase).where(rt.c.id == run.id).with_for_update()
+    ).first()
     _check_held(run.id, run.token_hash, None if row is None else row.token_hash, None if row is None else row.status)
+    assert row is not None
+    return str(row.phase)
 
 
 def run_config(study: Study, run: Run | RunColumns) -> dict:
