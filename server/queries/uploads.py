@@ -6,11 +6,14 @@ from __future__ import annotations
 
 import base64
 import binascii
+import functools
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
+from datetime import datetime
 from typing import Any, cast
 
 from fastapi import HTTPException, status
-from sqlalchemy import Connection, Row, Table, insert, or_, select, update
+from sqlalchemy import ColumnDefault, Connection, Dialect, Row, Table, bindparam, insert, or_, select, update
 from sqlalchemy.engine import CursorResult
 from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session
@@ -162,6 +165,7 @@ class _PlaceReads:
 
 _QP = cast(Table, QueryPair.__table__)
 _PS = cast(Table, PairSegments.__table__)
+_TABLES = {t.name: t for t in (_QP, _PS)}
 _PAIR_COLUMNS = select(_QP.c.position, _QP.c.segment0, _QP.c.segment1, _QP.c.clip0, _QP.c.clip1)
 
 
@@ -296,12 +300,15 @@ def _write_pairs(
     try:
         for update_ in reads.updates:
             conn.execute(_replace_segments(*update_))
+        # each INSERT one statement of many rows (not one per row, each of which gives up the GIL and waits for it
+        # again while the writer lock is held)
+        now = utcnow()
         if reads.new_segments:
-            conn.execute(insert(_PS), reads.new_segments)
+            _insert_rows(conn, _PS, reads.new_segments, now)
         if reads.new_pairs:
-            conn.execute(insert(_QP), reads.new_pairs)
+            _insert_rows(conn, _QP, reads.new_pairs, now)
             if phase != WAITING:  # as the ORM would: only when the phase changes (and updated_at with it)
-                conn.execute(update(_RUNS).where(_RUNS.c.id == run.id).values(phase=WAITING, updated_at=utcnow()))
+                conn.execute(update(_RUNS).where(_RUNS.c.id == run.id).values(phase=WAITING, updated_at=now))
         session.commit()
     except IntegrityError:  # a place written since the plan's read, or (under the lock) uploaded concurrently
         session.rollback()
@@ -312,6 +319,38 @@ def _write_pairs(
             f"pairs of session {index} of run {run.id} were uploaded concurrently; upload them again",
         ) from None
     return PairsOut(created=reads.created)
+
+
+def _insert_rows(conn: Connection, table: Table, rows: list[dict[str, Any]], now: datetime) -> None:
+    """``rows`` inserted into ``table`` by one statement of many rows, compiled once for each size (:func:`_rows_sql`)
+    and run as the driver's SQL: not one execution per row (SQLAlchemy's executemany), each of which gives up the
+    GIL and waits for it again while SQLite's writer lock is held (under load a chunk's write took 9-15 ms that way
+    against 5 ms as one statement, p50, in a scratch measurement with two busy threads), and not SQLAlchemy's own
+    statement of many rows, which it compiles anew at every execution (2 ms for ten rows). Every column but the
+    key is written: a row's value, else the column's scalar default, and ``now`` for ``created_at``."""
+    columns = tuple(c.name for c in table.c if not c.primary_key)
+    sql, order, processors = _rows_sql(conn.dialect, table.name, len(rows))
+    defaults = {"created_at": now} | {
+        c.name: c.default.arg for c in table.c if isinstance(c.default, ColumnDefault) and c.default.is_scalar
+    }
+    values: dict[str, Any] = {}
+    for i, row in enumerate(rows):
+        for c, proc in zip(columns, processors, strict=True):
+            v = row[c] if c in row else defaults[c]
+            values[f"{c}_{i}"] = v if proc is None else proc(v)
+    conn.exec_driver_sql(sql, values if order is None else tuple(values[k] for k in order))
+
+
+@functools.lru_cache(maxsize=256)
+def _rows_sql(dialect: Dialect, table: str, n: int) -> tuple[str, Sequence[str] | None, list[Callable | None]]:
+    """The SQL of INSERT INTO ``table`` of ``n`` rows of every column but the key for ``dialect``, bound as
+    ``{column}_{row}``: the statement, its parameters' order (None: the driver takes them by name) and each column's
+    bind processor (its type's conversion of a value for the driver, as SQLAlchemy would apply it)."""
+    t = _TABLES[table]
+    columns = [c for c in t.c if not c.primary_key]
+    stmt = insert(t).values([{c.name: bindparam(f"{c.name}_{i}") for c in columns} for i in range(n)])
+    compiled = stmt.compile(dialect=dialect)
+    return str(compiled), compiled.positiontup, [c.type.dialect_impl(dialect).bind_processor(dialect) for c in columns]
 
 
 def _plan_pairs(

@@ -5,16 +5,22 @@ would give. Both databases (the ``client`` fixture)."""
 
 from __future__ import annotations
 
+import re
+from datetime import timedelta
+
 import pytest
-from sqlalchemy import event
+from sqlalchemy import event, select
 from sqlalchemy.orm import Session
 
+from server.core.all_models import PairSegments, QueryPair, Study
+from server.core.models_base import utcnow
 from server.queries import uploads
 from server.queries.schemas import PairUploadIn
 from server.runs.models import Run, RunColumns
 from server.runs.service import run_columns_for_token
+from server.studies import placement
 from tests.server.test_pairs_batch import item, setup_run, stored
-from tests.server.test_release import arrays, npz
+from tests.server.test_release import ACT, OBS, T, arrays, npz
 
 
 class WriteTransactions:
@@ -36,7 +42,7 @@ class WriteTransactions:
         if id(conn) in self._open and not statement.startswith("BEGIN"):
             words = statement.split()
             table = words[words.index("FROM") + 1] if words[0] == "SELECT" else words[2 if words[0] != "UPDATE" else 1]
-            self._open[id(conn)].append(f"{words[0]} {table}")
+            self._open[id(conn)].append(f"{words[0]} {table}" + (" (executemany)" if many else ""))
 
     def _end(self, conn) -> None:
         if id(conn) in self._open:
@@ -44,7 +50,7 @@ class WriteTransactions:
 
 
 def test_the_write_transaction_is_the_token_check_and_the_inserts(client, app):
-    base, h, shas = setup_run(client)
+    base, h, shas = setup_run(client, size=5)
     archives = [npz(arrays(k)) for k in range(2)]
     seen = WriteTransactions(app.state.engine)
     first = {"pairs": [item(0, shas, archives[0]), item(1, shas, archives[1])]}
@@ -52,9 +58,32 @@ def test_the_write_transaction_is_the_token_check_and_the_inserts(client, app):
     second = {"pairs": [item(2, shas, archives[0]), item(3, shas, archives[1])]}
     assert client.post(f"{base}/sessions/0/pairs/batch", json=second, headers=h).json() == {"created": [2, 3]}
     held = ["SELECT runs", "INSERT pair_segments", "INSERT query_pairs"]
-    # the first chunk moves the run's phase to waiting for labels; the second finds it there (under the lock)
+    # the first chunk moves the run's phase to waiting for labels; the second finds it there (under the lock);
+    # each INSERT is one statement of the chunk's rows, not an executemany
     assert seen.done == [[*held, "UPDATE runs"], held]
     assert len(stored(app)[0]) == 4
+    # the rows as the ORM reads them: the defaults and the creation time written by the statement of many rows
+    with app.state.sessionmaker() as s:
+        pairs = s.scalars(select(QueryPair).order_by(QueryPair.position)).all()
+        segs = s.scalars(select(PairSegments).order_by(PairSegments.position)).all()
+        run = s.get(Run, pairs[0].run_id)
+        assert run is not None and run.phase == uploads.WAITING
+        assert [(p.labelled, p.true_return0, p.true_return1) for p in pairs] == [(False, 1.5, -2.0)] * 4
+        assert [p.swapped for p in pairs] == [placement.swapped(s.get(Study, run.study_id), run=run, session_index=0,
+                                                                position=k) for k in range(4)]  # fmt: skip
+        assert [(g.length, g.obs_dim, g.act_dim, g.size) for g in segs] == [(T, OBS, ACT, len(archives[0])),
+            (T, OBS, ACT, len(archives[1]))] * 2  # fmt: skip
+        now = utcnow()
+        for row in (*pairs, *segs):
+            assert row.created_at.tzinfo is not None and timedelta(0) <= now - row.created_at < timedelta(minutes=1)
+        assert pairs[0].created_at == segs[0].created_at and pairs[2].created_at == segs[2].created_at
+    # stored as the ORM stores the column (on SQLite, text: one format for every row), against a pair it wrote
+    one = {k: v for k, v in item(4, shas).items() if k != "segments"}
+    assert client.post(f"{base}/sessions/0/pairs", json=one, headers=h).status_code == 204  # stored
+    with app.state.sessionmaker() as s:
+        sql = "SELECT created_at FROM query_pairs UNION ALL SELECT created_at FROM pair_segments"
+        raw = [r[0] for r in s.connection().exec_driver_sql(sql)]
+    assert len(raw) == 9 and len({(type(v), re.sub(r"\d", "0", str(v))) for v in raw}) == 1, raw
 
 
 def interleave(monkeypatch, app, action):
