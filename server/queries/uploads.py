@@ -233,7 +233,7 @@ def add_pairs(*, session: Session, run: RunColumns, index: int, pairs: list[Pair
             )
         checked.append((check_segments(session=session, run=run, body=body, where=where), body))
     study = studies.get(session, run.study_id)
-    return _store_pairs(session=session, run=run, study=study, index=index, pairs=pairs, checked=checked)
+    return _store_pairs(session=session, chunk=_Chunk(run, study, index, pairs, checked))
 
 
 _FS = cast(Table, FeedbackSession.__table__)
@@ -242,15 +242,19 @@ _CLIPS = cast(Table, Clip.__table__)
 _RUNS = cast(Table, Run.__table__)
 
 
-def _store_pairs(
-    *,
-    session: Session,
-    run: RunColumns,
-    study: Study,
-    index: int,
-    pairs: list[PairUploadIn],
-    checked: list[tuple[segments.SegmentShapes, bytes] | None],
-) -> PairsOut:
+@dataclass(frozen=True)
+class _Chunk:
+    """A batch upload as :func:`_store_pairs` takes it: its run, the run's study, the session's index, the pairs and
+    each pair's checked archive (its shapes and bytes) or None."""
+
+    run: RunColumns
+    study: Study
+    index: int
+    pairs: list[PairUploadIn]
+    checked: list[tuple[segments.SegmentShapes, bytes] | None]
+
+
+def _store_pairs(*, session: Session, chunk: _Chunk) -> PairsOut:
     """:func:`add_pairs`' reads and rules before the write transaction, its writes in it. Where a chunk only adds
     rows (the usual case: new places, or a repeat of pairs stored already), what it adds is decided from a read
     before SQLite's writer lock is taken, and the write transaction is the run's token check and the inserts: SQLite's
@@ -261,18 +265,16 @@ def _store_pairs(
     without their pair and one the read refuses (so the answer, and its error, are the write transaction's)."""
     autocommit_reads(session)
     try:
-        plan: _PlaceReads | None = _plan_pairs(
-            session.connection(), run=run, study=study, index=index, pairs=pairs, checked=checked
-        )
+        plan: _PlaceReads | None = _plan_pairs(session.connection(), chunk)
     except HTTPException:
         plan = None
     session.commit()  # the read ends before the write transaction begins
     if plan is not None and plan.updates:
         plan = None
     try:
-        return _write_pairs(session=session, run=run, study=study, index=index, pairs=pairs, checked=checked, plan=plan)
+        return _write_pairs(session=session, chunk=chunk, plan=plan)
     except _Overtaken:
-        return _write_pairs(session=session, run=run, study=study, index=index, pairs=pairs, checked=checked, plan=None)
+        return _write_pairs(session=session, chunk=chunk, plan=None)
 
 
 class _Overtaken(Exception):
@@ -280,23 +282,15 @@ class _Overtaken(Exception):
 
 
 @writes
-def _write_pairs(
-    *,
-    session: Session,
-    run: RunColumns,
-    study: Study,
-    index: int,
-    pairs: list[PairUploadIn],
-    checked: list[tuple[segments.SegmentShapes, bytes] | None],
-    plan: _PlaceReads | None,
-) -> PairsOut:
+def _write_pairs(*, session: Session, chunk: _Chunk, plan: _PlaceReads | None) -> PairsOut:
     """:func:`_store_pairs`' write transaction: the token checked again, then ``plan``'s rows written, or (``plan``
     None) the chunk planned in the transaction and written."""
     conn = session.connection()
+    run, index = chunk.run, chunk.index
     phase = hold_columns(conn, run)
     if plan is not None and plan.depends and plan.seen_at(plan.depends) != _seen(conn, plan.session_id, plan.depends):
         plan = None  # segments uploaded at a place since the plan's read (which the place's rules depend on)
-    reads = plan or _plan_pairs(conn, run=run, study=study, index=index, pairs=pairs, checked=checked)
+    reads = plan or _plan_pairs(conn, chunk)
     try:
         for update_ in reads.updates:
             conn.execute(_replace_segments(*update_))
@@ -353,18 +347,11 @@ def _rows_sql(dialect: Dialect, table: str, n: int) -> tuple[str, Sequence[str] 
     return str(compiled), compiled.positiontup, [c.type.dialect_impl(dialect).bind_processor(dialect) for c in columns]
 
 
-def _plan_pairs(
-    conn: Connection,
-    *,
-    run: RunColumns,
-    study: Study,
-    index: int,
-    pairs: list[PairUploadIn],
-    checked: list[tuple[segments.SegmentShapes, bytes] | None],
-) -> _PlaceReads:
+def _plan_pairs(conn: Connection, chunk: _Chunk) -> _PlaceReads:
     """What a chunk writes, by :func:`add_pair`'s and :func:`store_segments`' rules for each of its pairs in order,
     read on ``conn`` (nothing written): its rows to insert, its segment rows to replace, the positions it creates;
     or the error (404, 409, 422 naming the pair) that refuses it whole."""
+    run, study, index, pairs = chunk.run, chunk.study, chunk.index, chunk.pairs
     fs = conn.execute(_SESSION_COLUMNS.where(_FS.c.run_id == run.id, _FS.c.index == index)).first()
     if fs is None:
         raise HTTPException(status.HTTP_404_NOT_FOUND, f"run {run.id} has no session {index}")
@@ -380,7 +367,7 @@ def _plan_pairs(
                 )
     reads = _read_places(conn, fs.id, [p.position for p in pairs])
     reads.bulk, reads.session_id = True, fs.id
-    for p, seg in zip(pairs, checked, strict=True):
+    for p, seg in zip(pairs, chunk.checked, strict=True):
         if seg is not None:
             _plan_segments(run=run, fs=fs, index=index, position=p.position, ids=(p.segment0, p.segment1),
                            shapes=seg[0], body=seg[1], reads=reads)  # fmt: skip
