@@ -160,6 +160,7 @@ def test_another_pair_that_lands_between_the_plan_and_the_write_refuses_the_batc
 
     interleave(monkeypatch, app, another_pair)
     r = client.post(f"{base}/sessions/0/pairs/batch", json={"pairs": [item(0, shas, archive)]}, headers=h)
-    assert r.status_code == 409, r.text
-    assert "holds another pair at position 0" in r.json()["detail"] or "holds a pair of segments" in r.json()["detail"]
+    # planned again under the lock after the insert met the other pair's row: the rule its arrays or its pair breaks
+    said = "holds a pair of segments e7:t0, e7:t5" if with_segments else "holds another pair at position 0"
+    assert r.status_code == 409 and said in r.json()["detail"], r.text
     assert [p[1] for p in stored(app)[0]] == ["e7:t0"]
