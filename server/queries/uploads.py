@@ -111,9 +111,9 @@ def _plan_pair(
     session: Session | None = None,
 ) -> dict[str, Any] | None:
     """The row of the pair ``data`` at its place, which ``reads`` says what holds (nothing written): None when the
-    same pair is there already, a 409 when another pair is, or segments of other ids. With ``reads.bulk`` the row is
-    also collected for the batch's one INSERT. ``study``: the run's (needed with a :class:`RunColumns`; otherwise
-    the run's placement is read on ``session``)."""
+    same pair is there already, a 409 when another pair is, or segments of other ids; the row is also collected in
+    ``reads.new_pairs`` (a batch inserts them all in one statement). ``study``: the run's (needed with a
+    :class:`RunColumns`; otherwise the run's placement is read on ``session``)."""
     stored = reads.pairs.get(data.position)
     if stored is not None:
         _same_pair(stored, data, run=run, index=index)
@@ -131,8 +131,7 @@ def _plan_pair(
     else:
         swapped = placement.swapped(study, run=run, session_index=index, position=data.position)
     values = {"session_id": fs.id, "run_id": run.id, "swapped": swapped, **data.model_dump(include=PAIR_FIELDS)}
-    if reads.bulk:
-        reads.new_pairs.append(values)  # inserted by the caller, all in one statement
+    reads.new_pairs.append(values)
     return values
 
 
@@ -143,8 +142,6 @@ class _PlaceReads:
 
     pairs: dict[int, Row[Any, Any]]
     segments: dict[int, tuple[int | None, str, str]]
-    bulk: bool = False
-    """New rows are collected (:attr:`new_pairs`, :attr:`new_segments`) for one INSERT each, not added one by one."""
     new_pairs: list[dict[str, Any]] = field(default_factory=list)
     new_segments: list[dict[str, Any]] = field(default_factory=list)
     updates: list[tuple[int, dict[str, Any]]] = field(default_factory=list)
@@ -366,7 +363,7 @@ def _plan_pairs(conn: Connection, chunk: _Chunk) -> _PlaceReads:
                     status.HTTP_422_UNPROCESSABLE_CONTENT, f"pair at position {p.position}: clip {sha} was not uploaded"
                 )
     reads = _read_places(conn, fs.id, [p.position for p in pairs])
-    reads.bulk, reads.session_id = True, fs.id
+    reads.session_id = fs.id
     for p, seg in zip(pairs, chunk.checked, strict=True):
         if seg is not None:
             _plan_segments(run=run, fs=fs, index=index, position=p.position, ids=(p.segment0, p.segment1),
