@@ -777,7 +777,7 @@ def explain(url: str) -> None:
     from sqlalchemy import create_engine, select
     from sqlalchemy.orm import Session
 
-    from server.labels.service import _store_in_one_statement, _store_in_statements
+    from server.labels.service import _store_label
     from server.participants.models import Participant
     from server.queries.models import UNLABELLED, FeedbackSession, QueryPair
     from server.queries.service import _pending_statement, current_run_id, load_participant
@@ -812,8 +812,8 @@ def explain(url: str) -> None:
         now = datetime.now(UTC)
         values = {"participant_id": pid, "choice": "left", "y": 0.0, "response_ms": 1, "goal_answer": None,
                   "definition_hash": None, "created_at": now}  # fmt: skip
-        store = _store_in_one_statement if pg else _store_in_statements  # the write as the server sends it
-        store(s, participant=state.participant, pair=pair, run_id=state.run.id, values=values, now=now)
+        # the write as the server sends it
+        _store_label(s, participant=state.participant, pair=pair, run_id=state.run.id, values=values, now=now)
         s.execute(select(FeedbackSession.id).where(FeedbackSession.run_id == current_run_id(pid)))
         event.remove(engine, "before_cursor_execute", grab)
         s.rollback()

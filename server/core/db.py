@@ -124,6 +124,14 @@ def take_lock_wait() -> float:
     return waited
 
 
+WRITE_STATEMENT = "statement"
+"""The execution option ``write=WRITE_STATEMENT``: on SQLite, the connection's next transaction is one write
+statement, run in SQLite's autocommit mode while the process's writer lock is held (taken at SQLAlchemy's begin,
+released at its commit or rollback, which send nothing). One call into SQLite under the lock instead of a BEGIN
+IMMEDIATE, the statements and a COMMIT: each call gives up the GIL and, under load, waits for it again while every
+other writer waits for the lock (a label's write: :mod:`server.labels.service`). Exactly one statement, or each is
+committed apart. PostgreSQL ignores it (a write there is a plain transaction)."""
+
 engine_writer_locks: weakref.WeakKeyDictionary[Engine, WriterLock] = weakref.WeakKeyDictionary()
 """Each SQLite engine's writer lock."""
 
@@ -165,16 +173,20 @@ def make_engine(url: str, *, sqlite_synchronous: str = "FULL") -> Engine:
         @event.listens_for(engine, "begin")
         def _sqlite_begin(conn):
             # readers: a plain (deferred) BEGIN, lock-free under WAL; writers (begin_write) take the write lock up
-            # front, waiting for it, instead of failing on a lock upgrade in the middle of the transaction
-            if not conn.get_execution_options().get("write"):
+            # front, waiting for it, instead of failing on a lock upgrade in the middle of the transaction; a write
+            # of one statement (write=WRITE_STATEMENT) queues on the process's lock and sends no BEGIN: SQLite runs
+            # the statement as a transaction of its own, committed when it completes
+            mode = conn.get_execution_options().get("write")
+            if not mode:
                 conn.exec_driver_sql("BEGIN")
                 return
             writer.acquire(background=_background_writes.get())
-            try:
-                conn.exec_driver_sql("BEGIN IMMEDIATE")
-            except BaseException:
-                writer.release()
-                raise
+            if mode != WRITE_STATEMENT:
+                try:
+                    conn.exec_driver_sql("BEGIN IMMEDIATE")
+                except BaseException:
+                    writer.release()
+                    raise
             conn.info["prefstudy_writer"] = True
 
         def end_write(conn, sql: str) -> None:

@@ -4,20 +4,18 @@ from __future__ import annotations
 
 import functools
 from collections.abc import Callable
-from dataclasses import dataclass
 from datetime import datetime
 from typing import Any, cast
 
 from fastapi import HTTPException, status
 from sqlalchemy import Connection, Engine, Table, and_, bindparam, case, exists, select, true, update
 from sqlalchemy.dialects.postgresql import insert as pg_insert
-from sqlalchemy.dialects.sqlite import insert as sqlite_insert
 from sqlalchemy.exc import DBAPIError, IntegrityError
 from sqlalchemy.orm import Session
 from sqlalchemy.orm.attributes import set_committed_value
 
 from server.core.cache import studies
-from server.core.db import autocommit_reads, in_autocommit, retry_dropped, writes
+from server.core.db import WRITE_STATEMENT, autocommit_reads, in_autocommit, retry_dropped, writes
 from server.core.models_base import UTCDateTime, utcnow
 from server.core.notify import notifier, session_key
 from server.core.security import nonce_matches
@@ -55,24 +53,16 @@ def label_values(*, participant_id: int, study: Study, swapped: bool, data: Labe
     }
 
 
-# ---- the write's statements: built once per database and set of label columns (bind parameters for the values), so
-# a label costs SQLAlchemy a compiled-cache lookup per statement, not building and compiling the statement again
-
-
-@dataclass(frozen=True)
-class _Statements:
-    insert: Any
-    """INSERT INTO labels ... SELECT ... ON CONFLICT (query_id) DO NOTHING RETURNING id."""
-    pair_flag: Any
-    """UPDATE query_pairs SET labelled: the pair leaves GET next's index of unlabelled pairs (migration 0008)."""
-    session_counter: Any
-    participant_counter: Any
-    at_once: Any
-    """PostgreSQL: the four as one statement (data-modifying CTEs); None on SQLite (which has none)."""
+# ---- the write's statement: built once per set of label columns (bind parameters for the values), so a label costs
+# SQLAlchemy a compiled-cache lookup, not building and compiling the statement again
 
 
 @functools.cache
-def _statements(dialect: str, columns: tuple[str, ...]) -> _Statements:
+def _postgresql_write(columns: tuple[str, ...]) -> Any:
+    """PostgreSQL's label write (:func:`_write`), as data-modifying CTEs: INSERT INTO labels ... SELECT ... ON
+    CONFLICT (query_id) DO NOTHING RETURNING id; then, only when it stored a row, UPDATE query_pairs SET labelled
+    (the pair leaves GET next's index of unlabelled pairs, migration 0008), the session's counter UPDATE ...
+    RETURNING and the participant's."""
     lt, qp, pt, ft = (cast(Table, m.__table__) for m in (Label, QueryPair, Participant, FeedbackSession))
     cols = {"query_id": qp.c.id} | {k: bindparam(f"v_{k}", type_=lt.c[k].type) for k in columns}
     source = (
@@ -81,11 +71,9 @@ def _statements(dialect: str, columns: tuple[str, ...]) -> _Statements:
         .join(pt, and_(pt.c.id == bindparam("b_pid"), pt.c.finished_at.is_(None)))
         .where(qp.c.id == bindparam("b_qid"), qp.c.run_id == bindparam("b_rid"))
     )
-    dialect_insert = pg_insert if dialect == "postgresql" else sqlite_insert
     insert = (
-        dialect_insert(lt).from_select(list(cols), source).on_conflict_do_nothing(index_elements=["query_id"])
+        pg_insert(lt).from_select(list(cols), source).on_conflict_do_nothing(index_elements=["query_id"])
     ).returning(lt.c.id)
-    pair_flag = update(qp).where(qp.c.id == bindparam("b_qid")).values(labelled=True)
     done = and_(ft.c.labelled + 1 >= ft.c.size, ft.c.status == "open")
     session_counter = (
         update(ft)
@@ -103,21 +91,19 @@ def _statements(dialect: str, columns: tuple[str, ...]) -> _Statements:
         .values(labels_given=pt.c.labels_given + 1)
         .returning(pt.c.labels_given)
     )
-    at_once = None
-    if dialect == "postgresql":
-        ins = insert.cte("new_label")
-        stored = exists(select(ins.c.id))
-        flag_cte = pair_flag.where(stored).returning(qp.c.id).cte("pair_flag")
-        fs_cte = session_counter.where(stored).cte("session_counter")
-        p_cte = participant_counter.where(stored).cte("participant_counter")
-        at_once = (
-            select(ins.c.id, fs_cte.c.labelled, fs_cte.c.size, fs_cte.c.status, fs_cte.c.index, p_cte.c.labels_given)
-            .select_from(ins)
-            .outerjoin(flag_cte, true())  # the flag's row answers nothing: it can never hide a stored label
-            .join(fs_cte, true())
-            .join(p_cte, true())
-        )
-    return _Statements(insert, pair_flag, session_counter, participant_counter, at_once)
+    ins = insert.cte("new_label")
+    stored = exists(select(ins.c.id))
+    flag_cte = update(qp).where(qp.c.id == bindparam("b_qid"), stored).values(labelled=True)
+    flag_cte = flag_cte.returning(qp.c.id).cte("pair_flag")
+    fs_cte = session_counter.where(stored).cte("session_counter")
+    p_cte = participant_counter.where(stored).cte("participant_counter")
+    return (
+        select(ins.c.id, fs_cte.c.labelled, fs_cte.c.size, fs_cte.c.status, fs_cte.c.index, p_cte.c.labels_given)
+        .select_from(ins)
+        .outerjoin(flag_cte, true())  # the flag's row answers nothing: it can never hide a stored label
+        .join(fs_cte, true())
+        .join(p_cte, true())
+    )
 
 
 def _params(
@@ -132,62 +118,68 @@ def _params(
     }
 
 
-def _store_in_statements(
+def _store_label(
     session: Session, *, participant: Participant, pair: QueryPair, run_id: int, values: dict[str, Any], now: datetime
 ) -> tuple[int, int, int, str, int] | None:
-    """The insert (ownership, the end of the study and exactly-once are all decided by it: the pair must be the
-    run's, the participant unfinished, the query unlabelled), then, if it stored a row, the pair's ``labelled`` flag
-    (GET next's index of unlabelled pairs) and the counters a new label moves, atomically: the session's
-    ``labelled`` (and its status: labelled when it reaches its size; of two last labels at once the second's UPDATE
-    waits for the first's row and sees its count, so exactly one of them completes the session) and the
-    participant's ``labels_given``. Returns the label's id and the session's labelled, size, status and index; None
-    when nothing was stored."""
-    st = _statements(session.get_bind().dialect.name, tuple(values))
-    conn = session.connection()
+    """The label's write (:func:`_write`) on the session's connection: in its write transaction, or on PostgreSQL on
+    its own outside a transaction block (:func:`server.core.db.autocommit_reads`: one round trip, atomic by itself,
+    committed when it returns). Returns the label's id and the session's labelled, size, status and index; None when
+    nothing was stored."""
     params = _params(participant_id=participant.id, query_id=pair.id, session_id=pair.session_id, run_id=run_id,
                      values=values, now=now)  # fmt: skip
-    written = _write_each(conn, st, params)
+    written = _write(session.connection(), values, params)
     if written is None:
         return None
     set_committed_value(participant, "labels_given", written[1])
     return written[0]
 
 
-def _store_in_one_statement(
-    session: Session, *, participant: Participant, pair: QueryPair, run_id: int, values: dict[str, Any], now: datetime
-) -> tuple[int, int, int, str, int] | None:
-    """PostgreSQL: :func:`_store_in_statements` as one statement (data-modifying CTEs: the counters move only when
-    the insert stored a row), run on its own outside a transaction block (:func:`server.core.db.autocommit_reads`):
-    one round trip, atomic by itself, committed when it returns. The counter UPDATEs take their rows' locks as the
-    separate statements' do, so two last labels of a session still complete it exactly once."""
-    st = _statements("postgresql", tuple(values))
-    params = _params(participant_id=participant.id, query_id=pair.id, session_id=pair.session_id, run_id=run_id,
-                     values=values, now=now)  # fmt: skip
-    written = _write_at_once(session.connection(), st, params)
-    if written is None:
-        return None
-    set_committed_value(participant, "labels_given", written[1])
-    return written[0]
-
-
-def _write_each(conn: Connection, st: _Statements, params: dict) -> tuple[Stored, int] | None:
-    """:func:`_store_in_statements`' statements on ``conn``: the stored label (None: nothing stored) and the
-    participant's new ``labels_given``."""
-    label_id = conn.execute(st.insert, params).scalar()
-    if label_id is None:
-        return None
-    conn.execute(st.pair_flag, params)
-    row = conn.execute(st.session_counter, params).one()
-    given = conn.execute(st.participant_counter, params).scalar_one()
-    return (label_id, row[0], row[1], row[2], row[3]), given
-
-
-def _write_at_once(conn: Connection, st: _Statements, params: dict) -> tuple[Stored, int] | None:
-    """:func:`_store_in_one_statement`'s statement on ``conn``, answered as :func:`_write_each`."""
-    row = conn.execute(st.at_once, params).first()
-    if row is None:
+def _write(conn: Connection, values: dict[str, Any], params: dict) -> tuple[Stored, int] | None:
+    """A label's write, one statement on either database: the insert (ownership, the end of the study and
+    exactly-once are all decided by it: the pair must be the run's, the participant unfinished, the query
+    unlabelled), then, only if it stored a row, the pair's ``labelled`` flag (GET next's index of unlabelled pairs)
+    and the counters a new label moves, atomically: the session's ``labelled`` (and its status: labelled when it
+    reaches its size; of two last labels at once the second's UPDATE waits for the first's row and sees its count,
+    so exactly one of them completes the session) and the participant's ``labels_given``. PostgreSQL: data-modifying
+    CTEs (:func:`_postgresql_write`); SQLite: an insert into the view ``label_writes``, whose trigger does the same
+    (migration 0009). Returns the stored label (None: nothing stored) and the participant's new ``labels_given``."""
+    if conn.dialect.name == "postgresql":
+        row = conn.execute(_postgresql_write(tuple(values)), params).first()
+        if row is None:
+            return None
+        return (row[0], row[1], row[2], row[3], row[4]), row[5]
+    raw = conn.connection.dbapi_connection
+    assert raw is not None
+    before = raw.total_changes  # this connection's rows changed so far, the trigger's included
+    row = conn.exec_driver_sql(_SQLITE_WRITE, _sqlite_params(conn.dialect, params)).one()
+    if raw.total_changes == before:  # the trigger's insert stored nothing, so nothing moved
         return None
     return (row[0], row[1], row[2], row[3], row[4]), row[5]
+
+
+_SQLITE_WRITE = """INSERT INTO label_writes (query_id, run_id, session_id, participant_id, choice, y, response_ms,
+goal_answer, definition_hash, created_at) VALUES (:b_qid, :b_rid, :b_sid, :b_pid, :v_choice, :v_y, :v_response_ms,
+:v_goal_answer, :v_definition_hash, :v_created_at)
+RETURNING (SELECT id FROM labels WHERE query_id = :b_qid), (SELECT labelled FROM feedback_sessions WHERE id = :b_sid),
+(SELECT size FROM feedback_sessions WHERE id = :b_sid), (SELECT status FROM feedback_sessions WHERE id = :b_sid),
+(SELECT "index" FROM feedback_sessions WHERE id = :b_sid), (SELECT labels_given FROM participants WHERE id = :b_pid)"""
+"""SQLite's label write (:func:`_write`): one call into SQLite, whose answer is read after the trigger's writes
+(the RETURNING clause's subqueries see them): the stored label's id (or the one already there: a duplicate, told
+apart by the connection's count of changed rows) and the counters as the write left them."""
+
+
+@functools.cache
+def _sqlite_processors(dialect: Any) -> dict[str, Callable[[Any], Any]]:
+    """The label columns' conversions of a value for SQLite's driver, as SQLAlchemy applies them (a datetime as the
+    ORM stores it): :data:`_SQLITE_WRITE` is the driver's SQL, which SQLAlchemy passes through unconverted."""
+    table = cast(Table, Label.__table__)
+    found = {c.name: c.type.dialect_impl(dialect).bind_processor(dialect) for c in table.c}
+    return {f"v_{k}": f for k, f in found.items() if f is not None}
+
+
+def _sqlite_params(dialect: Any, params: dict) -> dict:
+    processors = _sqlite_processors(dialect)
+    return {k: (processors[k](v) if k in processors else v) for k, v in params.items()}
 
 
 def _duplicate(session: Session, *, query_id: int, choice: str) -> LabelAck:
@@ -230,10 +222,9 @@ def _control_answer(*, session: Session, participant: Participant, data: LabelIn
 def submit(*, session: Session, participant_id: int, nonce: str, data: LabelIn) -> LabelAck:
     """Store one label, committed before it is acknowledged; once per query.
 
-    One read (the participant with their run and the pair, checked against the cookie's nonce), then one write
-    transaction of four statements: the insert, the pair's flag and the counters (:func:`_store_in_statements`). On
-    PostgreSQL the read and the write (one statement, :func:`_store_in_one_statement`) each run on their own: two
-    round trips in all, no BEGIN or COMMIT."""
+    One read (the participant with their run and the pair, checked against the cookie's nonce), then the write: one
+    statement, the insert, the pair's flag and the counters (:func:`_write`), in a write transaction. On PostgreSQL
+    without controls the read and the write each run on their own: two round trips in all, no BEGIN or COMMIT."""
     autocommit_reads(session)
     state = load_participant(session=session, participant_id=participant_id, nonce=nonce, query_id=data.query_id)
     participant, pair = state.participant, state.pair
@@ -265,8 +256,8 @@ def _store_at_once(
     """:func:`_store` on PostgreSQL for a study without controls (nothing else written with the label)."""
     now = utcnow()
     values = label_values(participant_id=participant.id, study=study, swapped=pair.swapped, data=data, now=now)
-    stored = _written(_store_in_one_statement, session, participant=participant, pair=pair, run_id=run_id,
-                      values=values, now=now, query_id=data.query_id)  # fmt: skip
+    stored = _written(session, participant=participant, pair=pair, run_id=run_id, values=values, now=now,
+                      query_id=data.query_id)  # fmt: skip
     if stored is None:
         ack = _duplicate(session, query_id=pair.id, choice=data.choice)
         session.commit()
@@ -281,8 +272,8 @@ def _store(
 ) -> LabelAck:
     now = utcnow()
     values = label_values(participant_id=participant.id, study=study, swapped=pair.swapped, data=data, now=now)
-    stored = _written(_store_in_statements, session, participant=participant, pair=pair, run_id=run_id,
-                      values=values, now=now, query_id=data.query_id)  # fmt: skip
+    stored = _written(session, participant=participant, pair=pair, run_id=run_id, values=values, now=now,
+                      query_id=data.query_id)  # fmt: skip
     if stored is None:
         return _duplicate(session, query_id=pair.id, choice=data.choice)
     controls.after_label(session=session, study=study, participant=participant, pair=pair, labelled=stored[1])
@@ -294,11 +285,11 @@ Stored = tuple[int, int, int, str, int]
 """A stored label: its id, the session's labelled count, its size, its status and its index."""
 
 
-def _written(write: Callable[..., Stored | None], session: Session, *, query_id: int, **kw: Any) -> Stored | None:
-    """One of the label's writes (:func:`_store_in_one_statement`, :func:`_store_in_statements`); a foreign key
-    that fails (the pair or the participant was deleted meanwhile) is a 404 and nothing is written."""
+def _written(session: Session, *, query_id: int, **kw: Any) -> Stored | None:
+    """The label's write (:func:`_store_label`); a foreign key that fails (the pair or the participant was deleted
+    meanwhile) is a 404 and nothing is written."""
     try:
-        return write(session, **kw)
+        return _store_label(session, **kw)
     except IntegrityError:
         session.rollback()
         raise HTTPException(status.HTTP_404_NOT_FOUND, f"no query {query_id} for this participant") from None
@@ -340,9 +331,9 @@ def _label_state_statement() -> Any:
 
 def submit_from_columns(engine: Engine, *, participant_id: int, nonce: str, data: LabelIn) -> LabelAck | None:
     """POST /api/me/labels when it stores a new label of a study without controls (the usual request): one read of
-    columns and the write's statements (:func:`_store_in_one_statement`'s one on PostgreSQL, in autocommit;
-    :func:`_store_in_statements`' on SQLite, in one write transaction) on a plain connection, no ORM session or
-    entities. None whenever anything else is to be answered (the cookie refused, no consent, the end, a pair not the
+    columns and the write's one statement (:func:`_write`; in autocommit on PostgreSQL, and on SQLite as the one
+    statement under the writer lock, :data:`server.core.db.WRITE_STATEMENT`) on a plain connection, no ORM session
+    or entities. None whenever anything else is to be answered (the cookie refused, no consent, the end, a pair not the
     participant's, a control pair's study, the comprehension check unanswered, an older definition hash or a choice
     not allowed, a study not in the process's cache, nothing stored because the label is a duplicate or the
     participant just finished, a foreign key that failed, a dropped connection): nothing was stored then, and
@@ -366,23 +357,19 @@ def submit_from_columns(engine: Engine, *, participant_id: int, nonce: str, data
                 return None
             now = utcnow()
             values = label_values(participant_id=participant_id, study=study, swapped=swapped, data=data, now=now)
-            st = _statements(conn.dialect.name, tuple(values))
             params = _params(participant_id=participant_id, query_id=data.query_id, session_id=session_id,
                              run_id=run_id, values=values, now=now)  # fmt: skip
             if pg:
-                written = _write_at_once(conn, st, params)
+                written = _write(conn, values, params)
             else:
-                conn.rollback()  # end the read: the write is a transaction of its own, on SQLite's writer lock
-                conn = conn.execution_options(write=True)
+                conn.rollback()  # end the read: the write is one statement of its own, on SQLite's writer lock
+                conn = conn.execution_options(write=WRITE_STATEMENT)
                 try:
-                    written = _write_each(conn, st, params)
-                    if written is None:
-                        conn.rollback()
-                    else:
-                        conn.commit()
+                    written = _write(conn, values, params)
                 except BaseException:
                     conn.rollback()  # the writer lock is released with it
                     raise
+                conn.commit()  # the statement committed itself: this releases the writer lock
             if written is None:
                 return None
     except IntegrityError:

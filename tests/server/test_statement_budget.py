@@ -21,7 +21,7 @@ from tests.server.test_api import claim, enter, upload_session
 
 BUDGET = {
     # database: {request: statements}
-    "sqlite": {"next": 3, "label": 7, "clip_signed": 0, "clip_cookie": 3},
+    "sqlite": {"next": 3, "label": 3, "clip_signed": 0, "clip_cookie": 3},
     "postgresql": {"next": 2, "label": 2, "clip_signed": 0, "clip_cookie": 2},
 }
 """Statements on SQLite, where its BEGINs (a read's, and a write's BEGIN IMMEDIATE) are among them; round trips on
@@ -30,9 +30,10 @@ database a request makes.
 
 - next: the participant with their run and current session in one statement; the first two unlabelled pairs
   (PostgreSQL: each its own transaction, no BEGIN or COMMIT: server.core.db.autocommit_reads).
-- label: the participant, run and pair in one read; the write: INSERT ... SELECT ... ON CONFLICT DO NOTHING
-  RETURNING, the pair's labelled flag (migration 0008), the session's counter UPDATE ... RETURNING, the
-  participant's counter (PostgreSQL: the four as one statement, data-modifying CTEs, committed by itself).
+- label: the participant, run and pair in one read; the write, one statement committed by itself: INSERT ...
+  SELECT ... ON CONFLICT DO NOTHING, the pair's labelled flag (migration 0008), the session's counter, the
+  participant's counter (PostgreSQL: data-modifying CTEs; SQLite: an insert into the view ``label_writes``, whose
+  trigger runs the four, migration 0009, with no BEGIN IMMEDIATE or COMMIT).
 - clip with its signed URL: none. Clip by cookie only: the participant; ownership (one EXISTS)."""
 
 
