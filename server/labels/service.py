@@ -93,8 +93,8 @@ def _postgresql_write(columns: tuple[str, ...]) -> Any:
     )
     ins = insert.cte("new_label")
     stored = exists(select(ins.c.id))
-    flag_cte = update(qp).where(qp.c.id == bindparam("b_qid"), stored).values(labelled=True)
-    flag_cte = flag_cte.returning(qp.c.id).cte("pair_flag")
+    pair_flag = update(qp).where(qp.c.id == bindparam("b_qid"), stored).values(labelled=True)
+    flag_cte = pair_flag.returning(qp.c.id).cte("pair_flag")
     fs_cte = session_counter.where(stored).cte("session_counter")
     p_cte = participant_counter.where(stored).cte("participant_counter")
     return (
