@@ -10,7 +10,7 @@ the event loop, and the session closes right after.
 Workers' requests (``/api/trainer/...``: uploads, heartbeats, long-polls' looks) run on threads of their own, at most
 :data:`TRAINER_THREADS` at once: a burst of uploads (50 workers topping up their sessions at once) queues there, and
 never takes the threads that answer participants; on SQLite their writes queue behind participants' on the writer
-lock.
+lock. Uploads of segment arrays run one at a time (:data:`UPLOAD_THREADS`).
 
 The participants' two hot routes (GET next, POST label) and the workers' batch upload of pairs are answered by plain
 ASGI handlers (:func:`answered_by`): no FastAPI dependency solving, request object or response validation, the whole
@@ -46,6 +46,14 @@ from server.core.params import INT_MAX
 R = TypeVar("R")
 TRAINER_PREFIX = "/api/trainer/"
 _trainer_limiter: RunVar[CapacityLimiter] = RunVar("prefstudy_trainer_limiter")
+_upload_limiter: RunVar[CapacityLimiter] = RunVar("prefstudy_upload_limiter")
+
+UPLOAD_THREADS = 1
+"""Workers' uploads of segment arrays (the batch of pairs, one pair's segments) that run at once, on the workers'
+threads: each is milliseconds of the GIL in a row (decoding, the archives' checks), and two or more of them at once
+stretch every participant's request far more than twice one does (a thread that gave up the GIL for the database
+waits for it behind each busy thread: docs/benchmarks.md, "Twelfth pass"). The others queue, and a burst of uploads
+(50 workers topping up their sessions at once) is answered one after the other."""
 
 
 def trainer_limiter() -> CapacityLimiter:
@@ -58,6 +66,16 @@ def trainer_limiter() -> CapacityLimiter:
         return limiter
 
 
+def upload_limiter() -> CapacityLimiter:
+    """The event loop's limiter of workers' uploads of segment arrays (:data:`UPLOAD_THREADS`)."""
+    try:
+        return _upload_limiter.get()
+    except LookupError:
+        limiter = CapacityLimiter(UPLOAD_THREADS)
+        _upload_limiter.set(limiter)
+        return limiter
+
+
 def _as_background(fn: Callable[..., R], /, *args: Any, **kwargs: Any) -> R:
     with background_writes():
         return fn(*args, **kwargs)
@@ -67,6 +85,12 @@ async def in_trainer_thread(fn: Callable[..., R], /, *args: Any, **kwargs: Any) 
     """Run ``fn`` on one of the workers' threads; its SQLite writes queue behind participants'
     (:class:`server.core.db.WriterLock`)."""
     return await to_thread.run_sync(functools.partial(_as_background, fn, *args, **kwargs), limiter=trainer_limiter())
+
+
+async def in_upload_thread(fn: Callable[..., R], /, *args: Any, **kwargs: Any) -> R:
+    """:func:`in_trainer_thread` for an upload of segment arrays: one at a time (:data:`UPLOAD_THREADS`)."""
+    async with upload_limiter():
+        return await in_trainer_thread(fn, *args, **kwargs)
 
 
 def one_thread_hop(endpoint: Callable[..., Any], trainer: bool = False) -> Callable[..., Any]:
@@ -259,13 +283,16 @@ PHASES = "prefstudy.phases"
 adds to its Server-Timing header (in ms)."""
 
 
-async def in_request_thread(scope: Scope, fn: Callable[..., R], /, *args: Any, trainer: bool = False) -> R:
+async def in_request_thread(
+    scope: Scope, fn: Callable[..., R], /, *args: Any, trainer: bool = False, upload: bool = False
+) -> R:
     """``fn(*args)`` in the thread pool, as ``to_thread.run_sync`` runs it, with where the time went in the request's
     Server-Timing: ``wait`` (from the hand-off until a thread runs it: the pool's queue, a thread's wake-up, the
     GIL), ``work`` (the call), ``cpu`` (the thread's CPU time in the call; ``work`` minus ``cpu`` is the time it
     waited for the database or the GIL), ``lock`` (the part of ``work`` it queued for this process's SQLite writer
     lock behind another write: 0 when it did not, and on PostgreSQL) and ``back`` (from its end until the event
-    loop takes the result up). With ``trainer``, on the workers' threads, as :func:`in_trainer_thread` runs it."""
+    loop takes the result up). With ``trainer``, on the workers' threads, as :func:`in_trainer_thread` runs it;
+    with ``upload`` as well, one upload at a time, as :func:`in_upload_thread` runs it (``wait`` includes its queue)."""
     marks: list[float] = []
 
     def timed() -> R:
@@ -281,6 +308,9 @@ async def in_request_thread(scope: Scope, fn: Callable[..., R], /, *args: Any, t
 
     start = time.perf_counter()
     try:
+        if upload:
+            async with upload_limiter():
+                return await to_thread.run_sync(_as_background, timed, limiter=trainer_limiter())
         if trainer:
             return await to_thread.run_sync(_as_background, timed, limiter=trainer_limiter())
         return await to_thread.run_sync(timed)

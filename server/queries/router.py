@@ -29,6 +29,7 @@ from server.core.routing import (
     bearer_token,
     in_request_thread,
     in_trainer_thread,
+    in_upload_thread,
     json_body,
     path_id,
     read_body,
@@ -137,7 +138,7 @@ async def add_pairs_hot(scope: Scope, receive: Receive, send: Send, fastapi: ASG
         await fastapi(scope, replay(messages, receive), send)
         return
     factory = scope["app"].state.sessionmaker
-    out = await in_request_thread(scope, _add_pairs_json, factory, run_id, token, index, data, trainer=True)
+    out = await in_request_thread(scope, _add_pairs_json, factory, run_id, token, index, data, upload=True)
     await send_json(send, status.HTTP_200_OK, out)
 
 
@@ -189,7 +190,7 @@ async def put_segments(
     itself. Checked by the archive's headers and stored as sent; idempotent (a repeat answers 204). The true rewards
     are privileged: no participant-facing response carries them."""
     body = await request.body()
-    created = await in_trainer_thread(
+    created = await in_upload_thread(
         uploads.store_segments,
         session=session,
         run=run,
