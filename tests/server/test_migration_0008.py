@@ -26,6 +26,15 @@ def index_names(url: str) -> set[str]:
     return names
 
 
+def reloptions(url: str) -> list[str] | None:
+    """PostgreSQL: the storage options set on ``query_pairs``."""
+    engine = create_engine(url)
+    with engine.connect() as c:
+        options = c.exec_driver_sql("SELECT reloptions FROM pg_class WHERE relname = 'query_pairs'").scalar_one()
+    engine.dispose()
+    return options
+
+
 def test_flags_are_backfilled_from_the_labels_and_the_index_is_made(empty_url):
     upgrade(empty_url, "0004")
     insert_rows(empty_url)  # pairs 1, 2 (session 1) and 3 labelled, pair 4 (session 2, position 1) not
@@ -45,10 +54,7 @@ def test_flags_are_backfilled_from_the_labels_and_the_index_is_made(empty_url):
     engine.dispose()
     assert "ix_query_pairs_unlabelled" in plan, plan
     if not sqlite:  # the flag's UPDATE per label: vacuumed after 5% dead rows
-        engine = create_engine(empty_url)
-        with engine.connect() as c:
-            options = c.exec_driver_sql("SELECT reloptions FROM pg_class WHERE relname = 'query_pairs'").scalar_one()
-        engine.dispose()
+        options = reloptions(empty_url)
         assert "autovacuum_vacuum_scale_factor=0.05" in options, options
     upgrade(empty_url, "head")
     cfg = Config(str(ROOT / "alembic.ini"))
@@ -57,8 +63,7 @@ def test_flags_are_backfilled_from_the_labels_and_the_index_is_made(empty_url):
     assert "ix_query_pairs_unlabelled" not in index_names(empty_url)
     engine = create_engine(empty_url)
     assert "labelled" not in {col["name"] for col in inspect(engine).get_columns("query_pairs")}
-    if not sqlite:
-        with engine.connect() as c:
-            options = c.exec_driver_sql("SELECT reloptions FROM pg_class WHERE relname = 'query_pairs'").scalar_one()
-        assert "autovacuum_vacuum_scale_factor=0.05" not in (options or []), options  # 0005's own stay
     engine.dispose()
+    if not sqlite:
+        options = reloptions(empty_url)
+        assert "autovacuum_vacuum_scale_factor=0.05" not in (options or []), options  # 0005's own stay
