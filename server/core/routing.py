@@ -56,24 +56,24 @@ waits for it behind each busy thread: docs/benchmarks.md, "Twelfth pass"). The o
 (50 workers topping up their sessions at once) is answered one after the other."""
 
 
+def _loop_limiter(var: RunVar[CapacityLimiter], size: int) -> CapacityLimiter:
+    """The event loop's limiter kept in ``var``, made with ``size`` tokens on first use."""
+    try:
+        return var.get()
+    except LookupError:
+        limiter = CapacityLimiter(size)
+        var.set(limiter)
+        return limiter
+
+
 def trainer_limiter() -> CapacityLimiter:
     """The event loop's limiter of workers' requests."""
-    try:
-        return _trainer_limiter.get()
-    except LookupError:
-        limiter = CapacityLimiter(TRAINER_THREADS)
-        _trainer_limiter.set(limiter)
-        return limiter
+    return _loop_limiter(_trainer_limiter, TRAINER_THREADS)
 
 
 def upload_limiter() -> CapacityLimiter:
     """The event loop's limiter of workers' uploads of segment arrays (:data:`UPLOAD_THREADS`)."""
-    try:
-        return _upload_limiter.get()
-    except LookupError:
-        limiter = CapacityLimiter(UPLOAD_THREADS)
-        _upload_limiter.set(limiter)
-        return limiter
+    return _loop_limiter(_upload_limiter, UPLOAD_THREADS)
 
 
 def _as_background(fn: Callable[..., R], /, *args: Any, **kwargs: Any) -> R:
