@@ -23,6 +23,7 @@ def test_uploads_of_segment_arrays_run_one_at_a_time_beside_the_workers_other_re
     inside, most = [0], [0]
     first_in = threading.Event()
     look_answered = threading.Event()
+    released_by_look: list[bool] = []
 
     def tracked(fn):
         def run(**kw):
@@ -33,7 +34,7 @@ def test_uploads_of_segment_arrays_run_one_at_a_time_beside_the_workers_other_re
                 first_in.set()
             try:
                 if first:  # held until a worker's other request has been answered meanwhile
-                    look_answered.wait(10)
+                    released_by_look.append(look_answered.wait(10))  # False: it waited out its 10 s instead
                 else:
                     time.sleep(0.05)  # long enough for any other upload let in beside it to overlap
                 return fn(**kw)
@@ -66,5 +67,6 @@ def test_uploads_of_segment_arrays_run_one_at_a_time_beside_the_workers_other_re
         codes = [a.result(timeout=30) for a in answers]
     assert look.status_code == 200, look.text
     assert still_inside == 1  # answered while the first upload was still running
+    assert released_by_look == [True]  # the first upload was held by the look, not by a timeout
     assert codes == [200, 200, 200, 201, 201, 201]
     assert most[0] == 1
